@@ -1,0 +1,37 @@
+# magheading developer commands. Everything runs inside .venv, created on demand.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: venv demo test test-slow lint bench faults clean
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e ".[all,dev]"
+	@touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/python -m magheading.demo --out demo_output
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -m slow
+
+faults: $(STAMP)
+	$(BIN)/python -m pytest -m faults -p no:cacheprovider
+
+lint: $(STAMP)
+	$(BIN)/ruff check magheading tests
+	$(BIN)/mypy magheading
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_ekf.py
+
+clean:
+	rm -rf $(VENV) demo_output .pytest_cache
