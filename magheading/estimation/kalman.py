@@ -1,0 +1,284 @@
+"""Compact Kalman core: Joseph-form update with Cholesky of the innovation covariance, gating.
+
+Written by hand (rather than using filterpy) because the filter runs in a compiled loop over
+tens of thousands of samples and thousands of Monte Carlo runs, and it exploits the structure
+``Φ ≈ I`` and ``m = 3``; the maths is small and tested against a dense reference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._jit import jit, jit_parallel, prange
+from .layout import HEADING
+from .models import measurement_model, predict_state
+
+__all__ = ["joseph_update", "ekf_step", "run_sequence", "run_many"]
+
+#: Linearization modes of :func:`ekf_step`.
+MODE_EKF = 0  # Jacobian at the current estimate (the paper's EKF)
+MODE_ANCHORED = 1  # Jacobian of the parameter blocks at a fixed anchor (first-estimate Jacobians)
+
+
+@jit
+def joseph_update(
+    x: np.ndarray,
+    P: np.ndarray,
+    nu: np.ndarray,
+    H: np.ndarray,
+    R: np.ndarray,
+    gate: float,
+) -> tuple[float, bool]:
+    """Kalman update in place, Joseph form ``P ← (I−KH) P (I−KH)ᵀ + K R Kᵀ``.
+
+    Parameters
+    ----------
+    x : ndarray (n,)
+    P : ndarray (n, n)
+    nu : ndarray (m,)
+        Innovation ``z − h(x)``.
+    H : ndarray (m, n)
+    R : ndarray (m, m)
+    gate : float
+        Reject the update when the NIS exceeds this (``inf`` disables gating).
+
+    Returns
+    -------
+    nis : float
+        Normalized innovation squared ``νᵀ S⁻¹ ν`` (``nan`` if ``S`` is not positive definite).
+    gated : bool
+        True when the update was rejected (by the gate or a non-PD ``S``).
+    """
+    n = x.shape[0]
+    m = nu.shape[0]
+    HP = H @ P  # (m, n)
+    S = HP @ H.T + R
+    for i in range(m):
+        for j in range(i):
+            s = 0.5 * (S[i, j] + S[j, i])
+            S[i, j] = s
+            S[j, i] = s
+    # Cholesky S = L Lᵀ (m is tiny: explicit loop, fails cleanly when not PD)
+    L = np.zeros((m, m))
+    for i in range(m):
+        for j in range(i + 1):
+            acc = S[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                if acc <= 0.0:
+                    return np.nan, True
+                L[i, i] = np.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    # whitened innovation y = L⁻¹ ν
+    y = np.zeros(m)
+    for i in range(m):
+        acc = nu[i]
+        for k in range(i):
+            acc -= L[i, k] * y[k]
+        y[i] = acc / L[i, i]
+    nis = 0.0
+    for i in range(m):
+        nis += y[i] * y[i]
+    if nis > gate:
+        return nis, True
+    # K = P Hᵀ S⁻¹ = (HP)ᵀ L⁻ᵀ L⁻¹ : solve for Kᵀ column-wise
+    Kt = np.zeros((m, n))
+    for c in range(n):
+        tmp = np.zeros(m)
+        for i in range(m):
+            acc = HP[i, c]
+            for k in range(i):
+                acc -= L[i, k] * tmp[k]
+            tmp[i] = acc / L[i, i]
+        for i in range(m - 1, -1, -1):
+            acc = tmp[i]
+            for k in range(i + 1, m):
+                acc -= L[k, i] * Kt[k, c]
+            Kt[i, c] = acc / L[i, i]
+    K = Kt.T.copy()
+    # state: x += K (L y)·… = K ν
+    x += K @ nu
+    # Joseph form with the structure of (I − KH): A1 = (I−KH)P, P' = A1 − (A1 Hᵀ) Kᵀ + K R Kᵀ
+    A1 = P - K @ HP
+    A1Ht = A1 @ H.T
+    KR = K @ R
+    for i in range(n):
+        for j in range(n):
+            acc = A1[i, j]
+            for k in range(m):
+                acc += -A1Ht[i, k] * K[j, k] + KR[i, k] * K[j, k]
+            P[i, j] = acc
+    for i in range(n):
+        for j in range(i):
+            s = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = s
+            P[j, i] = s
+    return nis, False
+
+
+@jit
+def ekf_step(
+    x: np.ndarray,
+    P: np.ndarray,
+    x_lin: np.ndarray,
+    z: np.ndarray,
+    pitch: float,
+    roll: float,
+    rates: np.ndarray,
+    dt: float,
+    increments: np.ndarray,
+    q_rate: np.ndarray,
+    mag_var: float,
+    att_var: np.ndarray,
+    extra_R: np.ndarray,
+    bias_idx: int,
+    lag_idx: int,
+    gate: float,
+    mode: int,
+) -> tuple[float, bool]:
+    """One predict + update of the heading filter, in place.
+
+    Parameters
+    ----------
+    x, P : ndarray (n,), (n, n)
+        Estimate and covariance (updated in place).
+    x_lin : ndarray (n,)
+        Linearization anchor (``MODE_ANCHORED``); propagated with the same known increments.
+    z : ndarray (3,)
+        Magnetometer, body axes, nT.  Any NaN skips the update (prediction only).
+    pitch, roll : float
+        Attitude reference, rad.
+    rates : ndarray (3,)
+        Heading-rate input and pitch, roll rates, rad/s (interval means).
+    dt : float
+        Interval, s.  ``dt = 0`` skips the prediction (first sample).
+    increments : ndarray (3,)
+        Known increments of heading (−ΔD), inclination (rad) and field (nT) over the interval.
+    q_rate : ndarray (n,)
+        Random-walk intensities, unit²/s.
+    mag_var : float
+        Fluxgate white-noise variance, nT².
+    att_var : ndarray (2,)
+        Pitch and roll reference noise variances, rad²; mapped into R through ∂h/∂(ϑ, γ).
+    extra_R : ndarray (3, 3)
+        Further measurement covariance (interference), nT².
+    bias_idx, lag_idx : int
+        Optional state positions (−1 when absent).
+    gate : float
+        NIS gate.
+    mode : int
+        ``MODE_EKF`` or ``MODE_ANCHORED``.
+
+    Returns
+    -------
+    nis, gated : float, bool
+    """
+    n = x.shape[0]
+    if dt > 0.0:
+        predict_state(x, P, q_rate, dt, rates[0], increments[0], increments[1], increments[2],
+                      bias_idx)
+        if mode == MODE_ANCHORED:
+            x_lin[1] += increments[1]
+            x_lin[2] += increments[2]
+    for i in range(3):
+        if not np.isfinite(z[i]):
+            return np.nan, True
+    h = np.zeros(3)
+    H = np.zeros((3, n))
+    J = np.zeros((3, 2))
+    measurement_model(x, pitch, roll, rates[0], rates[1], rates[2], bias_idx, lag_idx, h, H, J)
+    if mode == MODE_ANCHORED:
+        x_lin[HEADING] = x[HEADING]
+        h_lin = np.zeros(3)
+        measurement_model(x_lin, pitch, roll, rates[0], rates[1], rates[2], bias_idx, lag_idx,
+                          h_lin, H, J)
+    R = extra_R.copy()
+    for i in range(3):
+        R[i, i] += mag_var
+        for j in range(3):
+            R[i, j] += J[i, 0] * J[j, 0] * att_var[0] + J[i, 1] * J[j, 1] * att_var[1]
+    nu = z - h
+    nis, gated = joseph_update(x, P, nu, H, R, gate)
+    x[HEADING] = np.arctan2(np.sin(x[HEADING]), np.cos(x[HEADING]))
+    return nis, gated
+
+
+@jit
+def run_sequence(
+    x: np.ndarray,
+    P: np.ndarray,
+    x_lin: np.ndarray,
+    z: np.ndarray,
+    pitch: np.ndarray,
+    roll: np.ndarray,
+    rates: np.ndarray,
+    dt: np.ndarray,
+    increments: np.ndarray,
+    q_rate: np.ndarray,
+    mag_var: float,
+    att_var: np.ndarray,
+    extra_R: np.ndarray,
+    bias_idx: int,
+    lag_idx: int,
+    gate: float,
+    mode: int,
+    out_x: np.ndarray,
+    out_sigma: np.ndarray,
+    out_nis: np.ndarray,
+    out_gated: np.ndarray,
+) -> None:
+    """Run :func:`ekf_step` over a whole sequence (N samples), writing outputs per sample.
+
+    ``z`` (N, 3), ``pitch``/``roll``/``dt`` (N,), ``rates``/``increments`` (N, 3); outputs
+    ``out_x``/``out_sigma`` (N, n), ``out_nis`` (N,), ``out_gated`` (N,) bool.
+    ``x``, ``P`` and ``x_lin`` end as the final values.
+    """
+    N = z.shape[0]
+    n = x.shape[0]
+    for k in range(N):
+        nis, gated = ekf_step(x, P, x_lin, z[k], pitch[k], roll[k], rates[k], dt[k],
+                              increments[k], q_rate, mag_var, att_var, extra_R, bias_idx,
+                              lag_idx, gate, mode)
+        out_nis[k] = nis
+        out_gated[k] = gated
+        for i in range(n):
+            out_x[k, i] = x[i]
+            out_sigma[k, i] = np.sqrt(max(P[i, i], 0.0))
+
+
+@jit_parallel
+def run_many(
+    X: np.ndarray,
+    Ps: np.ndarray,
+    Z: np.ndarray,
+    pitch: np.ndarray,
+    roll: np.ndarray,
+    rates: np.ndarray,
+    dt: np.ndarray,
+    q_rate: np.ndarray,
+    mag_var: float,
+    att_var: np.ndarray,
+    gate: float,
+    out_heading: np.ndarray,
+    out_heading_sigma: np.ndarray,
+) -> None:
+    """Independent paper-EKF runs in parallel (Monte Carlo): B filters over N samples each.
+
+    ``X`` (B, n), ``Ps`` (B, n, n) initial values (overwritten by the final ones), ``Z`` (B, N, 3),
+    ``pitch``/``roll``/``dt`` (B, N), ``rates`` (B, N, 3).  Writes the heading and its σ, (B, N).
+    """
+    B = X.shape[0]
+    N = Z.shape[1]
+    for b in prange(B):
+        x = X[b]
+        P = Ps[b]
+        x_lin = x.copy()
+        inc = np.zeros(3)
+        extra = np.zeros((3, 3))
+        for k in range(N):
+            ekf_step(x, P, x_lin, Z[b, k], pitch[b, k], roll[b, k], rates[b, k], dt[b, k], inc,
+                     q_rate, mag_var, att_var, extra, -1, -1, gate, MODE_EKF)
+            out_heading[b, k] = x[0]
+            out_heading_sigma[b, k] = np.sqrt(max(P[0, 0], 0.0))
