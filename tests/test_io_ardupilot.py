@@ -1,0 +1,195 @@
+"""ArduPilot DataFlash reader on small logs written here.
+
+pymavlink has a DataFlash *reader* only, so :class:`DataFlashWriter` below builds a minimal valid
+binary log: every message is ``0xA3 0x95 <type>`` followed by the fields packed little-endian
+with :mod:`struct`; message type 128 (``FMT``, fixed 89 bytes, format ``BBnNZ``) defines the
+others.  Format characters follow the DataFlash convention (``c`` = int16 × 0.01, ``C`` =
+uint16 × 0.01, ``e`` = int32 × 0.01, ``L`` = int32 × 1e-7, ``N`` = char[16], ``n`` = char[4]).
+"""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from magheading.frames import body_field
+from magheading.io.ardupilot import read_ardupilot
+from magheading.record import RecordError
+
+_STRUCT = {"B": "B", "b": "b", "h": "h", "H": "H", "i": "i", "I": "I", "f": "f", "d": "d",
+           "Q": "Q", "q": "q", "c": "h", "C": "H", "e": "i", "E": "I", "L": "i",
+           "n": "4s", "N": "16s", "Z": "64s"}
+_SCALE = {"c": 100.0, "C": 100.0, "e": 100.0, "E": 100.0, "L": 1e7}
+
+
+class DataFlashWriter:
+    """Append DataFlash messages to a byte buffer (test helper)."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray()
+        self.formats: dict[str, tuple[int, str, list[str]]] = {}
+        self._next_type = 129
+
+    def define(self, name: str, fmt: str, columns: str) -> None:
+        typ = self._next_type
+        self._next_type += 1
+        length = 3 + struct.calcsize("<" + "".join(_STRUCT[c] for c in fmt))
+        self.formats[name] = (typ, fmt, columns.split(","))
+        body = struct.pack("<BB4s16s64s", typ, length, name.encode(), fmt.encode(), columns.encode())
+        self.buf += bytes([0xA3, 0x95, 0x80]) + body
+
+    def write(self, name: str, **values: float) -> None:
+        typ, fmt, cols = self.formats[name]
+        packed = []
+        for c, col in zip(fmt, cols):
+            v = values.get(col, 0)
+            if c in "nNZ":
+                packed.append(str(v).encode() if v else b"")
+            elif c in _SCALE:
+                packed.append(int(round(float(v) * _SCALE[c])))
+            elif c in "fd":
+                packed.append(float(v))
+            else:
+                packed.append(int(round(float(v))))
+        self.buf += bytes([0xA3, 0x95, typ]) + struct.pack(
+            "<" + "".join(_STRUCT[c] for c in fmt), *packed
+        )
+
+
+def _truth(t: np.ndarray):
+    yaw = np.radians(20.0 + 30.0 * t)  # 30 °/s turn
+    pitch = np.radians(8.0 * np.sin(0.7 * t))
+    roll = np.radians(25.0 * np.sin(0.5 * t))
+    dyaw = np.radians(30.0) * np.ones_like(t)
+    dpitch = np.radians(8.0 * 0.7) * np.cos(0.7 * t)
+    droll = np.radians(25.0 * 0.5) * np.cos(0.5 * t)
+    # Euler-rate → body-rate kinematics (ZYX)
+    p = droll - dyaw * np.sin(pitch)
+    q = dpitch * np.cos(roll) + dyaw * np.cos(pitch) * np.sin(roll)
+    r = -dpitch * np.sin(roll) + dyaw * np.cos(pitch) * np.cos(roll)
+    return yaw, pitch, roll, np.column_stack([p, q, r])
+
+
+OFS_MG = np.array([120.0, -80.0, 45.0])
+DIA = np.array([1.05, 0.97, 1.02])
+ODI = np.array([0.02, -0.01, 0.015])
+MAT = np.array([[DIA[0], ODI[0], ODI[1]], [ODI[0], DIA[1], ODI[2]], [ODI[1], ODI[2], DIA[2]]])
+
+
+def _write_log(path: Path, duration_s: float = 6.0) -> dict:
+    w = DataFlashWriter()
+    w.define("PARM", "QNff", "TimeUS,Name,Value,Default")
+    w.define("MAG", "QBhhhhhhhhhBI", "TimeUS,I,MagX,MagY,MagZ,OfsX,OfsY,OfsZ,MOX,MOY,MOZ,Health,S")
+    w.define("ATT", "QccccCCCCB", "TimeUS,DesRoll,Roll,DesPitch,Pitch,DesYaw,Yaw,ErrRP,ErrYaw,AEKF")
+    w.define("IMU", "QBffffffIIfBBHH", "TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ,EG,EA,T,GH,AH,GHz,AHz")
+    w.define("GPS", "QBBIHBcLLeffffB", "TimeUS,I,Status,GMS,GWk,NSats,HDop,Lat,Lng,Alt,Spd,GCrs,VZ,Yaw,U")
+    for ax, i in zip("XYZ", range(3)):
+        w.write("PARM", TimeUS=1000, Name=f"COMPASS_OFS_{ax}", Value=OFS_MG[i])
+        w.write("PARM", TimeUS=1000, Name=f"COMPASS_DIA_{ax}", Value=DIA[i])
+        w.write("PARM", TimeUS=1000, Name=f"COMPASS_ODI_{ax}", Value=ODI[i])
+    t0_us = 2_000_000
+    # IMU at 200 Hz, ATT at 25 Hz, MAG at 10 Hz (offset stamps), GPS at 5 Hz
+    events = []
+    for t in np.arange(0, duration_s, 0.005):
+        events.append((t, "IMU"))
+    for t in np.arange(0, duration_s, 0.04):
+        events.append((t + 0.001, "ATT"))
+    for t in np.arange(0.2, duration_s - 0.2, 0.1):
+        events.append((t + 0.0033, "MAG"))
+    for t in np.arange(0, duration_s, 0.2):
+        events.append((t + 0.002, "GPS"))
+    events.sort()
+    truth = {"t_mag": [], "raw": [], "yaw": []}
+    for t, kind in events:
+        yaw, pitch, roll, w_b = _truth(np.array([t]))
+        us = t0_us + int(round(t * 1e6))
+        if kind == "IMU":
+            w.write("IMU", TimeUS=us, I=0, GyrX=w_b[0, 0], GyrY=w_b[0, 1], GyrZ=w_b[0, 2], AccZ=-9.8)
+        elif kind == "ATT":
+            w.write("ATT", TimeUS=us, Roll=np.degrees(roll[0]), Pitch=np.degrees(pitch[0]),
+                    Yaw=np.degrees(yaw[0]) % 360.0)
+        elif kind == "GPS":
+            w.write("GPS", TimeUS=us, I=0, Status=3, GMS=int(3.6e8 + t * 1e3), GWk=2300,
+                    Lat=52.5 + 1e-5 * t, Lng=13.4, Alt=100.0 + t)
+        else:
+            h = body_field(yaw, pitch, roll, 50000.0, np.radians(67.0))[0]
+            raw = h + np.array([2000.0, -1500.0, 800.0])  # hard iron seen by the sensor
+            logged_mg = MAT @ (raw / 100.0 + OFS_MG)
+            w.write("MAG", TimeUS=us, I=0, MagX=logged_mg[0], MagY=logged_mg[1], MagZ=logged_mg[2],
+                    OfsX=OFS_MG[0], OfsY=OFS_MG[1], OfsZ=OFS_MG[2], Health=1)
+            truth["t_mag"].append(t)
+            truth["raw"].append(raw)
+            truth["yaw"].append(yaw[0])
+    path.write_bytes(bytes(w.buf))
+    return {k: np.asarray(v) for k, v in truth.items()}
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ap") / "flight.bin"
+    truth = _write_log(path)
+    return path, truth
+
+
+def test_raw_field_reconstructed(log):
+    path, truth = log
+    rec = read_ardupilot(path)
+    assert rec.meta["source_format"] == "ardupilot-dataflash"
+    assert rec.meta["calibration_undone"] is True
+    assert len(rec) == len(truth["t_mag"])
+    # int16 milligauss quantization: ≤ ~1 mG = 100 nT per axis after the inverse matrix
+    err = rec.mag_nT - truth["raw"]
+    assert np.max(np.abs(err)) < 80.0
+    # the calibrated field differs from raw by the offsets/matrix: several thousand nT
+    cal = read_ardupilot(path, undo_calibration=False)
+    assert np.median(np.abs(cal.mag_nT - truth["raw"])) > 1000.0
+
+
+def test_attitude_and_interval_mean_yaw_rate(log):
+    path, truth = log
+    rec = read_ardupilot(path)
+    t = truth["t_mag"]
+    _, pitch, roll, _ = _truth(t)
+    assert np.allclose(rec.column("pitch_deg"), np.degrees(pitch), atol=0.05)
+    assert np.allclose(rec.column("roll_deg"), np.degrees(roll), atol=0.05)
+    rate = rec.column("yaw_rate_dps")[1:]
+    # analytic interval mean of ψ over (t_{k-1}, t_k]: constant 30 °/s here
+    assert np.allclose(rate, 30.0, atol=0.05)
+    yaw = rec.column("ins_yaw_deg")
+    d = (np.diff(yaw) + 180.0) % 360.0 - 180.0
+    assert np.allclose(d, 30.0 * np.diff(t), atol=0.02)
+
+
+def test_attitude_rate_option_and_position(log):
+    path, _ = log
+    rec = read_ardupilot(path, yaw_rate_source="attitude")
+    assert np.allclose(rec.column("yaw_rate_dps")[1:], 30.0, atol=0.3)
+    assert np.all(np.abs(rec.column("lat_deg") - 52.5) < 1e-3)
+    assert "time_utc" in rec.data.columns
+    assert rec.data["time_utc"].iloc[0].startswith("20")
+    assert "mean sea level" in rec.meta["alt_reference"]
+
+
+def test_truncated_log_reads_what_is_complete(log, tmp_path):
+    path, truth = log
+    data = path.read_bytes()
+    cut = tmp_path / "cut.bin"
+    cut.write_bytes(data[: int(len(data) * 0.6) + 7])
+    rec = read_ardupilot(cut)
+    assert 0 < len(rec) < len(truth["t_mag"])
+    assert rec.meta["truncated"] is True
+
+
+def test_bad_files_raise(tmp_path, log):
+    path, _ = log
+    junk = tmp_path / "junk.bin"
+    junk.write_bytes(b"hello world, not a log" * 10)
+    with pytest.raises(RecordError, match="junk.bin.*DataFlash"):
+        read_ardupilot(junk)
+    head = tmp_path / "head.bin"
+    head.write_bytes(path.read_bytes()[:2000])  # only FMT/PARM messages
+    with pytest.raises(RecordError, match="head.bin.*MAG"):
+        read_ardupilot(head)
