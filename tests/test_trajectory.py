@@ -121,7 +121,9 @@ def test_orbit_is_a_circle_with_the_turn_radius():
     np.testing.assert_allclose(d, radius, rtol=1e-6)
     # the last sample falls just short of the end of the orbit: it is on the circle behind
     # the start by the remaining arc
-    remaining = 2 * math.pi * radius / v - tr.time_s[-1]
+    duration = plan_duration_s(FlightPlan((Orbit360(1, bank),), speed_mps=v, roll_rate_dps=1e7))
+    assert duration == pytest.approx(2 * math.pi * radius / v, rel=1e-6)
+    remaining = duration - tr.time_s[-1]
     assert 0.0 <= remaining < 0.05
     short = remaining * v / radius
     assert tr.north_m[-1] == pytest.approx(-radius * math.sin(short), abs=1e-4)
