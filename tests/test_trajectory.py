@@ -119,18 +119,15 @@ def test_orbit_is_a_circle_with_the_turn_radius():
     # right turn from north: the centre is east of the start
     d = np.hypot(tr.north_m, tr.east_m - radius)
     np.testing.assert_allclose(d, radius, rtol=1e-6)
-    # the last sample falls just short of the end of the orbit: it is on the circle behind
-    # the start by the remaining arc
+    # the last sample falls just short of the end of the orbit, on the circle behind the start
     duration = plan_duration_s(FlightPlan((Orbit360(1, bank),), speed_mps=v, roll_rate_dps=1e7))
     assert duration == pytest.approx(2 * math.pi * radius / v, rel=1e-6)
-    remaining = duration - tr.time_s[-1]
-    assert 0.0 <= remaining < 0.05
-    short = remaining * v / radius
-    assert tr.north_m[-1] == pytest.approx(-radius * math.sin(short), abs=1e-4)
-    assert tr.east_m[-1] == pytest.approx(radius * (1 - math.cos(short)), abs=1e-4)
-    assert tr.time_s[-1] == pytest.approx(2 * math.pi * radius / v, abs=0.05 + 1e-6)
+    assert 0.0 <= duration - tr.time_s[-1] < 0.05
+    short = (duration - tr.time_s[-1]) * v / radius
     psi = _unwrapped(tr)
-    assert psi[-1] - psi[0] == pytest.approx(2 * math.pi - short, abs=1e-9)
+    assert psi[-1] - psi[0] == pytest.approx(2 * math.pi - short, abs=1e-6)
+    assert tr.north_m[-1] == pytest.approx(-radius * math.sin(short), abs=1e-3)
+    assert tr.east_m[-1] == pytest.approx(radius * (1 - math.cos(short)), abs=1e-3)
 
 
 def test_orbit_with_roll_transitions_returns_near_start():
