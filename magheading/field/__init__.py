@@ -9,3 +9,10 @@ from magheading.field.main import (
     model_validity,
     wmm_declination_sigma_deg,
 )
+from magheading.field.temporal import (
+    DifiModel,
+    TemporalVariationConfig,
+    TemporalVariationError,
+    sq_variation_ned,
+    temporal_variation_ned,
+)
