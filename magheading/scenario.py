@@ -1,0 +1,821 @@
+"""Simulation scenarios: a TOML schema and :func:`simulate`, which composes the models.
+
+A scenario file has these sections (keys not listed are errors that name the key and the file;
+angles are in degrees, as everywhere at the I/O boundary):
+
+``[scenario]``
+    ``name`` (str, required), ``description`` (str, ``""``), ``seed`` (int, ``0``), ``rate_hz``
+    (float, ``10``), ``start_utc`` (ISO 8601 date-time or a TOML date-time; naive means UTC;
+    required), ``field_model`` (``"auto"`` | ``"wmm2025"`` | ``"wmmhr2025"`` | ``"igrf14"``,
+    case-insensitive, ``"auto"``).
+``[plan]``
+    ``start_lat_deg``, ``start_lon_deg`` (required), ``start_alt_m`` (m above the WGS84
+    ellipsoid, ``1000``), ``start_heading_true_deg`` (TRUE heading, ``0``), ``speed_mps``
+    (``60``), ``roll_rate_dps`` (``10``), ``pitch_rate_dps`` (``2``) and a non-empty list
+    ``[[plan.segments]]`` of tables ``{type = ..., parameters...}`` handed to
+    :func:`magheading.trajectory.segment_from_dict` (types ``straight``, ``turn``, ``orbit360``,
+    ``s_turns``, ``compensation_box``, ``climb``, ``pitch``, ``roll``, ``yaw``).
+``[anomaly]``
+    ``kind = "none"`` (default, no crustal field), ``"synthetic"`` or ``"file"``.  Synthetic:
+    ``rms_nT`` (100), ``correlation_length_m`` (5000), ``spectral_slope`` (4), ``spacing_m``
+    (250), ``size_m`` (square extent; default: the track's extent plus four correlation
+    lengths on every side), ``survey_alt_m`` (altitude of the synthesised surface; default
+    300 m below the lowest point of the flight, at least 0), ``dipoles`` (0).  File: ``path``
+    (relative to the TOML file).  Both: ``outside = "raise" | "zero"`` (``"raise"``).  The map
+    is given vector components from the main-field direction at its origin and continued
+    upward to the flight altitude.
+``[temporal]``
+    Absent: no temporal variation.  Present: the keyword arguments of
+    :class:`magheading.field.temporal.TemporalVariationConfig` (``diurnal``, ``f107_sfu``,
+    ``disturbance_sigma_nT``, ``disturbance_tau_s``, ``storm_amplitude_nT``, ``storm_onset_s``,
+    ``storm_recovery_s``; the class's defaults apply).
+``[carrier]``
+    Either ``A`` (3×3 list, dimensionless) and ``p_nT`` (3 list, nT) — each defaults to zeros —
+    or ``random = {induced_sigma = 0.03, permanent_sigma_nT = 2000}`` (drawn from the scenario
+    seed).  ``[[carrier.events]]``: ``time_s`` and ``delta_A`` / ``delta_p_nT`` (zeros) or
+    ``random = {induced_sigma, permanent_sigma_nT}``.  ``[carrier.eddy]``: ``coefficients_s``
+    (3×3, s).  ``[[carrier.interference]]``: ``on_s``, ``off_s``, ``field_nT`` (3 list),
+    ``noise_sigma_nT`` (0).
+``[fluxgate]``
+    The keyword arguments of :class:`magheading.sensors.FluxgateModel` (defaults there); any
+    ``*_rad`` parameter is given in degrees as ``*_deg``.
+``[ins]``
+    The keyword arguments of :class:`magheading.sensors.AttitudeReferenceModel` (defaults
+    there), likewise ``*_deg`` for ``*_rad``.
+
+Random streams
+--------------
+One scenario seed feeds ``numpy.random.SeedSequence(seed).spawn(8)``; the streams are assigned
+once and for all (:data:`STREAMS`), so adding a noise source to one part never reshuffles the
+others: trajectory (reserved), anomaly map, temporal variation, carrier coefficients,
+carrier interference noise, fluxgate, INS, spare.
+
+Simulation
+----------
+See :func:`simulate`.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import inspect
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from magheading.carrier import (
+    CarrierModel,
+    ChangeEvent,
+    EddyCurrentModel,
+    InterferenceSource,
+    PoissonCoefficients,
+    random_coefficients,
+)
+from magheading.record import COEFF_NAMES, FlightRecord
+
+__all__ = [
+    "STREAMS",
+    "ScenarioError",
+    "Scenario",
+    "SimulationTruth",
+    "list_scenarios",
+    "load_scenario",
+    "scenario_from_dict",
+    "simulate",
+    "simulate_with_truth",
+]
+
+#: Order of the random streams spawned from the scenario seed (never reorder; append only).
+STREAMS: tuple[str, ...] = (
+    "trajectory",
+    "anomaly",
+    "temporal",
+    "carrier",
+    "interference",
+    "fluxgate",
+    "ins",
+    "spare",
+)
+
+
+class ScenarioError(ValueError):
+    """An invalid scenario (the message names the file, the key and the problem)."""
+
+
+# --------------------------------------------------------------------------------------------
+# schema
+# --------------------------------------------------------------------------------------------
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _matrix3(v: Any, name: str) -> list[list[float]]:
+    arr = np.asarray(v, dtype=float)
+    if arr.shape != (3, 3) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be a finite 3x3 list of lists")
+    return arr.tolist()
+
+
+def _vector3(v: Any, name: str) -> list[float]:
+    arr = np.asarray(v, dtype=float)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be a list of 3 finite numbers")
+    return arr.tolist()
+
+
+class ScenarioInfo(_Section):
+    name: str = Field(min_length=1)
+    description: str = ""
+    seed: int = 0
+    rate_hz: float = Field(10.0, gt=0.0, le=2000.0)
+    start_utc: _dt.datetime
+    field_model: str = "auto"
+
+    @field_validator("start_utc")
+    @classmethod
+    def _utc(cls, v: _dt.datetime) -> _dt.datetime:
+        if v.tzinfo is None:
+            return v.replace(tzinfo=_dt.UTC)
+        return v.astimezone(_dt.UTC)
+
+    @field_validator("field_model")
+    @classmethod
+    def _model(cls, v: str) -> str:
+        from magheading.field.main import FieldModel
+
+        allowed = [m.value for m in FieldModel]
+        if v.lower() not in allowed:
+            raise ValueError(f"unknown field model {v!r} (use one of {', '.join(allowed)})")
+        return v.lower()
+
+
+class PlanSection(_Section):
+    start_lat_deg: float = Field(ge=-89.0, le=89.0)
+    start_lon_deg: float
+    start_alt_m: float = 1000.0
+    start_heading_true_deg: float = 0.0
+    speed_mps: float = Field(60.0, gt=0.0)
+    roll_rate_dps: float = Field(10.0, gt=0.0)
+    pitch_rate_dps: float = Field(2.0, gt=0.0)
+    segments: list[dict[str, Any]] = Field(min_length=1)
+
+
+class NoAnomaly(_Section):
+    kind: Literal["none"] = "none"
+
+
+class SyntheticAnomaly(_Section):
+    kind: Literal["synthetic"]
+    rms_nT: float = Field(100.0, ge=0.0)
+    correlation_length_m: float = Field(5000.0, gt=0.0)
+    spectral_slope: float = Field(4.0, gt=2.0)
+    spacing_m: float = Field(250.0, gt=0.0)
+    size_m: float | None = Field(None, gt=0.0)
+    survey_alt_m: float | None = None
+    dipoles: int = Field(0, ge=0)
+    outside: Literal["raise", "zero"] = "raise"
+
+
+class FileAnomaly(_Section):
+    kind: Literal["file"]
+    path: str
+    outside: Literal["raise", "zero"] = "raise"
+
+
+class RandomCoefficients(_Section):
+    induced_sigma: float = Field(0.03, ge=0.0)
+    permanent_sigma_nT: float = Field(2000.0, ge=0.0)
+
+
+class EventSection(_Section):
+    time_s: float
+    delta_A: list[list[float]] | None = None
+    delta_p_nT: list[float] | None = None
+    random: RandomCoefficients | None = None
+
+    @field_validator("delta_A")
+    @classmethod
+    def _a(cls, v: Any) -> Any:
+        return None if v is None else _matrix3(v, "delta_A")
+
+    @field_validator("delta_p_nT")
+    @classmethod
+    def _p(cls, v: Any) -> Any:
+        return None if v is None else _vector3(v, "delta_p_nT")
+
+
+class EddySection(_Section):
+    coefficients_s: list[list[float]]
+
+    @field_validator("coefficients_s")
+    @classmethod
+    def _e(cls, v: Any) -> Any:
+        return _matrix3(v, "coefficients_s")
+
+
+class InterferenceSection(_Section):
+    on_s: float
+    off_s: float
+    field_nT: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    noise_sigma_nT: float = Field(0.0, ge=0.0)
+
+    @field_validator("field_nT")
+    @classmethod
+    def _f(cls, v: Any) -> Any:
+        return _vector3(v, "field_nT")
+
+
+class CarrierSection(_Section):
+    A: list[list[float]] | None = None
+    p_nT: list[float] | None = None
+    random: RandomCoefficients | None = None
+    events: list[EventSection] = Field(default_factory=list)
+    eddy: EddySection | None = None
+    interference: list[InterferenceSection] = Field(default_factory=list)
+
+    @field_validator("A")
+    @classmethod
+    def _a(cls, v: Any) -> Any:
+        return None if v is None else _matrix3(v, "A")
+
+    @field_validator("p_nT")
+    @classmethod
+    def _p(cls, v: Any) -> Any:
+        return None if v is None else _vector3(v, "p_nT")
+
+
+class ScenarioFile(_Section):
+    """The whole TOML document (see the module docstring)."""
+
+    scenario: ScenarioInfo
+    plan: PlanSection
+    anomaly: NoAnomaly | SyntheticAnomaly | FileAnomaly = Field(
+        default_factory=NoAnomaly, discriminator="kind"
+    )
+    temporal: dict[str, Any] | None = None
+    carrier: CarrierSection = Field(default_factory=CarrierSection)
+    fluxgate: dict[str, Any] = Field(default_factory=dict)
+    ins: dict[str, Any] = Field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------------------------
+# the validated scenario
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario: the parsed document plus the library objects built from it.
+
+    Attributes
+    ----------
+    spec : ScenarioFile
+        The validated TOML content.
+    plan : magheading.trajectory.FlightPlan
+        The flight plan.
+    fluxgate : magheading.sensors.FluxgateModel
+        Magnetometer error model.
+    ins : magheading.sensors.AttitudeReferenceModel
+        Attitude-reference (INS) error model.
+    temporal : magheading.field.temporal.TemporalVariationConfig or None
+        Temporal variation (None: none).
+    source : pathlib.Path or None
+        The TOML file, if any (relative map paths are resolved against its folder).
+    """
+
+    spec: ScenarioFile
+    plan: Any
+    fluxgate: Any
+    ins: Any
+    temporal: Any = None
+    source: Path | None = None
+    anomaly_path: Path | None = field(default=None)
+
+    @property
+    def name(self) -> str:
+        return self.spec.scenario.name
+
+    @property
+    def description(self) -> str:
+        return self.spec.scenario.description
+
+    @property
+    def seed(self) -> int:
+        return self.spec.scenario.seed
+
+    @property
+    def rate_hz(self) -> float:
+        return self.spec.scenario.rate_hz
+
+    @property
+    def start_utc(self) -> _dt.datetime:
+        return self.spec.scenario.start_utc
+
+    @property
+    def field_model(self) -> str:
+        return self.spec.scenario.field_model
+
+
+def _label(source: str | Path | None) -> str:
+    return str(source) if source is not None else "scenario"
+
+
+def _format_validation(exc: ValidationError, label: str) -> str:
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(x) for x in err["loc"])
+        if err["type"] == "extra_forbidden":
+            parts.append(f"unknown key '{loc}'")
+        elif err["type"] == "missing":
+            parts.append(f"missing key '{loc}'")
+        else:
+            got = err.get("input")
+            shown = "" if isinstance(got, dict | list) else f" (got {got!r})"
+            parts.append(f"key '{loc}': {err['msg']}{shown}")
+    return f"{label}: " + "; ".join(parts)
+
+
+def _kwargs_for(cls: type, table: Mapping[str, Any], section: str, label: str) -> dict[str, Any]:
+    """Map a TOML table onto ``cls``'s keyword arguments (``x_deg`` → ``x_rad``)."""
+    params = {
+        n: p for n, p in inspect.signature(cls).parameters.items()
+        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+    }
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        if key in params:
+            out[key] = value
+            continue
+        if key.endswith("_deg") and key[:-4] + "_rad" in params:
+            out[key[:-4] + "_rad"] = np.radians(np.asarray(value, dtype=float)).tolist()
+            continue
+        allowed = sorted(
+            {n[:-4] + "_deg" if n.endswith("_rad") else n for n in params}
+        )
+        raise ScenarioError(
+            f"{label}: unknown key '{section}.{key}' (allowed: {', '.join(allowed)})"
+        )
+    return out
+
+
+def _build(cls: type, table: Mapping[str, Any], section: str, label: str) -> Any:
+    kw = _kwargs_for(cls, table, section, label)
+    try:
+        return cls(**kw)
+    except (ValueError, TypeError) as exc:
+        raise ScenarioError(f"{label}: [{section}] {exc}") from exc
+
+
+def scenario_from_dict(data: Mapping[str, Any], source: str | Path | None = None) -> Scenario:
+    """Validate a scenario given as a dictionary (the parsed TOML).
+
+    Parameters
+    ----------
+    data : mapping
+        The document (see the module docstring).
+    source : str or Path, optional
+        The file it came from: used in error messages and to resolve relative map paths.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the file, the key and the problem.
+    """
+    from magheading.sensors import AttitudeReferenceModel, FluxgateModel
+    from magheading.trajectory import FlightPlan, TrajectoryError, segment_from_dict
+
+    label = _label(source)
+    try:
+        spec = ScenarioFile.model_validate(dict(data))
+    except ValidationError as exc:
+        raise ScenarioError(_format_validation(exc, label)) from None
+    segs = []
+    for i, seg in enumerate(spec.plan.segments):
+        try:
+            segs.append(segment_from_dict(seg))
+        except TrajectoryError as exc:
+            raise ScenarioError(f"{label}: plan.segments[{i}]: {exc}") from None
+    p = spec.plan
+    try:
+        plan = FlightPlan(
+            tuple(segs),
+            start_lat_deg=p.start_lat_deg,
+            start_lon_deg=p.start_lon_deg,
+            start_alt_m=p.start_alt_m,
+            start_heading_deg=p.start_heading_true_deg,
+            speed_mps=p.speed_mps,
+            roll_rate_dps=p.roll_rate_dps,
+            pitch_rate_dps=p.pitch_rate_dps,
+        )
+    except TrajectoryError as exc:
+        raise ScenarioError(f"{label}: [plan] {exc}") from None
+    fluxgate = _build(FluxgateModel, spec.fluxgate, "fluxgate", label)
+    ins = _build(AttitudeReferenceModel, spec.ins, "ins", label)
+    temporal = None
+    if spec.temporal is not None:
+        from magheading.field.temporal import TemporalVariationConfig
+
+        temporal = _build(TemporalVariationConfig, spec.temporal, "temporal", label)
+    c = spec.carrier
+    if c.random is not None and (c.A is not None or c.p_nT is not None):
+        raise ScenarioError(
+            f"{label}: [carrier] give either 'random' or explicit 'A'/'p_nT', not both"
+        )
+    for i, ev in enumerate(c.events):
+        if ev.random is not None and (ev.delta_A is not None or ev.delta_p_nT is not None):
+            raise ScenarioError(
+                f"{label}: carrier.events[{i}]: give either 'random' or 'delta_A'/'delta_p_nT'"
+            )
+    for i, src in enumerate(c.interference):
+        if src.off_s <= src.on_s:
+            raise ScenarioError(
+                f"{label}: carrier.interference[{i}]: off_s must be later than on_s"
+            )
+    anomaly_path = None
+    if isinstance(spec.anomaly, FileAnomaly):
+        ap = Path(spec.anomaly.path).expanduser()
+        if not ap.is_absolute():
+            base = Path(source).resolve().parent if source is not None else Path.cwd()
+            ap = base / ap
+        if not ap.exists():
+            raise ScenarioError(f"{label}: key 'anomaly.path': file {ap} does not exist")
+        anomaly_path = ap
+    return Scenario(
+        spec=spec,
+        plan=plan,
+        fluxgate=fluxgate,
+        ins=ins,
+        temporal=temporal,
+        source=Path(source) if source is not None else None,
+        anomaly_path=anomaly_path,
+    )
+
+
+def _bundled_dir() -> Any:
+    return resources.files("magheading") / "scenarios"
+
+
+def list_scenarios() -> list[tuple[str, str]]:
+    """Bundled scenarios as ``(name, description)`` pairs, sorted by name."""
+    out = []
+    for entry in _bundled_dir().iterdir():
+        if entry.name.endswith(".toml"):
+            data = tomllib.loads(entry.read_text(encoding="utf-8"))
+            info = data.get("scenario", {})
+            out.append((entry.name[:-5], str(info.get("description", ""))))
+    return sorted(out)
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a bundled scenario by name (see :func:`list_scenarios`) or a TOML file by path.
+
+    Raises
+    ------
+    ScenarioError
+        Unknown name, unreadable TOML or invalid content (file and key named).
+    """
+    p = Path(name_or_path)
+    if p.suffix.lower() == ".toml" or p.exists():
+        if not p.exists():
+            raise ScenarioError(f"{p}: no such scenario file")
+        text = p.read_text(encoding="utf-8")
+        source: Path = p
+    else:
+        entry = _bundled_dir() / f"{name_or_path}.toml"
+        if not entry.is_file():
+            names = ", ".join(n for n, _ in list_scenarios())
+            raise ScenarioError(
+                f"unknown scenario {str(name_or_path)!r} (bundled: {names}; or give a .toml path)"
+            )
+        text = entry.read_text(encoding="utf-8")
+        source = Path(str(entry))
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    return scenario_from_dict(data, source=source)
+
+
+# --------------------------------------------------------------------------------------------
+# simulation
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SimulationTruth:
+    """Intermediate quantities of a simulation (for tests and analysis); arrays have N rows.
+
+    Attributes
+    ----------
+    trajectory : magheading.trajectory.Trajectory
+        The flown (true) trajectory.
+    main_ned_nT, anomaly_ned_nT, temporal_ned_nT : ndarray, shape (N, 3)
+        Parts of the Earth field in NED, nT.
+    earth_body_nT : ndarray, shape (N, 3)
+        Earth field in body axes ``H``, nT.
+    sensor_field_nT : ndarray, shape (N, 3)
+        Field at the magnetometer before the sensor's own errors, nT.
+    A, p_nT : ndarray, shapes (N, 3, 3), (N, 3)
+        Carrier coefficients (before the fluxgate's errors are folded in).
+    A_eff, p_eff_nT : ndarray, shapes (N, 3, 3), (N, 3)
+        Effective coefficients, carrier and sensor errors folded together (the truth columns).
+    event_count : ndarray of int, shape (N,)
+        Change events passed.
+    carrier : CarrierModel
+        The carrier model used (random draws resolved).
+    saturated : ndarray of bool, shape (N, 3) or (N,)
+        Fluxgate saturation flags.
+    """
+
+    trajectory: Any
+    main_ned_nT: np.ndarray
+    anomaly_ned_nT: np.ndarray
+    temporal_ned_nT: np.ndarray
+    earth_body_nT: np.ndarray
+    sensor_field_nT: np.ndarray
+    A: np.ndarray
+    p_nT: np.ndarray
+    A_eff: np.ndarray
+    p_eff_nT: np.ndarray
+    event_count: np.ndarray
+    carrier: CarrierModel
+    saturated: np.ndarray
+
+
+def _streams(seed: int) -> dict[str, np.random.Generator]:
+    children = np.random.SeedSequence(seed).spawn(len(STREAMS))
+    return {name: np.random.default_rng(s) for name, s in zip(STREAMS, children, strict=True)}
+
+
+def _carrier_model(c: CarrierSection, rng: np.random.Generator) -> CarrierModel:
+    if c.random is not None:
+        initial = random_coefficients(
+            rng, induced_sigma=c.random.induced_sigma, permanent_sigma_nT=c.random.permanent_sigma_nT
+        )
+    else:
+        initial = PoissonCoefficients(
+            np.zeros((3, 3)) if c.A is None else np.array(c.A),
+            np.zeros(3) if c.p_nT is None else np.array(c.p_nT),
+        )
+    events = []
+    for ev in c.events:
+        if ev.random is not None:
+            d = random_coefficients(
+                rng,
+                induced_sigma=ev.random.induced_sigma,
+                permanent_sigma_nT=ev.random.permanent_sigma_nT,
+            )
+            events.append(ChangeEvent(ev.time_s, d.A, d.p_nT))
+        else:
+            events.append(
+                ChangeEvent(
+                    ev.time_s,
+                    np.zeros((3, 3)) if ev.delta_A is None else np.array(ev.delta_A),
+                    np.zeros(3) if ev.delta_p_nT is None else np.array(ev.delta_p_nT),
+                )
+            )
+    eddy = EddyCurrentModel(np.array(c.eddy.coefficients_s)) if c.eddy is not None else None
+    interference = tuple(
+        InterferenceSource(s.on_s, s.off_s, np.array(s.field_nT), s.noise_sigma_nT)
+        for s in c.interference
+    )
+    return CarrierModel(initial, tuple(events), eddy, interference)
+
+
+def _truncate(traj: Any, minutes: float | None) -> Any:
+    if minutes is None:
+        return traj
+    if not (minutes > 0 and math.isfinite(minutes)):
+        raise ScenarioError(f"minutes: must be > 0, got {minutes}")
+    keep = traj.time_s <= minutes * 60.0 + 1e-9
+    if keep.sum() < 2:
+        raise ScenarioError(f"minutes: {minutes} leaves fewer than 2 samples")
+    n = traj.time_s.size
+    changes = {}
+    for f in traj.__dataclass_fields__:
+        v = getattr(traj, f)
+        if isinstance(v, np.ndarray) and v.shape[:1] == (n,):
+            changes[f] = v[keep]
+    return replace(traj, **changes)
+
+
+def _anomaly_grid(
+    scn: Scenario, traj_full: Any, main_dir_ned: np.ndarray, rng: np.random.Generator
+) -> Any:
+    from magheading.field.anomaly import read_grid, synthetic_grid
+
+    a = scn.spec.anomaly
+    lat0, lon0 = scn.plan.start_lat_deg, scn.plan.start_lon_deg
+    lowest = float(np.min(traj_full.alt_m))
+    if isinstance(a, SyntheticAnomaly):
+        if a.size_m is None:
+            extent = float(np.max(np.abs(np.r_[traj_full.north_m, traj_full.east_m])))
+            size = 2.0 * (extent + 4.0 * a.correlation_length_m)
+            size = a.spacing_m * math.ceil(size / a.spacing_m)
+        else:
+            size = a.size_m
+        survey = a.survey_alt_m if a.survey_alt_m is not None else max(0.0, lowest - 300.0)
+        grid = synthetic_grid(
+            rng,
+            rms_nT=a.rms_nT,
+            correlation_length_m=a.correlation_length_m,
+            spectral_slope=a.spectral_slope,
+            size_m=(size, size),
+            spacing_m=a.spacing_m,
+            alt_m=survey,
+            origin_lat_deg=lat0,
+            origin_lon_deg=lon0,
+            dipoles=a.dipoles,
+            field_direction_ned=main_dir_ned,
+            name=f"{scn.name}-synthetic",
+        )
+    else:
+        grid = read_grid(scn.anomaly_path)
+    grid = grid.with_vector(main_dir_ned)
+    if lowest > grid.alt_m:
+        grid = grid.upward(lowest)
+    return grid
+
+
+def _versions() -> dict[str, str]:
+    import importlib.metadata as md
+
+    import magheading
+
+    out = {"magheading": magheading.__version__, "numpy": np.__version__}
+    for pkg in ("wmm-calculator", "ppigrf", "scipy"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def simulate_with_truth(
+    scenario: Scenario | str | Path, *, seed: int | None = None, minutes: float | None = None
+) -> tuple[FlightRecord, SimulationTruth]:
+    """Simulate a flight and also return the intermediate truth (see :func:`simulate`)."""
+    from magheading.field.main import FieldModel, decimal_year, main_field
+    from magheading.frames import dcm_nav_to_body, wrap_angle, wrap_deg_360
+    from magheading.trajectory import generate_trajectory
+
+    scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    seed_used = scn.seed if seed is None else int(seed)
+    rngs = _streams(seed_used)
+
+    traj_full = generate_trajectory(scn.plan, scn.rate_hz)
+    traj = _truncate(traj_full, minutes)
+    t = traj.time_s
+    n = t.size
+    start = pd.Timestamp(scn.start_utc)
+    utc = start + pd.to_timedelta(t, unit="s")
+    years = decimal_year(utc.tz_convert(None).to_numpy())
+    model = FieldModel(scn.field_model)
+
+    mf = main_field(traj.lat_deg, traj.lon_deg, traj.alt_m, years, model)
+    main_ned = mf.vector_ned_nT
+
+    if isinstance(scn.spec.anomaly, NoAnomaly):
+        anom_ned = np.zeros((n, 3))
+    else:
+        m0 = main_field(scn.plan.start_lat_deg, scn.plan.start_lon_deg, scn.plan.start_alt_m,
+                        years[0], model).vector_ned_nT
+        grid = _anomaly_grid(scn, traj_full, m0 / np.linalg.norm(m0), rngs["anomaly"])
+        anom_ned = grid.sample_ned(
+            traj.lat_deg, traj.lon_deg, traj.alt_m, outside=scn.spec.anomaly.outside
+        )
+
+    if scn.temporal is None:
+        temp_ned = np.zeros((n, 3))
+    else:
+        from magheading.field.temporal import temporal_variation_ned
+
+        temp_ned = np.asarray(
+            temporal_variation_ned(
+                t, scn.start_utc, traj.lat_deg, traj.lon_deg, traj.alt_m, scn.temporal,
+                rngs["temporal"],
+            ),
+            dtype=float,
+        )
+
+    b_ned = main_ned + anom_ned + temp_ned
+    decl = np.arctan2(b_ned[:, 1], b_ned[:, 0])
+    incl = np.arctan2(b_ned[:, 2], np.hypot(b_ned[:, 0], b_ned[:, 1]))
+    total = np.linalg.norm(b_ned, axis=1)
+    heading_mag = wrap_angle(traj.heading_rad - decl)
+
+    c_bn = dcm_nav_to_body(traj.heading_rad, traj.pitch_rad, traj.roll_rad)
+    h_body = np.einsum("nij,nj->ni", c_bn, b_ned)
+
+    carrier = _carrier_model(scn.spec.carrier, rngs["carrier"])
+    r, a_car, p_car = carrier.field_at_sensor(t, h_body, rngs["interference"])
+    events = carrier.event_count(t)
+
+    out = scn.fluxgate.measure(t, r, rngs["fluxgate"])
+    mag = np.asarray(out.mag_nT, dtype=float)
+    saturated = np.asarray(out.saturated)
+
+    a_eff, p_eff = scn.fluxgate.effective_poisson(a_car, p_car)
+
+    att = scn.ins.measure(
+        t, traj.heading_rad, traj.pitch_rad, traj.roll_rad, traj.yaw_rate_rad_s, rngs["ins"]
+    )
+
+    cols: dict[str, Any] = {
+        "time_s": t,
+        "mag_x_nT": mag[:, 0],
+        "mag_y_nT": mag[:, 1],
+        "mag_z_nT": mag[:, 2],
+        "pitch_deg": np.degrees(att.pitch_rad),
+        "roll_deg": np.degrees(att.roll_rad),
+        "yaw_rate_dps": np.degrees(att.yaw_rate_rad_s),
+        "ins_yaw_deg": wrap_deg_360(np.degrees(att.ins_yaw_rad)),
+        "lat_deg": traj.lat_deg,
+        "lon_deg": traj.lon_deg,
+        "alt_m": traj.alt_m,
+        "time_utc": utc.strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
+        "true_heading_mag_deg": wrap_deg_360(np.degrees(heading_mag)),
+        "true_heading_deg": wrap_deg_360(np.degrees(traj.heading_rad)),
+        "true_declination_deg": np.degrees(decl),
+        "true_inclination_deg": np.degrees(incl),
+        "true_field_nT": total,
+    }
+    flat = a_eff.reshape(n, 9)
+    for j, name in enumerate(COEFF_NAMES):
+        cols[f"true_{name}"] = flat[:, j]
+    cols["true_P_nT"] = p_eff[:, 0]
+    cols["true_Q_nT"] = p_eff[:, 1]
+    cols["true_R_nT"] = p_eff[:, 2]
+    cols["true_pitch_deg"] = np.degrees(traj.pitch_rad)
+    cols["true_roll_deg"] = np.degrees(traj.roll_rad)
+    cols["true_event"] = events.astype(np.int64)
+    df = pd.DataFrame(cols)
+
+    meta = {
+        "scenario": scn.name,
+        "description": scn.description,
+        "seed": seed_used,
+        "field_model": model.value,
+        "start_utc": start.isoformat(),
+        "rate_hz": scn.rate_hz,
+        "minutes": minutes,
+        "anomaly": scn.spec.anomaly.kind,
+        "change_event_times_s": [e.time_s for e in carrier.events],
+        "saturated_samples": int(np.any(saturated.reshape(n, -1), axis=1).sum()),
+        "versions": _versions(),
+        "source": f"simulate:{scn.name}",
+    }
+    record = FlightRecord(df, meta)
+    truth = SimulationTruth(
+        trajectory=traj,
+        main_ned_nT=main_ned,
+        anomaly_ned_nT=anom_ned,
+        temporal_ned_nT=temp_ned,
+        earth_body_nT=h_body,
+        sensor_field_nT=r,
+        A=a_car,
+        p_nT=p_car,
+        A_eff=a_eff,
+        p_eff_nT=p_eff,
+        event_count=events,
+        carrier=carrier,
+        saturated=saturated,
+    )
+    return record, truth
+
+
+def simulate(
+    scenario: Scenario | str | Path, *, seed: int | None = None, minutes: float | None = None
+) -> FlightRecord:
+    """Simulate a flight record from a scenario.
+
+    Steps: trajectory (true heading, pitch, roll, position) → main field along the track (one
+    batched call) → anomaly vector from the map continued to flight altitude → temporal
+    variation → Earth field ``B`` in NED; declination ``D``, inclination ``I`` and total ``T``
+    of ``B`` give the truth and the magnetic heading ``ψ_m = ψ − D`` → body field
+    ``H = C_bn(ψ, ϑ, γ) B`` (equal to ``C_bn(ψ_m, ϑ, γ) T_m``) → carrier field
+    ``(I + A) H + p`` with events, eddy currents and interference → fluxgate errors → INS model.
+
+    Parameters
+    ----------
+    scenario : Scenario, str or Path
+        A loaded scenario, a bundled scenario name or a TOML path.
+    seed : int, optional
+        Overrides the scenario's seed.
+    minutes : float, optional
+        Keep only the first ``minutes`` of the flight.  The anomaly map is sized for the full
+        flight, so it is the same map whatever ``minutes`` is.
+
+    Returns
+    -------
+    FlightRecord
+        Canonical columns, the truth columns (``true_a … true_R_nT`` are the *effective*
+        coefficients: carrier and fluxgate errors folded together), ``true_pitch_deg``,
+        ``true_roll_deg`` and ``true_event`` (number of change events passed).  ``ins_yaw_deg``
+        and ``yaw_rate_dps`` refer to the TRUE heading as an INS outputs it.
+    """
+    return simulate_with_truth(scenario, seed=seed, minutes=minutes)[0]
