@@ -242,3 +242,42 @@ def test_validity_windows():
     main_field(0.0, 0.0, 0.0, lo, "wmm2025")
     main_field(0.0, 0.0, 0.0, 2030.0, "igrf14")
     assert issubclass(FieldModelError, ValueError)
+
+
+# ------------------------------------------------------------------ command line
+
+
+def _invoke(args: list[str]):
+    import click
+    import typer
+    from typer.testing import CliRunner
+
+    from magheading.cli import app
+
+    # a Typer app with a single command runs it without the command name
+    prefix = ["field"] if isinstance(typer.main.get_command(app), click.Group) else []
+    return CliRunner().invoke(app, prefix + args)
+
+
+def test_cli_field_json_reproduces_official_point():
+    import json
+
+    # WMM2025 official test value: 2025.0, 66 km, 14°N, 143°E
+    res = _invoke(["14", "143", "66", "2025.0", "--model", "wmm2025", "--json"])
+    assert res.exit_code == 0, res.output
+    got = json.loads(res.output)
+    want = {"X_nT": 35003.441364, "Y_nT": -116.624818, "Z_nT": 7966.315182,
+            "F_nT": 35898.700342, "H_nT": 35003.635649, "D_deg": -0.19, "I_deg": 12.82}
+    assert set(got) == set(want)
+    for key, value in want.items():
+        assert got[key] == pytest.approx(value, abs=0.005 if key.endswith("_deg") else 1e-3)
+
+
+def test_cli_field_table_negative_longitude_and_errors():
+    res = _invoke(["89", "-121", "28", "2025.0"])  # negative numbers are positional values
+    assert res.exit_code == 0, res.output
+    assert "wmm2025" in res.output and "-99.77" in res.output and "deg" in res.output
+    bad = _invoke(["91", "0", "0", "2026"])
+    assert bad.exit_code == 2 and "lat_deg" in bad.output
+    old = _invoke(["0", "0", "0", "2020", "--model", "wmm2025"])
+    assert old.exit_code == 2 and "WMM2025 is valid from" in old.output

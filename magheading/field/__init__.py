@@ -1,5 +1,7 @@
 """Geomagnetic field models: main field, (crustal anomalies), temporal variations."""
 
+# ruff: noqa: F401  (re-exports; keep this a plain list of imports)
+
 from magheading.field.main import (
     FieldModel,
     FieldModelError,

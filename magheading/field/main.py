@@ -47,7 +47,7 @@ __all__ = [
 ]
 
 
-class FieldModel(str, enum.Enum):
+class FieldModel(str, enum.Enum):  # noqa: UP042 (str values, as the API promises)
     """Available main-field models."""
 
     WMM2025 = "wmm2025"
@@ -112,9 +112,9 @@ def decimal_year(when: Any) -> float | np.ndarray:
     FieldModelError
         For numbers (already decimal years?), unparsable strings or missing times (NaT).
     """
-    import pandas as pd
-
     import numbers
+
+    import pandas as pd
 
     arr = when if isinstance(when, np.ndarray) else np.asarray(when, dtype=object)
     scalar = arr.ndim == 0

@@ -49,7 +49,7 @@ class TemporalVariationError(ValueError):
     """Invalid input to the temporal-variation model (names the argument and the problem)."""
 
 
-class DifiModel(str, enum.Enum):
+class DifiModel(str, enum.Enum):  # noqa: UP042
     """Coefficient sets of the DIFI Sq model."""
 
     DIFI8 = "difi8"  #: DIFI-8 (Swarm, 2014–2024)
@@ -264,7 +264,7 @@ def _as_utc(when: _dt.datetime) -> _dt.datetime:
             f"start_utc must be a datetime, got {type(when).__name__}"
         )
     if when.tzinfo is not None:
-        when = when.astimezone(_dt.timezone.utc).replace(tzinfo=None)
+        when = when.astimezone(_dt.UTC).replace(tzinfo=None)
     return when
 
 
