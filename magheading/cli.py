@@ -58,3 +58,74 @@ def field_command(
     for key, value in elements.items():
         name, unit = key.split("_")[0], units.get(key, "nT")
         typer.echo(f"  {name:>2} = {value:14.4f} {unit}")
+
+
+# ---------------------------------------------------------------- scenarios / simulate / validate
+@app.command("scenarios")
+def scenarios_command() -> None:
+    """List the bundled simulation scenarios with their descriptions."""
+    from magheading.scenario import list_scenarios
+
+    for name, description in list_scenarios():
+        typer.echo(f"{name:<20} {description}")
+
+
+@app.command("simulate")
+def simulate_command(
+    scenario: str = typer.Argument(..., help="Bundled scenario name or path of a .toml file."),
+    output: str = typer.Option(..., "-o", "--output", help="Output file: .csv, .parquet or .nc."),
+    seed: int | None = typer.Option(None, "--seed", help="Override the scenario's seed."),
+    minutes: float | None = typer.Option(None, "--minutes", help="Simulate only the first M minutes."),
+) -> None:
+    """Simulate a flight record from a scenario and write it."""
+    import numpy as np
+
+    from magheading.record import RecordError, write_record
+    from magheading.scenario import ScenarioError, load_scenario, simulate_with_truth
+
+    try:
+        scn = load_scenario(scenario)
+        record, truth = simulate_with_truth(scn, seed=seed, minutes=minutes)
+        path = write_record(record, output)
+    except (ScenarioError, RecordError) as exc:
+        _fail(str(exc))
+        return
+    except ValueError as exc:  # errors of the composed models name their parameter
+        _fail(f"{scenario}: {exc}")
+        return
+    d = record.data
+    t = d["time_s"].to_numpy()
+    own = np.linalg.norm(truth.sensor_field_nT - truth.earth_body_nT, axis=1)
+    perm = np.linalg.norm(truth.p_eff_nT[0])
+    typer.echo(f"scenario {record.meta['scenario']}  seed {record.meta['seed']}  -> {path}")
+    typer.echo(f"  duration {t[-1] - t[0]:.1f} s, {len(d)} rows at {scn.rate_hz:g} Hz")
+    typer.echo(
+        f"  own field: |p_eff| {perm:.0f} nT, carrier field |r - H| median {np.median(own):.0f} nT "
+        f"(max {own.max():.0f}), change events {int(d['true_event'].max())}"
+    )
+    typer.echo(
+        f"  Earth field ({record.meta['field_model']} + anomaly + variation): "
+        f"T {d['true_field_nT'].mean():.0f} nT, I {d['true_inclination_deg'].mean():.3f} deg, "
+        f"D {d['true_declination_deg'].mean():.3f} deg "
+        f"(range {d['true_declination_deg'].min():.3f} … {d['true_declination_deg'].max():.3f})"
+    )
+
+
+@app.command("validate")
+def validate_command(
+    log: str = typer.Argument(..., help="Flight record (.csv, .parquet, .nc) to check."),
+) -> None:
+    """Check a flight record against the canonical format; exit code 1 when it has errors."""
+    from magheading.record import RecordError, read_frame, validate_frame
+
+    try:
+        df, meta = read_frame(log)
+    except RecordError as exc:
+        _fail(str(exc))
+        return
+    report = validate_frame(df, str(meta.get("source", log)))
+    for line in report.lines():
+        typer.echo(line)
+    typer.echo("OK" if report.ok else f"{len(report.errors)} error(s)")
+    if not report.ok:
+        raise typer.Exit(1)
