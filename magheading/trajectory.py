@@ -760,14 +760,16 @@ def plan_duration_s(plan: FlightPlan) -> float:
 
 
 def _evaluate(tl: _Timeline, t: NDArray, speed: float) -> tuple[NDArray, ...]:
-    """Unwrapped heading, pitch, bank, altitude, phase index at times ``t``."""
+    """Unwrapped heading, pitch, bank, altitude, phase index at sorted times ``t``."""
     idx = np.clip(np.searchsorted(tl.start_s, t, side="right") - 1, 0, len(tl.phases) - 1)
     heading = np.empty_like(t)
     pitch = np.empty_like(t)
     bank = np.empty_like(t)
     alt = np.empty_like(t)
-    for j in np.unique(idx):
-        m = idx == j
+    # t is sorted, so each phase owns one contiguous slice of it
+    bounds = np.searchsorted(idx, np.arange(len(tl.phases) + 1), side="left")
+    for j in np.flatnonzero(bounds[1:] > bounds[:-1]):
+        m = slice(bounds[j], bounds[j + 1])
         ph = tl.phases[j]
         tau = np.clip(t[m] - tl.start_s[j], 0.0, ph.duration_s)
         b, p, dpsi, dalt = ph.evaluate(tau, speed)
@@ -840,7 +842,8 @@ def generate_trajectory(plan: FlightPlan, rate_hz: float) -> Trajectory:
     wrapped = wrap_angle(heading)
     rate_out = np.zeros(n)
     rate_out[1:] = wrap_angle(np.diff(wrapped)) / np.diff(t)
-    manoeuvre = np.array([tl.phases[j].manoeuvre for j in idx], dtype=np.int64)
+    codes = np.array([int(ph.manoeuvre) for ph in tl.phases], dtype=np.int64)
+    manoeuvre = codes[idx]
     return Trajectory(
         time_s=t,
         lat_deg=lat,
