@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -79,7 +79,7 @@ class AnomalyFileNotFoundError(AnomalyMapError, FileNotFoundError):
     """A grid file does not exist (also a :class:`FileNotFoundError`)."""
 
 
-class Outside(str, Enum):
+class Outside(StrEnum):
     """What :meth:`AnomalyGrid.sample_ned` does with points outside the grid."""
 
     RAISE = "raise"
@@ -324,7 +324,9 @@ class AnomalyGrid:
                 raise AnomalyMapError(f"{label}: {key} must be finite")
             object.__setattr__(self, key, v)
         if abs(self.origin_lat_deg) >= 89.0:
-            raise AnomalyMapError(f"{label}: origin_lat_deg {self.origin_lat_deg} too close to a pole")
+            raise AnomalyMapError(
+                f"{label}: origin_lat_deg {self.origin_lat_deg} is too close to a pole"
+            )
         object.__setattr__(self, "east_m", east)
         object.__setattr__(self, "north_m", north)
         object.__setattr__(self, "total_nT", total)
@@ -430,7 +432,9 @@ class AnomalyGrid:
         """
         f = np.asarray(field_direction_ned, float).reshape(-1)
         if f.size != 3 or not np.all(np.isfinite(f)) or np.linalg.norm(f) == 0.0:
-            raise AnomalyMapError(f"with_vector: field_direction_ned must be a finite 3-vector, got {f}")
+            raise AnomalyMapError(
+                f"with_vector: field_direction_ned must be a finite non-zero 3-vector, got {f}"
+            )
         f = f / np.linalg.norm(f)
         vec = _vector_from_total(self.total_nT, self.north_m, self.east_m, f, pad, theta_min)
         return self._replace(vector_ned_nT=vec)
@@ -734,7 +738,9 @@ def synthetic_grid(
     if not (rms_nT >= 0.0 and math.isfinite(rms_nT)):
         raise AnomalyMapError(f"synthetic_grid: rms_nT must be >= 0, got {rms_nT}")
     if not (correlation_length_m > 0.0):
-        raise AnomalyMapError(f"synthetic_grid: correlation_length_m must be > 0, got {correlation_length_m}")
+        raise AnomalyMapError(
+            f"synthetic_grid: correlation_length_m must be > 0, got {correlation_length_m}"
+        )
     if not (spectral_slope > 2.0):
         raise AnomalyMapError(f"synthetic_grid: spectral_slope must be > 2, got {spectral_slope}")
     if not (spacing_m > 0.0):

@@ -309,6 +309,9 @@ def _read_netcdf(p: Path, kw: dict) -> AnomalyGrid:
         raise AnomalyMapError(f"{p}: variable {var!r} has {da.ndim} dimensions, expected 2")
     alt = alt if alt is not None else _meta(p, {}, dict(da.attrs))[0]
     ydim, xdim, units = _classify_dims(p, da)
+    for d in (ydim, xdim):
+        if d not in da.coords:
+            raise AnomalyMapError(f"{p}: axis {d!r} of {var!r} has no coordinate values")
     da = da.transpose(ydim, xdim)
     return _build(p, da.values, da[xdim].values, da[ydim].values, units, alt, lat0, lon0, name)
 
@@ -370,7 +373,9 @@ def _read_raster(p: Path, kw: dict) -> AnomalyGrid:
             da = rioxarray.open_rasterio(p)
             da = da.load()
     except Exception as exc:  # rasterio raises its own error types
-        raise AnomalyMapError(f"{p}: cannot read as a raster ({type(exc).__name__}: {exc})") from exc
+        raise AnomalyMapError(
+            f"{p}: cannot read as a raster ({type(exc).__name__}: {exc})"
+        ) from exc
     if isinstance(da, list) or "band" not in da.dims:
         raise AnomalyMapError(f"{p}: unsupported raster layout")
     attrs = dict(da.attrs)
@@ -423,7 +428,9 @@ def _read_mat(p: Path, kw: dict) -> AnomalyGrid:
             f"{p}: MATLAB v7.3 (HDF5) files are not supported; save it as v5 or netCDF"
         ) from exc
     except Exception as exc:  # scipy raises ValueError/TypeError/OSError for broken files
-        raise AnomalyMapError(f"{p}: cannot read as a MATLAB file ({type(exc).__name__}: {exc})") from exc
+        raise AnomalyMapError(
+            f"{p}: cannot read as a MATLAB file ({type(exc).__name__}: {exc})"
+        ) from exc
     key = kw.get("key")
     if key is not None:
         if key not in content:
