@@ -129,3 +129,40 @@ def validate_command(
     typer.echo("OK" if report.ok else f"{len(report.errors)} error(s)")
     if not report.ok:
         raise typer.Exit(1)
+
+
+# --- convert (external logs -> canonical record) ------------------------------------------
+@app.command("convert")
+def convert_command(
+    log: str = typer.Argument(..., help="Log file: .csv/.parquet, .bin, .ulg, .h5/.hdf5, .mat."),
+    output: str = typer.Option(..., "-o", "--output", help="Output record (.csv, .parquet, .nc)."),
+    format: str = typer.Option(  # noqa: A002
+        None, "--format", help="Force the format: table, ardupilot, px4, sgl, broad."
+    ),
+    column_map: str = typer.Option(None, "--column-map", help="TOML column map for tables."),
+    fluxgate: str = typer.Option(None, "--fluxgate", help="SGL: fluxgate a, b, c or d."),
+    axis_map: str = typer.Option(None, "--axis-map", help="Sensor→body map, e.g. 'x,-y,-z'."),
+    downsample_hz: float = typer.Option(None, "--downsample-hz", help="BROAD: block-mean rate."),
+) -> None:
+    """Convert an external log into the canonical flight-record format."""
+    from magheading.io import read_log
+    from magheading.record import RecordError, write_record
+
+    opts = {}
+    if fluxgate is not None:
+        opts["fluxgate"] = fluxgate
+    if axis_map is not None:
+        opts["axis_map"] = axis_map
+    if downsample_hz is not None:
+        opts["downsample_hz"] = downsample_hz
+    try:
+        rec = read_log(log, format=format, column_map=column_map, **opts)
+        path = write_record(rec, output)
+    except RecordError as exc:
+        _fail(str(exc))
+        return
+    fmt = rec.meta.get("source_format", "?")
+    typer.echo(f"{log} ({fmt}) -> {path}: {len(rec)} rows, {rec.time_s[-1]:.2f} s")
+    dropped = rec.meta.get("dropped_mag_rows")
+    if dropped:
+        typer.echo(f"  dropped {dropped} magnetometer rows outside the attitude span")

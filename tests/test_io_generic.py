@@ -167,3 +167,22 @@ def test_dispatch_broad_by_content(shared_data):
     assert isinstance(rec, FlightRecord) and rec.meta["source_format"] == "broad"
     with pytest.raises(RecordError, match="option"):
         read_log(path, fluxgate="b")
+
+
+def test_cli_convert(tmp_path):
+    from typer.testing import CliRunner
+
+    from magheading.cli import app
+
+    df, t, h, _ = _source()
+    src = tmp_path / "log.csv"
+    df.to_csv(src, index=False)
+    cmap = tmp_path / "map.toml"
+    cmap.write_text(MAP)
+    out = tmp_path / "out.csv"
+    res = CliRunner().invoke(app, ["convert", str(src), "-o", str(out), "--column-map", str(cmap)])
+    assert res.exit_code == 0, res.output
+    back = read_log(out)
+    assert np.allclose(back.mag_nT, h, atol=1e-3)
+    res = CliRunner().invoke(app, ["convert", str(src), "-o", str(out)])
+    assert res.exit_code == 2 and "missing required column" in res.output
