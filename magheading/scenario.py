@@ -606,25 +606,34 @@ def _truncate(traj: Any, minutes: float | None) -> Any:
 def _anomaly_grid(
     scn: Scenario, traj_full: Any, main_dir_ned: np.ndarray, rng: np.random.Generator
 ) -> Any:
-    from magheading.field.anomaly import read_grid, synthetic_grid
+    from magheading.field.anomaly import latlon_from_local, read_grid, synthetic_grid
 
     a = scn.spec.anomaly
-    lat0, lon0 = scn.plan.start_lat_deg, scn.plan.start_lon_deg
     lowest = float(np.min(traj_full.alt_m))
     if isinstance(a, SyntheticAnomaly):
+        # centred on the track's bounding box, four correlation lengths of margin on every side
+        n_lo, n_hi = float(np.min(traj_full.north_m)), float(np.max(traj_full.north_m))
+        e_lo, e_hi = float(np.min(traj_full.east_m)), float(np.max(traj_full.east_m))
         if a.size_m is None:
-            extent = float(np.max(np.abs(np.r_[traj_full.north_m, traj_full.east_m])))
-            size = 2.0 * (extent + 4.0 * a.correlation_length_m)
-            size = a.spacing_m * math.ceil(size / a.spacing_m)
+            margin = 8.0 * a.correlation_length_m
+            size = tuple(
+                a.spacing_m * math.ceil((span + margin) / a.spacing_m)
+                for span in (e_hi - e_lo, n_hi - n_lo)
+            )
         else:
-            size = a.size_m
+            size = (a.size_m, a.size_m)
+        lat0, lon0 = latlon_from_local(
+            0.5 * (e_lo + e_hi), 0.5 * (n_lo + n_hi),
+            scn.plan.start_lat_deg, scn.plan.start_lon_deg,
+        )
+        lat0, lon0 = float(lat0), float(lon0)
         survey = a.survey_alt_m if a.survey_alt_m is not None else max(0.0, lowest - 300.0)
         grid = synthetic_grid(
             rng,
             rms_nT=a.rms_nT,
             correlation_length_m=a.correlation_length_m,
             spectral_slope=a.spectral_slope,
-            size_m=(size, size),
+            size_m=size,
             spacing_m=a.spacing_m,
             alt_m=survey,
             origin_lat_deg=lat0,
