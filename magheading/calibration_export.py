@@ -171,14 +171,14 @@ def _ap_matrix(params: dict[str, float], s: str) -> tuple[NDArray, NDArray, floa
     if not np.any(dia):
         dia = np.ones(3)
     odi = np.array([params.get(f"COMPASS_ODI{s}_{a}", 0.0) for a in "XYZ"], float)
-    mat = np.array(
-        [[dia[0], odi[0], odi[1]], [odi[0], dia[1], odi[2]], [odi[1], odi[2], dia[2]]]
-    )
+    mat = np.array([[dia[0], odi[0], odi[1]], [odi[0], dia[1], odi[2]], [odi[1], odi[2], dia[2]]])
     scale = float(params.get(f"COMPASS_SCALE{s}", 1.0)) or 1.0
     return ofs, mat, scale
 
 
-def apply_ardupilot(params: dict[str, float], raw_nT: ArrayLike, *, compass_index: int = 1) -> NDArray:
+def apply_ardupilot(
+    params: dict[str, float], raw_nT: ArrayLike, *, compass_index: int = 1
+) -> NDArray:
     """ArduPilot's correction ``M · (s · (raw + OFS))`` applied to raw fields (N, 3), nT."""
     ofs, mat, scale = _ap_matrix(params, _ap_suffix(compass_index))
     r = np.asarray(raw_nT, float)
@@ -245,7 +245,10 @@ def _px4_parts(params: dict[str, float], n: int) -> tuple[NDArray, NDArray]:
 
 
 def apply_px4(
-    params: dict[str, float], raw_sensor_nT: ArrayLike, *, mag_index: int = 0,
+    params: dict[str, float],
+    raw_sensor_nT: ArrayLike,
+    *,
+    mag_index: int = 0,
     sensor_to_body: ArrayLike | None = None,
 ) -> NDArray:
     """PX4's correction ``R · S · (raw − OFF)`` on raw sensor-axis fields (N, 3), nT in and out."""

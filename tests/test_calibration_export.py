@@ -73,8 +73,9 @@ def test_rotational_part_is_reported():
     corrected = apply_ardupilot(to_ardupilot(a, P), raw)
     # magnitude kept exactly; direction wrong by the reported angle
     assert np.allclose(np.linalg.norm(corrected, axis=1), np.linalg.norm(h, axis=1), rtol=1e-9)
-    ang = np.degrees(np.arccos(np.clip(
-        np.sum(corrected * h, axis=1) / np.linalg.norm(h, axis=1) ** 2, -1, 1)))
+    ang = np.degrees(
+        np.arccos(np.clip(np.sum(corrected * h, axis=1) / np.linalg.norm(h, axis=1) ** 2, -1, 1))
+    )
     # rotation about body z by α moves a vector at angle β from z by 2·asin(sin β · sin(α/2))
     beta = np.arccos(h[:, 2] / np.linalg.norm(h, axis=1))
     expect = np.degrees(2.0 * np.arcsin(np.sin(beta) * np.sin(np.radians(rot_deg) / 2.0)))

@@ -19,9 +19,26 @@ from magheading.frames import body_field
 from magheading.io.ardupilot import read_ardupilot
 from magheading.record import RecordError
 
-_STRUCT = {"B": "B", "b": "b", "h": "h", "H": "H", "i": "i", "I": "I", "f": "f", "d": "d",
-           "Q": "Q", "q": "q", "c": "h", "C": "H", "e": "i", "E": "I", "L": "i",
-           "n": "4s", "N": "16s", "Z": "64s"}
+_STRUCT = {
+    "B": "B",
+    "b": "b",
+    "h": "h",
+    "H": "H",
+    "i": "i",
+    "I": "I",
+    "f": "f",
+    "d": "d",
+    "Q": "Q",
+    "q": "q",
+    "c": "h",
+    "C": "H",
+    "e": "i",
+    "E": "I",
+    "L": "i",
+    "n": "4s",
+    "N": "16s",
+    "Z": "64s",
+}
 _SCALE = {"c": 100.0, "C": 100.0, "e": 100.0, "E": 100.0, "L": 1e7}
 
 
@@ -38,13 +55,15 @@ class DataFlashWriter:
         self._next_type += 1
         length = 3 + struct.calcsize("<" + "".join(_STRUCT[c] for c in fmt))
         self.formats[name] = (typ, fmt, columns.split(","))
-        body = struct.pack("<BB4s16s64s", typ, length, name.encode(), fmt.encode(), columns.encode())
+        body = struct.pack(
+            "<BB4s16s64s", typ, length, name.encode(), fmt.encode(), columns.encode()
+        )
         self.buf += bytes([0xA3, 0x95, 0x80]) + body
 
     def write(self, name: str, **values: float) -> None:
         typ, fmt, cols = self.formats[name]
         packed = []
-        for c, col in zip(fmt, cols):
+        for c, col in zip(fmt, cols, strict=True):
             v = values.get(col, 0)
             if c in "nNZ":
                 packed.append(str(v).encode() if v else b"")
@@ -84,9 +103,13 @@ def _write_log(path: Path, duration_s: float = 6.0) -> dict:
     w.define("PARM", "QNff", "TimeUS,Name,Value,Default")
     w.define("MAG", "QBhhhhhhhhhBI", "TimeUS,I,MagX,MagY,MagZ,OfsX,OfsY,OfsZ,MOX,MOY,MOZ,Health,S")
     w.define("ATT", "QccccCCCCB", "TimeUS,DesRoll,Roll,DesPitch,Pitch,DesYaw,Yaw,ErrRP,ErrYaw,AEKF")
-    w.define("IMU", "QBffffffIIfBBHH", "TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ,EG,EA,T,GH,AH,GHz,AHz")
-    w.define("GPS", "QBBIHBcLLeffffB", "TimeUS,I,Status,GMS,GWk,NSats,HDop,Lat,Lng,Alt,Spd,GCrs,VZ,Yaw,U")
-    for ax, i in zip("XYZ", range(3)):
+    w.define(
+        "IMU", "QBffffffIIfBBHH", "TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ,EG,EA,T,GH,AH,GHz,AHz"
+    )
+    w.define(
+        "GPS", "QBBIHBcLLeffffB", "TimeUS,I,Status,GMS,GWk,NSats,HDop,Lat,Lng,Alt,Spd,GCrs,VZ,Yaw,U"
+    )
+    for ax, i in zip("XYZ", range(3), strict=True):
         w.write("PARM", TimeUS=1000, Name=f"COMPASS_OFS_{ax}", Value=OFS_MG[i])
         w.write("PARM", TimeUS=1000, Name=f"COMPASS_DIA_{ax}", Value=DIA[i])
         w.write("PARM", TimeUS=1000, Name=f"COMPASS_ODI_{ax}", Value=ODI[i])
@@ -107,19 +130,45 @@ def _write_log(path: Path, duration_s: float = 6.0) -> dict:
         yaw, pitch, roll, w_b = _truth(np.array([t]))
         us = t0_us + int(round(t * 1e6))
         if kind == "IMU":
-            w.write("IMU", TimeUS=us, I=0, GyrX=w_b[0, 0], GyrY=w_b[0, 1], GyrZ=w_b[0, 2], AccZ=-9.8)
+            w.write(
+                "IMU", TimeUS=us, I=0, GyrX=w_b[0, 0], GyrY=w_b[0, 1], GyrZ=w_b[0, 2], AccZ=-9.8
+            )
         elif kind == "ATT":
-            w.write("ATT", TimeUS=us, Roll=np.degrees(roll[0]), Pitch=np.degrees(pitch[0]),
-                    Yaw=np.degrees(yaw[0]) % 360.0)
+            w.write(
+                "ATT",
+                TimeUS=us,
+                Roll=np.degrees(roll[0]),
+                Pitch=np.degrees(pitch[0]),
+                Yaw=np.degrees(yaw[0]) % 360.0,
+            )
         elif kind == "GPS":
-            w.write("GPS", TimeUS=us, I=0, Status=3, GMS=int(3.6e8 + t * 1e3), GWk=2300,
-                    Lat=52.5 + 1e-5 * t, Lng=13.4, Alt=100.0 + t)
+            w.write(
+                "GPS",
+                TimeUS=us,
+                I=0,
+                Status=3,
+                GMS=int(3.6e8 + t * 1e3),
+                GWk=2300,
+                Lat=52.5 + 1e-5 * t,
+                Lng=13.4,
+                Alt=100.0 + t,
+            )
         else:
             h = body_field(yaw, pitch, roll, 50000.0, np.radians(67.0))[0]
             raw = h + np.array([2000.0, -1500.0, 800.0])  # hard iron seen by the sensor
             logged_mg = MAT @ (raw / 100.0 + OFS_MG)
-            w.write("MAG", TimeUS=us, I=0, MagX=logged_mg[0], MagY=logged_mg[1], MagZ=logged_mg[2],
-                    OfsX=OFS_MG[0], OfsY=OFS_MG[1], OfsZ=OFS_MG[2], Health=1)
+            w.write(
+                "MAG",
+                TimeUS=us,
+                I=0,
+                MagX=logged_mg[0],
+                MagY=logged_mg[1],
+                MagZ=logged_mg[2],
+                OfsX=OFS_MG[0],
+                OfsY=OFS_MG[1],
+                OfsZ=OFS_MG[2],
+                Health=1,
+            )
             truth["t_mag"].append(t)
             truth["raw"].append(raw)
             truth["yaw"].append(yaw[0])

@@ -38,11 +38,19 @@ def _source(n=200):
     roll = np.radians(15.0) * np.sin(0.2 * t)
     h = body_field(yaw, pitch, roll, 50000.0, np.radians(65.0))
     sensor = h * np.array([1.0, -1.0, -1.0])  # FLU sensor
-    df = pd.DataFrame({
-        "t_ms": 5000.0 + 1e3 * t, "bx": sensor[:, 0] / 1e3, "by": sensor[:, 1] / 1e3,
-        "bz": sensor[:, 2] / 1e3, "pitch": pitch, "roll": roll,
-        "yawrate": np.radians(5.0) + 0.04 * t, "yaw": yaw, "extra": 1.0,
-    })
+    df = pd.DataFrame(
+        {
+            "t_ms": 5000.0 + 1e3 * t,
+            "bx": sensor[:, 0] / 1e3,
+            "by": sensor[:, 1] / 1e3,
+            "bz": sensor[:, 2] / 1e3,
+            "pitch": pitch,
+            "roll": roll,
+            "yawrate": np.radians(5.0) + 0.04 * t,
+            "yaw": yaw,
+            "extra": 1.0,
+        }
+    )
     return df, t, h, yaw
 
 
@@ -104,8 +112,19 @@ def test_gyro_columns_give_euler_rate(tmp_path):
     q = dp * np.cos(roll) + dy * np.cos(pitch) * np.sin(roll)
     r = -dp * np.sin(roll) + dy * np.cos(pitch) * np.cos(roll)
     h = body_field(yaw, pitch, roll, 50000.0, 1.1)
-    df = pd.DataFrame({"t": t, "x": h[:, 0], "y": h[:, 1], "z": h[:, 2],
-                       "th": np.degrees(pitch), "ph": np.degrees(roll), "p": p, "q": q, "r": r})
+    df = pd.DataFrame(
+        {
+            "t": t,
+            "x": h[:, 0],
+            "y": h[:, 1],
+            "z": h[:, 2],
+            "th": np.degrees(pitch),
+            "ph": np.degrees(roll),
+            "p": p,
+            "q": q,
+            "r": r,
+        }
+    )
     src = tmp_path / "g.csv"
     df.to_csv(src, index=False)
     cmap = tmp_path / "g.toml"
@@ -122,7 +141,9 @@ def test_helpers():
     ang = np.radians(170.0) + np.radians(4.0) * t  # crosses ±180
     td = t[:-1] + 0.03
     got = interp_angle(t, np.angle(np.exp(1j * ang)), td)
-    assert np.allclose(np.angle(np.exp(1j * (got - (np.radians(170) + np.radians(4) * td)))), 0, atol=1e-12)
+    assert np.allclose(
+        np.angle(np.exp(1j * (got - (np.radians(170) + np.radians(4) * td)))), 0, atol=1e-12
+    )
     assert np.isnan(interp_angle(t, ang, [11.0])[0])
     rate = 1.0 + 2.0 * t  # integral t + t²
     tk = np.array([0.5, 1.7, 3.2])

@@ -21,7 +21,7 @@ def _write(path, *, flux_map=np.eye(3), drop=()):
     flux = carrier @ flux_map.T  # body -> fluxgate axes
     with h5py.File(path, "w") as f:
         f["tt"] = t
-        for g, scale in zip("abcd", (1.0, 1.0, 1.1, 0.9)):
+        for g, scale in zip("abcd", (1.0, 1.0, 1.1, 0.9), strict=True):
             for i, a in enumerate("xyz"):
                 name = f"flux_{g}_{a}"
                 if name not in drop:

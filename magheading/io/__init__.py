@@ -134,5 +134,7 @@ def read_log(
         return reader(path, **opts)
     except TypeError as exc:
         if "unexpected keyword" in str(exc):
-            raise RecordError(f"{path}: option not understood by the {fmt.value} reader: {exc}") from exc
+            raise RecordError(
+                f"{path}: option not understood by the {fmt.value} reader: {exc}"
+            ) from exc
         raise

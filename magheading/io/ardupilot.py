@@ -76,7 +76,9 @@ def _open(path: Path) -> Any:
         with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
             return DFReader.DFReader_binary(str(path), zero_time_base=False)
     except Exception as exc:
-        raise RecordError(f"{path}: cannot be parsed as a DataFlash log ({type(exc).__name__}: {exc})") from exc
+        raise RecordError(
+            f"{path}: cannot be parsed as a DataFlash log ({type(exc).__name__}: {exc})"
+        ) from exc
 
 
 def read_ardupilot(
@@ -137,11 +139,18 @@ def read_ardupilot(
                     if typ == "MAG" and inst != compass_instance:
                         continue
                     rows["MAG"].append(
-                        (m.TimeUS, m.MagX, m.MagY, m.MagZ,
-                         getattr(m, "OfsX", 0.0), getattr(m, "OfsY", 0.0), getattr(m, "OfsZ", 0.0),
-                         getattr(m, "MOX", getattr(m, "MOfsX", 0.0)),
-                         getattr(m, "MOY", getattr(m, "MOfsY", 0.0)),
-                         getattr(m, "MOZ", getattr(m, "MOfsZ", 0.0)))
+                        (
+                            m.TimeUS,
+                            m.MagX,
+                            m.MagY,
+                            m.MagZ,
+                            getattr(m, "OfsX", 0.0),
+                            getattr(m, "OfsY", 0.0),
+                            getattr(m, "OfsZ", 0.0),
+                            getattr(m, "MOX", getattr(m, "MOfsX", 0.0)),
+                            getattr(m, "MOY", getattr(m, "MOfsY", 0.0)),
+                            getattr(m, "MOZ", getattr(m, "MOfsZ", 0.0)),
+                        )
                     )
                 elif typ == "ATT":
                     rows["ATT"].append((m.TimeUS, m.Roll, m.Pitch, m.Yaw))
@@ -151,13 +160,22 @@ def read_ardupilot(
                     if typ == "IMU":
                         rows["IMU"].append((m.TimeUS, m.GyrX, m.GyrY, m.GyrZ))
                     else:
-                        rows["GYR"].append((getattr(m, "SampleUS", m.TimeUS), m.GyrX, m.GyrY, m.GyrZ))
+                        rows["GYR"].append(
+                            (getattr(m, "SampleUS", m.TimeUS), m.GyrX, m.GyrY, m.GyrZ)
+                        )
                 elif typ == "GPS":
                     if getattr(m, "I", 0) != 0:
                         continue
                     rows["GPS"].append(
-                        (m.TimeUS, getattr(m, "Status", 3), m.Lat, m.Lng, m.Alt,
-                         getattr(m, "GWk", 0), getattr(m, "GMS", 0))
+                        (
+                            m.TimeUS,
+                            getattr(m, "Status", 3),
+                            m.Lat,
+                            m.Lng,
+                            m.Alt,
+                            getattr(m, "GWk", 0),
+                            getattr(m, "GMS", 0),
+                        )
                     )
     except Exception as exc:
         raise RecordError(f"{path}: corrupt DataFlash log ({type(exc).__name__}: {exc})") from exc
@@ -188,7 +206,9 @@ def read_ardupilot(
         scale = found.get("scale", 0.0)
         scale = scale if 0.0 < scale else 1.0
         if not all(f"dia_{a}" in found for a in "xyz"):
-            meta["calibration_note"] = "COMPASS_DIA/ODI parameters missing: matrix taken as identity"
+            meta["calibration_note"] = (
+                "COMPASS_DIA/ODI parameters missing: matrix taken as identity"
+            )
         try:
             inv = np.linalg.inv(mat)
         except np.linalg.LinAlgError as exc:

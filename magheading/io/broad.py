@@ -88,7 +88,9 @@ def _load(path: Path) -> dict[str, Any]:
     n = len(data["imu_mag"])
     for k in _KEYS:
         if data[k].ndim != 2 or len(data[k]) != n:
-            raise RecordError(f"{path}: dataset '{k}' has shape {data[k].shape}, expected ({n}, 3|4)")
+            raise RecordError(
+                f"{path}: dataset '{k}' has shape {data[k].shape}, expected ({n}, 3|4)"
+            )
     return data
 
 

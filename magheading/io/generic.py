@@ -108,9 +108,7 @@ def unit_factor(quantity: str, unit: str, source: str = "column map") -> float:
             f"{source}: unknown unit quantity '{quantity}' (use {', '.join(_UNIT_TABLES)})"
         )
     if unit not in table:
-        raise RecordError(
-            f"{source}: unknown {quantity} unit '{unit}' (use {', '.join(table)})"
-        )
+        raise RecordError(f"{source}: unknown {quantity} unit '{unit}' (use {', '.join(table)})")
     return table[unit]
 
 
@@ -282,9 +280,7 @@ def read_column_map(path: str | Path) -> dict[str, Any]:
         raise RecordError(f"{path}: {exc}") from exc
     timing = raw.get("yaw_rate_timing", "interval_mean")
     if timing not in _TIMINGS:
-        raise RecordError(
-            f"{path}: unknown yaw_rate_timing '{timing}' (use {', '.join(_TIMINGS)})"
-        )
+        raise RecordError(f"{path}: unknown yaw_rate_timing '{timing}' (use {', '.join(_TIMINGS)})")
     gyro = [c for c in ("gyro_x", "gyro_y", "gyro_z") if c in cols]
     if gyro and len(gyro) != 3:
         raise RecordError(f"{path}: give all of gyro_x, gyro_y, gyro_z or none")
@@ -311,7 +307,9 @@ def _read_source_table(path: Path) -> pd.DataFrame:
     raise RecordError(f"{path}: unknown table format '{suffix}' (use .csv or .parquet)")
 
 
-def apply_column_map(df: pd.DataFrame, cmap: Mapping[str, Any], source: str) -> tuple[pd.DataFrame, dict]:
+def apply_column_map(
+    df: pd.DataFrame, cmap: Mapping[str, Any], source: str
+) -> tuple[pd.DataFrame, dict]:
     """Convert a source table to canonical columns according to a checked column map."""
     cols = cmap["columns"]
     units = cmap["units"]
@@ -348,7 +346,9 @@ def apply_column_map(df: pd.DataFrame, cmap: Mapping[str, Any], source: str) -> 
     mag_b = mag_s @ m_bs.T
     for i, n in enumerate(mag_names):
         out[n] = mag_b[:, i]
-    conversions.append(f"magnetometer × {f_m:g} nT/{units.get('mag', 'nT')}, axis map {m_bs.tolist()}")
+    conversions.append(
+        f"magnetometer × {f_m:g} nT/{units.get('mag', 'nT')}, axis map {m_bs.tolist()}"
+    )
 
     f_a = unit_factor("angle", units.get("angle", "deg"), source)
     rad2deg = 180.0 / np.pi
@@ -467,7 +467,11 @@ def assemble_on_mag_stamps(
         Canonical columns (``time_s`` from the first kept row) and notes for ``meta``.
     """
     notes: dict[str, Any] = {}
-    keep = (t_mag_s >= t_att_s[0]) & (t_mag_s <= t_att_s[-1]) & np.all(np.isfinite(mag_body_nT), axis=1)
+    keep = (
+        (t_mag_s >= t_att_s[0])
+        & (t_mag_s <= t_att_s[-1])
+        & np.all(np.isfinite(mag_body_nT), axis=1)
+    )
     order_ok = np.r_[True, np.diff(t_mag_s) > 0]
     keep &= order_ok
     if yaw_rate_source == "gyro" and t_gyro_s is not None:
@@ -504,7 +508,9 @@ def assemble_on_mag_stamps(
         out["yaw_rate_dps"] = np.degrees(rate_from_angle(t, np.radians(out["ins_yaw_deg"])))
         notes["yaw_rate"] = "difference of the interpolated attitude yaw over each interval"
     else:
-        raise RecordError("neither gyro rates nor an attitude yaw are available for the heading rate")
+        raise RecordError(
+            "neither gyro rates nor an attitude yaw are available for the heading rate"
+        )
     if t_pos_s is not None and len(t_pos_s) >= 2:
         for name, v in (("lat_deg", lat_deg), ("lon_deg", lon_deg), ("alt_m", alt_m)):
             if v is not None:
@@ -516,7 +522,9 @@ def assemble_on_mag_stamps(
             unix = icpt + slope * (t - tl[0])
         else:
             unix = tu[0] + (t - tl[0])
-        out["time_utc"] = pd.to_datetime(unix, unit="s", utc=True).strftime("%Y-%m-%dT%H:%M:%S.%fZ").to_numpy()
+        out["time_utc"] = (
+            pd.to_datetime(unix, unit="s", utc=True).strftime("%Y-%m-%dT%H:%M:%S.%fZ").to_numpy()
+        )
     notes["resampling"] = (
         "attitude unwrapped and interpolated linearly onto the magnetometer stamps; "
         "positions interpolated linearly"

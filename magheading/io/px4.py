@@ -85,12 +85,20 @@ def read_px4(
         raise RecordError(f"{path}: not a ULog file (bad magic bytes)")
     from pyulog import ULog
 
-    topics = ["vehicle_magnetometer", "sensor_mag", "vehicle_attitude", "vehicle_angular_velocity",
-              "sensor_combined", "vehicle_gps_position"]
+    topics = [
+        "vehicle_magnetometer",
+        "sensor_mag",
+        "vehicle_attitude",
+        "vehicle_angular_velocity",
+        "sensor_combined",
+        "vehicle_gps_position",
+    ]
     try:
         ulog = ULog(str(path), topics, True)
     except Exception as exc:
-        raise RecordError(f"{path}: cannot be parsed as ULog ({type(exc).__name__}: {exc})") from exc
+        raise RecordError(
+            f"{path}: cannot be parsed as ULog ({type(exc).__name__}: {exc})"
+        ) from exc
 
     meta: dict[str, Any] = {"source": str(path), "source_format": "px4-ulog"}
     conversions: list[str] = []
@@ -99,7 +107,9 @@ def read_px4(
         raise RecordError(f"{path}: no {mag_source} (instance {mag_instance}) messages")
     if mag_source == "vehicle_magnetometer":
         cols = [f"magnetometer_ga[{i}]" for i in range(3)]
-        conversions.append("vehicle_magnetometer gauss × 1e5 → nT (body frame, PX4 calibration applied)")
+        conversions.append(
+            "vehicle_magnetometer gauss × 1e5 → nT (body frame, PX4 calibration applied)"
+        )
         meta["calibration_applied_by_px4"] = True
     else:
         cols = ["x", "y", "z"]
