@@ -117,3 +117,84 @@ def test_swing_fit_input_errors():
         fit_deviation_from_swing(np.zeros(8), np.zeros(7))
     with pytest.raises(DeviationError, match="total_nT"):
         deviation_coefficients(np.zeros((3, 3)), np.zeros(3), INC, -1.0)
+
+
+# ---------------------------------------------------------------- acceptance: simulated swing
+def _swing_toml(a, p, bank_deg):
+    import json
+
+    return f"""
+[scenario]
+name = "swing"
+seed = 1
+rate_hz = 2.0
+start_utc = "2026-04-01T06:00:00Z"
+field_model = "wmm2025"
+
+[plan]
+start_lat_deg = 50.0
+start_lon_deg = 20.0
+start_alt_m = 100.0
+start_heading_true_deg = 0.0
+speed_mps = 5.0
+
+[[plan.segments]]
+type = "turn"
+heading_change_deg = 360.0
+bank_deg = {bank_deg}
+
+[carrier]
+A = {json.dumps(np.asarray(a).tolist())}
+p_nT = {json.dumps(np.asarray(p).tolist())}
+
+[fluxgate]
+white_sigma_nT = 0.0
+scale_error = [0.004, -0.003, 0.002]
+bias_nT = [40.0, -30.0, 20.0]
+
+[ins]
+attitude_noise_deg = 0.0
+"""
+
+
+def _simulated_swing(tmp_path, a, p, bank_deg):
+    """A slow, almost level 360° turn; returns ψ_m, simulated δ = ψ_m − compass, coefficients."""
+    from magheading.frames import tilt_compensated_heading
+    from magheading.scenario import simulate
+
+    path = tmp_path / "swing.toml"
+    path.write_text(_swing_toml(a, p, bank_deg))
+    rec = simulate(path)
+    d = rec.data
+    compass = tilt_compensated_heading(
+        rec.mag_nT, np.radians(d["true_pitch_deg"]), np.radians(d["true_roll_deg"])
+    )
+    psi = np.radians(d["true_heading_mag_deg"].to_numpy())
+    a_eff, p_eff = rec.true_coefficients()
+    coeffs = deviation_coefficients(
+        a_eff[0], p_eff[0], np.radians(d["true_inclination_deg"].iloc[0]), d["true_field_nT"].iloc[0]
+    )
+    assert np.ptp(np.unwrap(psi)) > np.radians(350.0)
+    return psi, wrap_angle(psi - compass), coeffs
+
+
+def test_simulated_turn_matches_deviation_formulas(tmp_path):
+    rng = np.random.default_rng(21)
+    # |a…k| ≤ 0.05 and hundreds of nT: the exact A–E form holds to the bank-induced residual
+    a = rng.uniform(-0.05, 0.05, size=(3, 3))
+    p = rng.uniform(-500.0, 500.0, size=3)
+    psi, delta, coeffs = _simulated_swing(tmp_path, a, p, bank_deg=0.2)
+    assert np.degrees(np.abs(delta).max()) > 1.0  # a real deviation to explain
+    err = wrap_angle(delta - deviation_curve_exact(coeffs, psi))
+    assert np.degrees(np.abs(err).max()) <= 0.15
+    # the first-order sum needs smaller coefficients (second-order terms, see module docs)
+    a, p = _random_poisson(rng)
+    psi, delta, coeffs = _simulated_swing(tmp_path, a, p, bank_deg=0.2)
+    err = wrap_angle(delta - deviation_curve(coeffs, psi))
+    assert np.degrees(np.abs(err).max()) <= 0.15
+    # ground-swing baseline: 8 headings fitted, the fit predicts the whole turn
+    targets = np.radians(np.arange(0.0, 360.0, 45.0))
+    idx = [int(np.argmin(np.abs(wrap_angle(psi - t)))) for t in targets]
+    fit = fit_deviation_from_swing(psi[idx], wrap_angle(psi[idx] - delta[idx]))
+    assert np.degrees(np.abs(wrap_angle(deviation_curve(fit, psi) - delta)).max()) <= 0.15
+    assert np.degrees(np.abs(fit.as_array() - coeffs.as_array()).max()) <= 0.15
