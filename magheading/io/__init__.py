@@ -2,16 +2,16 @@
 
 :func:`read_log` dispatches on the suffix and, for HDF5, on the content:
 
-======================  ==========================================  =================================
-suffix                  format                                      module
-======================  ==========================================  =================================
-``.csv``, ``.parquet``  canonical, or any table with a column map   :mod:`magheading.io.generic`
-``.bin``                ArduPilot DataFlash                         :mod:`magheading.io.ardupilot`
-``.ulg``                PX4 ULog                                    :mod:`magheading.io.px4`
-``.h5``, ``.hdf5``      SGL/MagNav flight file or BROAD trial       :mod:`magheading.io.sgl`,
-                                                                    :mod:`magheading.io.broad`
-``.mat``                BROAD trial                                 :mod:`magheading.io.broad`
-======================  ==========================================  =================================
+======================  ==================================  ==============================
+suffix                  format                              module
+======================  ==================================  ==============================
+``.csv``, ``.parquet``  canonical, or table + column map    :mod:`magheading.io.generic`
+``.bin``                ArduPilot DataFlash                 :mod:`magheading.io.ardupilot`
+``.ulg``                PX4 ULog                            :mod:`magheading.io.px4`
+``.h5``, ``.hdf5``      SGL/MagNav flight or BROAD trial    :mod:`magheading.io.sgl`,
+                                                            :mod:`magheading.io.broad`
+``.mat``                BROAD trial                         :mod:`magheading.io.broad`
+======================  ==================================  ==============================
 
 Units and axis conventions per format: ``docs/readers.md``.
 """

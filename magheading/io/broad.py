@@ -163,7 +163,7 @@ def read_broad(
         "axis_map": m_bs.tolist(),
         "conversions": [
             "imu_mag µT × 1000 → nT, sensor → body FRD by the axis map",
-            "imu_gyr rad/s → Euler heading rate (q sin(roll) + r cos(roll))/cos(pitch), interval means",
+            "imu_gyr rad/s → Euler heading rate (q sin γ + r cos γ)/cos ϑ, interval means",
             "opt_quat (w,x,y,z, sensor→ENU) → C_nb = M_ne R_es M_bsᵀ → ZYX Euler",
         ],
         "reference_heading": "ref_heading_deg is relative to the optical frame's north axis",

@@ -379,7 +379,7 @@ def apply_column_map(
             "gyro p,q,r → Euler heading rate (q sinγ + r cosγ)/cosϑ, interval means (trapezoid)"
         )
     conversions.append(
-        f"angles from {units.get('angle', 'deg')} to deg, rates from {units.get('rate', 'dps')} to dps"
+        f"angles {units.get('angle', 'deg')} → deg, rates {units.get('rate', 'dps')} → dps"
     )
     return pd.DataFrame(out), {"conversions": conversions}
 
