@@ -94,7 +94,10 @@ class PoissonCoefficients:
         return cls(np.zeros((3, 3)), np.zeros(3))
 
     def to_vector(self) -> NDArray[np.float64]:
-        """The 12 coefficients in :data:`COEFF_ORDER`; shape (12,), ``a…k`` dimensionless, ``P Q R`` nT."""
+        """The 12 coefficients in :data:`COEFF_ORDER`, shape (12,).
+
+        ``a…k`` are dimensionless, ``P Q R`` in nT.
+        """
         return np.concatenate([self.A.ravel(), self.p_nT])
 
     @classmethod
@@ -166,11 +169,13 @@ class EddyCurrentModel:
 
     def __post_init__(self) -> None:
         object.__setattr__(
-            self, "coefficients_s", _frozen_array(self.coefficients_s, (3, 3), "eddy coefficients_s")
+            self,
+            "coefficients_s",
+            _frozen_array(self.coefficients_s, (3, 3), "eddy coefficients_s"),
         )
 
     def field_nT(self, time_s: ArrayLike, field_body_nT: ArrayLike) -> NDArray[np.float64]:
-        """Eddy field, shape (N, 3) nT, for body fields ``H`` (N, 3) nT sampled at ``time_s`` (N,)."""
+        """Eddy field (N, 3) nT for body fields ``H`` (N, 3) nT sampled at ``time_s`` (N,)."""
         t = _times(time_s)
         h = _body_vectors(field_body_nT, "field_body_nT")
         if h.shape[0] != t.size:
@@ -249,9 +254,7 @@ class CarrierModel:
     interference: tuple[InterferenceSource, ...] = ()
 
     def __post_init__(self) -> None:
-        object.__setattr__(
-            self, "events", tuple(sorted(self.events, key=lambda e: e.time_s))
-        )
+        object.__setattr__(self, "events", tuple(sorted(self.events, key=lambda e: e.time_s)))
         object.__setattr__(self, "interference", tuple(self.interference))
 
     def event_count(self, time_s: ArrayLike) -> NDArray[np.int64]:

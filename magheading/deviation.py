@@ -20,7 +20,8 @@ hold as written (checked numerically against :func:`exact_deviation` in the test
 The same five coefficients also give the deviation exactly (level compass, any coefficient size):
 rotating the distorted horizontal field into the magnetic frame gives
 
-``tan δ = (A + B sin ψ + C cos ψ + D sin 2ψ + E cos 2ψ) / (1 + B cos ψ − C sin ψ + D cos 2ψ − E sin 2ψ)``
+``tan δ = (A + B sin ψ + C cos ψ + D sin 2ψ + E cos 2ψ)
+/ (1 + B cos ψ − C sin ψ + D cos 2ψ − E sin 2ψ)``
 
 with ``ψ`` the magnetic heading (:func:`deviation_curve_exact`).  The first-order curve is off by
 terms of second order: about 0.1° for horizontal coefficients of 0.03, ``|c|, |f|`` below 0.003 and
@@ -70,7 +71,8 @@ class DeviationCoefficients:
 
     def as_degrees(self) -> dict[str, float]:
         """``{"A_deg": …, …, "E_deg": …}`` for reports."""
-        return {f"{k}_deg": float(np.degrees(v)) for k, v in zip("ABCDE", self.as_array())}
+        values = self.as_array()
+        return {f"{k}_deg": float(np.degrees(v)) for k, v in zip("ABCDE", values, strict=True)}
 
 
 def _check_poisson(A: ArrayLike, p_nT: ArrayLike) -> tuple[NDArray, NDArray]:

@@ -344,7 +344,8 @@ def _format_validation(exc: ValidationError, label: str) -> str:
 def _kwargs_for(cls: type, table: Mapping[str, Any], section: str, label: str) -> dict[str, Any]:
     """Map a TOML table onto ``cls``'s keyword arguments (``x_deg`` → ``x_rad``)."""
     params = {
-        n: p for n, p in inspect.signature(cls).parameters.items()
+        n: p
+        for n, p in inspect.signature(cls).parameters.items()
         if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
     }
     out: dict[str, Any] = {}
@@ -355,9 +356,7 @@ def _kwargs_for(cls: type, table: Mapping[str, Any], section: str, label: str) -
         if key.endswith("_deg") and key[:-4] + "_rad" in params:
             out[key[:-4] + "_rad"] = np.radians(np.asarray(value, dtype=float)).tolist()
             continue
-        allowed = sorted(
-            {n[:-4] + "_deg" if n.endswith("_rad") else n for n in params}
-        )
+        allowed = sorted({n[:-4] + "_deg" if n.endswith("_rad") else n for n in params})
         raise ScenarioError(
             f"{label}: unknown key '{section}.{key}' (allowed: {', '.join(allowed)})"
         )
@@ -554,7 +553,9 @@ def _streams(seed: int) -> dict[str, np.random.Generator]:
 def _carrier_model(c: CarrierSection, rng: np.random.Generator) -> CarrierModel:
     if c.random is not None:
         initial = random_coefficients(
-            rng, induced_sigma=c.random.induced_sigma, permanent_sigma_nT=c.random.permanent_sigma_nT
+            rng,
+            induced_sigma=c.random.induced_sigma,
+            permanent_sigma_nT=c.random.permanent_sigma_nT,
         )
     else:
         initial = PoissonCoefficients(
@@ -623,8 +624,10 @@ def _anomaly_grid(
         else:
             size = (a.size_m, a.size_m)
         lat0, lon0 = latlon_from_local(
-            0.5 * (e_lo + e_hi), 0.5 * (n_lo + n_hi),
-            scn.plan.start_lat_deg, scn.plan.start_lon_deg,
+            0.5 * (e_lo + e_hi),
+            0.5 * (n_lo + n_hi),
+            scn.plan.start_lat_deg,
+            scn.plan.start_lon_deg,
         )
         lat0, lon0 = float(lat0), float(lon0)
         survey = a.survey_alt_m if a.survey_alt_m is not None else max(0.0, lowest - 300.0)
@@ -691,8 +694,9 @@ def simulate_with_truth(
     if isinstance(scn.spec.anomaly, NoAnomaly):
         anom_ned = np.zeros((n, 3))
     else:
-        m0 = main_field(scn.plan.start_lat_deg, scn.plan.start_lon_deg, scn.plan.start_alt_m,
-                        years[0], model).vector_ned_nT
+        m0 = main_field(
+            scn.plan.start_lat_deg, scn.plan.start_lon_deg, scn.plan.start_alt_m, years[0], model
+        ).vector_ned_nT
         grid = _anomaly_grid(scn, traj_full, m0 / np.linalg.norm(m0), rngs["anomaly"])
         anom_ned = grid.sample_ned(
             traj.lat_deg, traj.lon_deg, traj.alt_m, outside=scn.spec.anomaly.outside
@@ -705,7 +709,12 @@ def simulate_with_truth(
 
         temp_ned = np.asarray(
             temporal_variation_ned(
-                t, scn.start_utc, traj.lat_deg, traj.lon_deg, traj.alt_m, scn.temporal,
+                t,
+                scn.start_utc,
+                traj.lat_deg,
+                traj.lon_deg,
+                traj.alt_m,
+                scn.temporal,
                 rngs["temporal"],
             ),
             dtype=float,

@@ -18,7 +18,9 @@ from magheading.carrier import (
 
 
 def _coeffs(seed: int = 0) -> PoissonCoefficients:
-    return random_coefficients(np.random.default_rng(seed), induced_sigma=0.05, permanent_sigma_nT=1e3)
+    return random_coefficients(
+        np.random.default_rng(seed), induced_sigma=0.05, permanent_sigma_nT=1e3
+    )
 
 
 def test_vector_round_trip_and_order():
@@ -42,7 +44,11 @@ def test_apply_matches_poisson_equations_componentwise():
     r = c.apply([X, Y, Z])
     np.testing.assert_allclose(
         r,
-        [X + a * X + b * Y + cc * Z + P, Y + d * X + e * Y + f * Z + Q, Z + g * X + h * Y + k * Z + R],
+        [
+            X + a * X + b * Y + cc * Z + P,
+            Y + d * X + e * Y + f * Z + Q,
+            Z + g * X + h * Y + k * Z + R,
+        ],
         rtol=1e-14,
     )
     # broadcasting over leading axes
@@ -52,7 +58,10 @@ def test_apply_matches_poisson_equations_componentwise():
 
 @pytest.mark.parametrize(
     ("kwargs", "word"),
-    [({"A": np.zeros((3, 2)), "p_nT": np.zeros(3)}, "A"), ({"A": np.eye(3), "p_nT": [1, 2]}, "p_nT")],
+    [
+        ({"A": np.zeros((3, 2)), "p_nT": np.zeros(3)}, "A"),
+        ({"A": np.eye(3), "p_nT": [1, 2]}, "p_nT"),
+    ],
 )
 def test_bad_shapes_name_the_parameter(kwargs, word):
     with pytest.raises(CarrierError, match=word):
@@ -97,18 +106,26 @@ def test_eddy_term_matches_analytic_derivative():
     model = CarrierModel(PoissonCoefficients.zero(), eddy=EddyCurrentModel(e))
     omega, amp = 0.3, 20000.0
     t = np.linspace(0.0, 20.0, 2001)
-    h = np.stack([amp * np.cos(omega * t), amp * np.sin(omega * t), np.full_like(t, 45000.0)], axis=1)
-    dh = np.stack([-amp * omega * np.sin(omega * t), amp * omega * np.cos(omega * t), 0 * t], axis=1)
+    h = np.stack(
+        [amp * np.cos(omega * t), amp * np.sin(omega * t), np.full_like(t, 45000.0)], axis=1
+    )
+    dh = np.stack(
+        [-amp * omega * np.sin(omega * t), amp * omega * np.cos(omega * t), 0 * t], axis=1
+    )
     r, _, _ = model.field_at_sensor(t, h, np.random.default_rng(0))
     inner = slice(1, -1)
     np.testing.assert_allclose((r - h)[inner], (dh @ e.T)[inner], atol=1e-3)
     # and the term vanishes for a constant field
-    r0, _, _ = model.field_at_sensor(t, np.tile([1e4, 2e4, 4e4], (t.size, 1)), np.random.default_rng(0))
+    r0, _, _ = model.field_at_sensor(
+        t, np.tile([1e4, 2e4, 4e4], (t.size, 1)), np.random.default_rng(0)
+    )
     np.testing.assert_allclose(r0, np.tile([1e4, 2e4, 4e4], (t.size, 1)), atol=1e-9)
 
 
 def test_interference_switching_and_noise_level():
-    src = InterferenceSource(on_s=100.0, off_s=300.0, field_nT=[50.0, -20.0, 10.0], noise_sigma_nT=5.0)
+    src = InterferenceSource(
+        on_s=100.0, off_s=300.0, field_nT=[50.0, -20.0, 10.0], noise_sigma_nT=5.0
+    )
     model = CarrierModel(PoissonCoefficients.zero(), interference=(src,))
     t = np.arange(0.0, 400.0, 0.1)
     h = np.tile([2e4, 0.0, 4e4], (t.size, 1))
@@ -131,7 +148,10 @@ def test_interference_rejects_reversed_times():
 def test_random_coefficients_statistics():
     rng = np.random.default_rng(123)
     draws = np.array(
-        [random_coefficients(rng, induced_sigma=0.02, permanent_sigma_nT=500.0).to_vector() for _ in range(400)]
+        [
+            random_coefficients(rng, induced_sigma=0.02, permanent_sigma_nT=500.0).to_vector()
+            for _ in range(400)
+        ]
     )
     n = draws.shape[0] * 9
     s_ind = draws[:, :9].std()

@@ -47,7 +47,9 @@ def test_single_coefficient_signs():
     a[1, 0], a[0, 1] = eps, -eps
     c = deviation_coefficients(a, np.zeros(3), INC, TOTAL)
     assert c.A_rad == pytest.approx(eps)
-    np.testing.assert_allclose(exact_deviation(a, np.zeros(3), INC, TOTAL, PSI), np.arctan(eps), rtol=1e-9)
+    np.testing.assert_allclose(
+        exact_deviation(a, np.zeros(3), INC, TOTAL, PSI), np.arctan(eps), rtol=1e-9
+    )
 
 
 def test_exact_formula_from_coefficients_is_exact():
@@ -80,7 +82,9 @@ def test_first_order_error_is_second_order():
     errs = []
     for s in (1.0, 0.5, 0.25):
         c = deviation_coefficients(s * a, s * p, INC, TOTAL)
-        errs.append(np.abs(deviation_curve(c, PSI) - exact_deviation(s * a, s * p, INC, TOTAL, PSI)).max())
+        errs.append(
+            np.abs(deviation_curve(c, PSI) - exact_deviation(s * a, s * p, INC, TOTAL, PSI)).max()
+        )
     assert 3.0 < errs[0] / errs[1] < 5.0
     assert 3.0 < errs[1] / errs[2] < 5.0
 
@@ -172,7 +176,10 @@ def _simulated_swing(tmp_path, a, p, bank_deg):
     psi = np.radians(d["true_heading_mag_deg"].to_numpy())
     a_eff, p_eff = rec.true_coefficients()
     coeffs = deviation_coefficients(
-        a_eff[0], p_eff[0], np.radians(d["true_inclination_deg"].iloc[0]), d["true_field_nT"].iloc[0]
+        a_eff[0],
+        p_eff[0],
+        np.radians(d["true_inclination_deg"].iloc[0]),
+        d["true_field_nT"].iloc[0],
     )
     assert np.ptp(np.unwrap(psi)) > np.radians(350.0)
     return psi, wrap_angle(psi - compass), coeffs

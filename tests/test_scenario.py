@@ -147,12 +147,12 @@ def test_streams_are_independent(tmp_path):
         ("[ins]\nattitude_nosie_deg = 1.0\n", "ins.attitude_nosie_deg"),
         ("[carrier]\nP_nT = [1, 2, 3]\n", "carrier.P_nT"),
         ("[wind]\nspeed_mps = 3\n", "wind"),
-        ("[anomaly]\nkind = \"synthetic\"\nrms = 10\n", "anomaly.synthetic.rms"),
+        ('[anomaly]\nkind = "synthetic"\nrms = 10\n', "anomaly.synthetic.rms"),
     ],
 )
 def test_unknown_key_is_named(tmp_path, extra, key):
     if key is None:
-        text = BASE.replace('seed = 5\n', 'seed = 5\nsed = 3\n')
+        text = BASE.replace("seed = 5\n", "seed = 5\nsed = 3\n")
         key = "scenario.sed"
     else:
         text = BASE + "\n" + extra
@@ -172,10 +172,10 @@ def test_unknown_segment_key_is_named(tmp_path):
 @pytest.mark.parametrize(
     ("old", "new", "key"),
     [
-        ('rate_hz = 5.0', 'rate_hz = "fast"', "scenario.rate_hz"),
-        ('rate_hz = 5.0', 'rate_hz = -1.0', "scenario.rate_hz"),
+        ("rate_hz = 5.0", 'rate_hz = "fast"', "scenario.rate_hz"),
+        ("rate_hz = 5.0", "rate_hz = -1.0", "scenario.rate_hz"),
         ('field_model = "wmm2025"', 'field_model = "wmm1990"', "scenario.field_model"),
-        ('start_lat_deg = 50.0', 'start_lat_deg = 95.0', "plan.start_lat_deg"),
+        ("start_lat_deg = 50.0", "start_lat_deg = 95.0", "plan.start_lat_deg"),
         ('start_utc = "2026-04-01T06:00:00Z"', 'start_utc = "yesterday"', "scenario.start_utc"),
     ],
 )
@@ -186,7 +186,7 @@ def test_bad_values_are_named(tmp_path, old, new, key):
 
 
 def test_bad_matrix_shape_and_missing_file(tmp_path):
-    path = _write(tmp_path, BASE + '\n[carrier]\nA = [[1, 2], [3, 4]]\n')
+    path = _write(tmp_path, BASE + "\n[carrier]\nA = [[1, 2], [3, 4]]\n")
     with pytest.raises(ScenarioError, match=r"carrier\.A.*3x3"):
         load_scenario(path)
     path = _write(tmp_path, BASE + '\n[anomaly]\nkind = "file"\npath = "nowhere.nc"\n')
@@ -197,7 +197,7 @@ def test_bad_matrix_shape_and_missing_file(tmp_path):
 
 
 def test_missing_required_key(tmp_path):
-    path = _write(tmp_path, BASE.replace('start_lon_deg = 20.0\n', ''))
+    path = _write(tmp_path, BASE.replace("start_lon_deg = 20.0\n", ""))
     with pytest.raises(ScenarioError, match=r"missing key 'plan\.start_lon_deg'"):
         load_scenario(path)
 
@@ -265,7 +265,11 @@ def test_declination_inclination_truth_is_main_field_plus_anomaly(tmp_path):
     assert np.abs(dd).max() > 1e-3
     # true heading = magnetic heading + declination
     np.testing.assert_allclose(
-        wrap_angle(np.radians(d["true_heading_deg"] - d["true_heading_mag_deg"] - d["true_declination_deg"])),
+        wrap_angle(
+            np.radians(
+                d["true_heading_deg"] - d["true_heading_mag_deg"] - d["true_declination_deg"]
+            )
+        ),
         0.0,
         atol=1e-9,
     )
@@ -290,7 +294,9 @@ def test_cli_scenarios_and_simulate(tmp_path):
     for n in BUNDLED:
         assert n in res.output
     out = tmp_path / "f.parquet"
-    res = runner.invoke(app, ["simulate", str(_write(tmp_path, BASE)), "-o", str(out), "--seed", "9"])
+    res = runner.invoke(
+        app, ["simulate", str(_write(tmp_path, BASE)), "-o", str(out), "--seed", "9"]
+    )
     assert res.exit_code == 0, res.output
     assert out.exists() and "rows" in res.output and "own field" in res.output
     res = runner.invoke(app, ["validate", str(out)])
