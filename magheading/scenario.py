@@ -617,19 +617,18 @@ def _anomaly_grid(
         e_lo, e_hi = float(np.min(traj_full.east_m)), float(np.max(traj_full.east_m))
         if a.size_m is None:
             margin = 8.0 * a.correlation_length_m
-            size = tuple(
-                a.spacing_m * math.ceil((span + margin) / a.spacing_m)
-                for span in (e_hi - e_lo, n_hi - n_lo)
+            size: tuple[float, float] = (
+                a.spacing_m * math.ceil((e_hi - e_lo + margin) / a.spacing_m),
+                a.spacing_m * math.ceil((n_hi - n_lo + margin) / a.spacing_m),
             )
         else:
             size = (a.size_m, a.size_m)
-        lat0, lon0 = latlon_from_local(
+        lat_c, lon_c = latlon_from_local(
             0.5 * (e_lo + e_hi),
             0.5 * (n_lo + n_hi),
             scn.plan.start_lat_deg,
             scn.plan.start_lon_deg,
         )
-        lat0, lon0 = float(lat0), float(lon0)
         survey = a.survey_alt_m if a.survey_alt_m is not None else max(0.0, lowest - 300.0)
         grid = synthetic_grid(
             rng,
@@ -639,13 +638,15 @@ def _anomaly_grid(
             size_m=size,
             spacing_m=a.spacing_m,
             alt_m=survey,
-            origin_lat_deg=lat0,
-            origin_lon_deg=lon0,
+            origin_lat_deg=float(lat_c),
+            origin_lon_deg=float(lon_c),
             dipoles=a.dipoles,
             field_direction_ned=main_dir_ned,
             name=f"{scn.name}-synthetic",
         )
     else:
+        if scn.anomaly_path is None:  # pragma: no cover - scenario_from_dict always sets it
+            raise ScenarioError(f"{scn.name}: anomaly kind 'file' without a resolved path")
         grid = read_grid(scn.anomaly_path)
     grid = grid.with_vector(main_dir_ned)
     if lowest > grid.alt_m:
@@ -685,7 +686,7 @@ def simulate_with_truth(
     n = t.size
     start = pd.Timestamp(scn.start_utc)
     utc = start + pd.to_timedelta(t, unit="s")
-    years = decimal_year(utc.tz_convert(None).to_numpy())
+    years = np.asarray(decimal_year(utc.tz_convert(None).to_numpy()), dtype=float)
     model = FieldModel(scn.field_model)
 
     mf = main_field(traj.lat_deg, traj.lon_deg, traj.alt_m, years, model)

@@ -318,3 +318,28 @@ def test_cli_validate_names_renamed_column(tmp_path):
     assert "mag_y_nT" in res.output and "mag_Y_nt" in res.output
     res = runner.invoke(app, ["validate", str(good)])
     assert res.exit_code == 0
+
+
+def test_file_anomaly_relative_path_constant_grid(tmp_path):
+    """A uniform ΔT map has, at wavenumber zero, the vector ΔT·f along the main field."""
+    from magheading.field.anomaly import AnomalyGrid, write_grid
+
+    east = np.arange(-20_000.0, 20_001.0, 500.0)
+    north = np.arange(-20_000.0, 20_001.0, 500.0)
+    grid = AnomalyGrid(
+        east_m=east,
+        north_m=north,
+        total_nT=np.full((north.size, east.size), 80.0),
+        alt_m=0.0,
+        origin_lat_deg=50.0,
+        origin_lon_deg=20.0,
+        name="uniform",
+    )
+    (tmp_path / "maps").mkdir()
+    write_grid(grid, tmp_path / "maps" / "uniform.nc")
+    text = BASE + '\n[anomaly]\nkind = "file"\npath = "maps/uniform.nc"\n'
+    rec, truth = simulate_with_truth(_write(tmp_path, text))
+    f = truth.main_ned_nT[0] / np.linalg.norm(truth.main_ned_nT[0])
+    np.testing.assert_allclose(truth.anomaly_ned_nT, np.tile(80.0 * f, (len(rec), 1)), atol=0.5)
+    t_main = np.linalg.norm(truth.main_ned_nT, axis=1)
+    np.testing.assert_allclose(rec.column("true_field_nT") - t_main, 80.0, atol=0.5)
