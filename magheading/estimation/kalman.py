@@ -18,6 +18,7 @@ __all__ = ["joseph_update", "ekf_step", "run_sequence", "run_many"]
 #: Linearization modes of :func:`ekf_step`.
 MODE_EKF = 0  # Jacobian at the current estimate (the paper's EKF)
 MODE_ANCHORED = 1  # Jacobian of the parameter blocks at a fixed anchor (first-estimate Jacobians)
+MODE_COVARIANCE = 2  # mean held (it is the anchor), covariance updated with Jacobians at the mean
 
 
 @jit
@@ -28,6 +29,7 @@ def joseph_update(
     H: np.ndarray,
     R: np.ndarray,
     gate: float,
+    update_mean: bool = True,
 ) -> tuple[float, bool]:
     """Kalman update in place, Joseph form ``P ← (I−KH) P (I−KH)ᵀ + K R Kᵀ``.
 
@@ -41,6 +43,8 @@ def joseph_update(
     R : ndarray (m, m)
     gate : float
         Reject the update when the NIS exceeds this (``inf`` disables gating).
+    update_mean : bool
+        False updates the covariance only (the mean is a fixed linearization point).
 
     Returns
     -------
@@ -99,7 +103,8 @@ def joseph_update(
             Kt[i, c] = acc / L[i, i]
     K = Kt.T.copy()
     # state: x += K (L y)·… = K ν
-    x += K @ nu
+    if update_mean:
+        x += K @ nu
     # Joseph form with the structure of (I − KH): A1 = (I−KH)P, P' = A1 − (A1 Hᵀ) Kᵀ + K R Kᵀ
     A1 = P - K @ HP
     A1Ht = A1 @ H.T
@@ -126,6 +131,7 @@ def ekf_step(
     z: np.ndarray,
     pitch: float,
     roll: float,
+    att_jac: np.ndarray,
     rates: np.ndarray,
     dt: float,
     increments: np.ndarray,
@@ -149,7 +155,10 @@ def ekf_step(
     z : ndarray (3,)
         Magnetometer, body axes, nT.  Any NaN skips the update (prediction only).
     pitch, roll : float
-        Attitude reference, rad.
+        Attitude reference, rad (used in the predicted measurement).
+    att_jac : ndarray (2,)
+        Pitch and roll at which the anchored Jacobian is evaluated (a smoothed attitude, so the
+        reference's white noise does not create information in unobservable directions).
     rates : ndarray (3,)
         Heading-rate input and pitch, roll rates, rad/s (interval means).
     dt : float
@@ -169,7 +178,7 @@ def ekf_step(
     gate : float
         NIS gate.
     mode : int
-        ``MODE_EKF`` or ``MODE_ANCHORED``.
+        ``MODE_EKF``, ``MODE_ANCHORED`` or ``MODE_COVARIANCE``.
 
     Returns
     -------
@@ -192,15 +201,19 @@ def ekf_step(
     if mode == MODE_ANCHORED:
         x_lin[HEADING] = x[HEADING]
         h_lin = np.zeros(3)
-        measurement_model(x_lin, pitch, roll, rates[0], rates[1], rates[2], bias_idx, lag_idx,
-                          h_lin, H, J)
+        measurement_model(x_lin, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
+                          lag_idx, h_lin, H, J)
+    elif mode == MODE_COVARIANCE:
+        h_lin = np.zeros(3)
+        measurement_model(x, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
+                          lag_idx, h_lin, H, J)
     R = extra_R.copy()
     for i in range(3):
         R[i, i] += mag_var
         for j in range(3):
             R[i, j] += J[i, 0] * J[j, 0] * att_var[0] + J[i, 1] * J[j, 1] * att_var[1]
     nu = z - h
-    nis, gated = joseph_update(x, P, nu, H, R, gate)
+    nis, gated = joseph_update(x, P, nu, H, R, gate, mode != MODE_COVARIANCE)
     x[HEADING] = np.arctan2(np.sin(x[HEADING]), np.cos(x[HEADING]))
     return nis, gated
 
@@ -213,6 +226,7 @@ def run_sequence(
     z: np.ndarray,
     pitch: np.ndarray,
     roll: np.ndarray,
+    att_jac: np.ndarray,
     rates: np.ndarray,
     dt: np.ndarray,
     increments: np.ndarray,
@@ -231,14 +245,15 @@ def run_sequence(
 ) -> None:
     """Run :func:`ekf_step` over a whole sequence (N samples), writing outputs per sample.
 
-    ``z`` (N, 3), ``pitch``/``roll``/``dt`` (N,), ``rates``/``increments`` (N, 3); outputs
+    ``z`` (N, 3), ``pitch``/``roll``/``dt`` (N,), ``att_jac`` (N, 2), ``rates``/``increments``
+    (N, 3); outputs
     ``out_x``/``out_sigma`` (N, n), ``out_nis`` (N,), ``out_gated`` (N,) bool.
     ``x``, ``P`` and ``x_lin`` end as the final values.
     """
     N = z.shape[0]
     n = x.shape[0]
     for k in range(N):
-        nis, gated = ekf_step(x, P, x_lin, z[k], pitch[k], roll[k], rates[k], dt[k],
+        nis, gated = ekf_step(x, P, x_lin, z[k], pitch[k], roll[k], att_jac[k], rates[k], dt[k],
                               increments[k], q_rate, mag_var, att_var, extra_R, bias_idx,
                               lag_idx, gate, mode)
         out_nis[k] = nis
@@ -278,7 +293,8 @@ def run_many(
         inc = np.zeros(3)
         extra = np.zeros((3, 3))
         for k in range(N):
-            ekf_step(x, P, x_lin, Z[b, k], pitch[b, k], roll[b, k], rates[b, k], dt[b, k], inc,
+            att = np.array([pitch[b, k], roll[b, k]])
+            ekf_step(x, P, x_lin, Z[b, k], pitch[b, k], roll[b, k], att, rates[b, k], dt[b, k], inc,
                      q_rate, mag_var, att_var, extra, -1, -1, gate, MODE_EKF)
             out_heading[b, k] = x[0]
             out_heading_sigma[b, k] = np.sqrt(max(P[0, 0], 0.0))

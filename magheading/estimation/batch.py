@@ -1,0 +1,218 @@
+"""Batch maximum-a-posteriori fit of the static Poisson problem over a window (Gauss–Newton).
+
+Over a short window the coefficients are constant and the heading is ``ψ₀`` plus the integrated
+rate input, so the 15 (or 16 with the rate bias) parameters at the window start can be fitted by
+regularized Gauss–Newton with all residuals linearized at the *same* point.  That makes the
+posterior information honest in the weakly observable directions (the EKF linearized at moving
+estimates is not), and it is the start of the default :class:`~.ekf.FilterKind.ANCHORED`
+estimator.  The same fit over a whole flight is the ``batch`` baseline (full 3×3 + hard iron).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..frames import wrap_angle
+from ._jit import jit
+from .layout import FIELD, HEADING, INCLINATION
+from .models import measurement_model
+
+__all__ = ["BatchFit", "fit_window", "cumulative_offsets"]
+
+
+@jit
+def normal_equations(
+    theta: np.ndarray,
+    z: np.ndarray,
+    pitch: np.ndarray,
+    roll: np.ndarray,
+    att_jac: np.ndarray,
+    rates: np.ndarray,
+    cum: np.ndarray,
+    tk: np.ndarray,
+    mag_var: float,
+    att_var: np.ndarray,
+    bias_idx: int,
+    lag_idx: int,
+) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """Information matrix, gradient and cost of the window residuals at ``theta``.
+
+    ``cum`` (N, 3): cumulative known heading/inclination/field offsets from the window start;
+    ``tk`` (N,): time since the window start (for the rate-bias column); ``att_jac`` (N, 2):
+    smoothed attitude for the Jacobian (the residuals use ``pitch``, ``roll``).  Samples with a NaN
+    measurement are skipped.  Returns ``(Λ, g, cost, n_used)`` with ``Λ = Σ HᵀR⁻¹H``,
+    ``g = Σ HᵀR⁻¹(z − h)``, ``cost = Σ (z − h)ᵀR⁻¹(z − h)``.
+    """
+    n = theta.shape[0]
+    lam = np.zeros((n, n))
+    g = np.zeros(n)
+    cost = 0.0
+    used = 0
+    h = np.zeros(3)
+    H = np.zeros((3, n))
+    J = np.zeros((3, 2))
+    H2 = np.zeros((3, n))
+    J2 = np.zeros((3, 2))
+    xk = theta.copy()
+    for k in range(z.shape[0]):
+        if not (np.isfinite(z[k, 0]) and np.isfinite(z[k, 1]) and np.isfinite(z[k, 2])):
+            continue
+        for i in range(n):
+            xk[i] = theta[i]
+        xk[HEADING] += cum[k, 0]
+        if bias_idx >= 0:
+            xk[HEADING] -= theta[bias_idx] * tk[k]
+        xk[INCLINATION] += cum[k, 1]
+        xk[FIELD] += cum[k, 2]
+        measurement_model(xk, att_jac[k, 0], att_jac[k, 1], rates[k, 0], rates[k, 1],
+                          rates[k, 2], bias_idx, lag_idx, h, H, J)
+        measurement_model(xk, pitch[k], roll[k], rates[k, 0], rates[k, 1], rates[k, 2],
+                          bias_idx, lag_idx, h, H2, J2)
+        if bias_idx >= 0:
+            for i in range(3):
+                H[i, bias_idx] -= tk[k] * H[i, HEADING]
+        R = np.zeros((3, 3))
+        for i in range(3):
+            R[i, i] += mag_var
+            for j in range(3):
+                R[i, j] += J[i, 0] * J[j, 0] * att_var[0] + J[i, 1] * J[j, 1] * att_var[1]
+        W = np.linalg.inv(R)
+        e = z[k] - h
+        WH = W @ H
+        lam += H.T @ WH
+        g += WH.T @ e
+        cost += e @ (W @ e)
+        used += 1
+    return lam, g, cost, used
+
+
+def cumulative_offsets(
+    rates: np.ndarray, dt: np.ndarray, increments: np.ndarray, start: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Known offsets of heading, inclination and field from sample ``start`` onwards.
+
+    Returns ``(cum (N−start, 3), tk (N−start,))``; ``cum[0] = 0``.
+    """
+    step = increments[start:].copy()
+    step[:, 0] += rates[start:, 0] * dt[start:]
+    step[0] = 0.0
+    cum = np.cumsum(step, axis=0)
+    tk = np.cumsum(np.r_[0.0, dt[start + 1 :]])
+    return cum, tk
+
+
+@dataclass(frozen=True)
+class BatchFit:
+    """Result of :func:`fit_window`.
+
+    Attributes
+    ----------
+    theta : ndarray (n,)
+        MAP estimate at the window start.
+    covariance : ndarray (n, n)
+        Posterior covariance (inverse of prior + data information at ``theta``).
+    cost : float
+        Final data cost (sum of whitened squared residuals).
+    prior_cost : float
+        Final prior penalty.
+    n_used : int
+        Measurements used.
+    iterations : int
+    """
+
+    theta: np.ndarray
+    covariance: np.ndarray
+    cost: float
+    prior_cost: float
+    n_used: int
+    iterations: int
+
+
+def fit_window(
+    theta0: np.ndarray,
+    P0: np.ndarray,
+    z: np.ndarray,
+    pitch: np.ndarray,
+    roll: np.ndarray,
+    att_jac: np.ndarray,
+    rates: np.ndarray,
+    cum: np.ndarray,
+    tk: np.ndarray,
+    mag_var: float,
+    att_var: np.ndarray,
+    bias_idx: int = -1,
+    lag_idx: int = -1,
+    heading_offsets_rad: np.ndarray | None = None,
+    max_iterations: int = 20,
+) -> BatchFit:
+    """Regularized Gauss–Newton (Levenberg–Marquardt damped) MAP fit, multi-start in heading.
+
+    Parameters
+    ----------
+    theta0 : ndarray (n,)
+        Prior mean at the window start.
+    P0 : ndarray (n, n)
+        Prior covariance; states with zero prior variance are held fixed.
+    z, pitch, roll, att_jac, rates, cum, tk
+        Window data (see :func:`normal_equations`).
+    heading_offsets_rad : ndarray | None
+        Start points of the heading relative to ``theta0`` (default: 0, ±15°, ±30°, ±45°, ±60°),
+        a guard against the local minima of the heading.
+    """
+    n = theta0.size
+    free = np.flatnonzero(np.diag(P0) > 0)
+    P0f = P0[np.ix_(free, free)]
+    info0 = np.linalg.inv(P0f)
+    if heading_offsets_rad is None:
+        heading_offsets_rad = np.radians([0.0, 15, -15, 30, -30, 45, -45, 60, -60])
+
+    def prior_pen(th: np.ndarray) -> float:
+        d = (th - theta0)[free]
+        d[free == HEADING] = wrap_angle(d[free == HEADING])
+        return float(d @ info0 @ d)
+
+    best: BatchFit | None = None
+    for off in heading_offsets_rad:
+        th = theta0.copy()
+        th[HEADING] = wrap_angle(th[HEADING] + off)
+        lam, g, cost, used = normal_equations(th, z, pitch, roll, att_jac, rates, cum, tk, mag_var,
+                                              att_var, bias_idx, lag_idx)
+        total = cost + prior_pen(th)
+        mu = 1e-3
+        it = 0
+        for it in range(1, max_iterations + 1):
+            d0 = (th - theta0)[free]
+            d0[free == HEADING] = wrap_angle(d0[free == HEADING])
+            A = lam[np.ix_(free, free)] + info0
+            b = g[free] - info0 @ d0
+            scale = np.sqrt(np.diag(A))
+            An = A / np.outer(scale, scale)
+            accepted = False
+            for _ in range(10):
+                step = np.linalg.solve(An + mu * np.eye(free.size), b / scale) / scale
+                cand = th.copy()
+                cand[free] += step
+                cand[HEADING] = wrap_angle(cand[HEADING])
+                lam_c, g_c, cost_c, used_c = normal_equations(
+                    cand, z, pitch, roll, att_jac, rates, cum, tk, mag_var, att_var, bias_idx, lag_idx)
+                total_c = cost_c + prior_pen(cand)
+                if total_c <= total:
+                    accepted = True
+                    rel = (total - total_c) / max(total, 1.0)
+                    th, lam, g, cost, used, total = cand, lam_c, g_c, cost_c, used_c, total_c
+                    mu = max(mu / 10.0, 1e-9)
+                    break
+                mu *= 10.0
+            if not accepted or rel < 1e-10:
+                break
+        A = lam[np.ix_(free, free)] + info0
+        cov = np.zeros((n, n))
+        cov[np.ix_(free, free)] = np.linalg.inv(A)
+        cov = 0.5 * (cov + cov.T)
+        fit = BatchFit(th, cov, float(cost), prior_pen(th), int(used), it)
+        if best is None or fit.cost + fit.prior_cost < best.cost + best.prior_cost:
+            best = fit
+    assert best is not None
+    return best
