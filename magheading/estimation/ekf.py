@@ -55,7 +55,11 @@ class FilterConfig:
     """Tuning of the heading filters (documented defaults; degrees/nT at this boundary).
 
     Priors (1σ): heading 20°, inclination 0.5°, field 300 nT, induced coefficients 0.1,
-    permanent field 5000 nT — the values of SPEC §3.  Random walks are intensities per √s.
+    permanent field 5000 nT — the values of SPEC §3.  Random walks are intensities per √s; the
+    inclination and field walks (0.002°/√s, 1 nT/√s) cover an unmapped crustal anomaly crossed
+    at 60 m/s.  Innovations beyond the ``gate_probability`` χ²(3) quantile are rejected, but
+    never more than ``max_consecutive_gated`` in a row (then the update is taken: a persistent
+    disagreement is the model's problem, not an outlier).
     """
 
     kind: FilterKind = FilterKind.ANCHORED
@@ -66,14 +70,15 @@ class FilterConfig:
     permanent_sigma0_nT: float = 5000.0
     induced_prior: tuple[float, ...] = (0.0,) * 9
     permanent_prior_nT: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    heading_rw_deg_rts: float = 0.005
-    inclination_rw_deg_rts: float = 0.0005
-    field_rw_nT_rts: float = 0.05
+    heading_rw_deg_rts: float = 0.02
+    inclination_rw_deg_rts: float = 0.002
+    field_rw_nT_rts: float = 1.0
     induced_rw_rts: float = 1e-6
     permanent_rw_nT_rts: float = 0.05
     mag_noise_nT: float = 10.0
     attitude_noise_deg: float = 0.05
     gate_probability: float = 0.99999
+    max_consecutive_gated: int = 20
     fix_field: bool = False
     fix_inclination: bool = False
     yaw_rate_bias: bool = False
@@ -294,6 +299,7 @@ class HeadingFilter:
         self._elapsed = 0.0
         self._att_hist: list[tuple[float, float]] = []
         self._m_att: int | None = None
+        self._gated_run = 0
 
     def step(
         self,
@@ -316,10 +322,15 @@ class HeadingFilter:
         del self._att_hist[:-m]
         hist = np.array(self._att_hist[::-1])
         att_jac = _endpoint_weights(hist.shape[0]) @ hist
+        gate = self._gate if self._gated_run < self.config.max_consecutive_gated else np.inf
         nis, gated = ekf_step(st.x, st.P, st.x_lin, z, float(pitch_rad), float(roll_rad), att_jac,
-                              rates, float(dt_s), inc, self._q, self.config.mag_noise_nT**2, self._att,
-                              self._extra, self.layout.bias_index, self.layout.lag_index,
-                              self._gate, st.mode)
+                              rates, float(dt_s), inc, self._q, self.config.mag_noise_nT**2,
+                              self._att, self._extra, self.layout.bias_index,
+                              self.layout.lag_index, gate, st.mode)
+        if gated and np.isfinite(nis):
+            self._gated_run += 1
+        elif not gated:
+            self._gated_run = 0
         st.n_steps += 1
         st.n_gated += int(gated)
         if self.config.kind is FilterKind.ANCHORED and st.mode == MODE_EKF:
@@ -421,7 +432,7 @@ def run_filter(inputs: FilterInputs, config: FilterConfig | None = None) -> Filt
     x, P, x_lin = x0.copy(), P0.copy(), x0.copy()
     if config.kind is FilterKind.EKF:
         run_sequence(x, P, x_lin, z, pitch, roll, att_jac, rates, dt, inc, *args_common, MODE_EKF,
-                     out_x, out_s, out_nis, out_g)
+                     out_x, out_s, out_nis, out_g, config.max_consecutive_gated)
         state = FilterState(x, P, x_lin, MODE_EKF, N, int(out_g.sum()))
         return FilterResult(lay, out_x, out_s, out_nis, out_g, warm, state, tuple(notes))
 
@@ -431,7 +442,8 @@ def run_filter(inputs: FilterInputs, config: FilterConfig | None = None) -> Filt
     # start window: plain EKF (causal outputs)
     sl = slice(0, w_end + 1)
     run_sequence(x, P, x_lin, z[sl], pitch[sl], roll[sl], att_jac[sl], rates[sl], dt[sl], inc[sl],
-                 *args_common, MODE_EKF, out_x[sl], out_s[sl], out_nis[sl], out_g[sl])
+                 *args_common, MODE_EKF, out_x[sl], out_s[sl], out_nis[sl], out_g[sl],
+                 config.max_consecutive_gated)
     warm[sl] = True
     if w_end < N - 1:
         dtw = dt[sl].copy()
@@ -442,7 +454,7 @@ def run_filter(inputs: FilterInputs, config: FilterConfig | None = None) -> Filt
         rest = slice(w_end + 1, N)
         run_sequence(x, P, x_lin, z[rest], pitch[rest], roll[rest], att_jac[rest], rates[rest],
                      dt[rest], inc[rest], *args_common, MODE_ANCHORED, out_x[rest], out_s[rest],
-                     out_nis[rest], out_g[rest])
+                     out_nis[rest], out_g[rest], config.max_consecutive_gated)
         mode = MODE_ANCHORED
     else:
         notes.append("log shorter than the start window: plain EKF output only")

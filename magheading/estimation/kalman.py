@@ -242,20 +242,28 @@ def run_sequence(
     out_sigma: np.ndarray,
     out_nis: np.ndarray,
     out_gated: np.ndarray,
+    max_consecutive_gated: int = 1 << 30,
 ) -> None:
     """Run :func:`ekf_step` over a whole sequence (N samples), writing outputs per sample.
 
     ``z`` (N, 3), ``pitch``/``roll``/``dt`` (N,), ``att_jac`` (N, 2), ``rates``/``increments``
     (N, 3); outputs
     ``out_x``/``out_sigma`` (N, n), ``out_nis`` (N,), ``out_gated`` (N,) bool.
-    ``x``, ``P`` and ``x_lin`` end as the final values.
+    ``x``, ``P`` and ``x_lin`` end as the final values.  After ``max_consecutive_gated`` gated
+    samples in a row the next update is taken whatever its NIS.
     """
     N = z.shape[0]
     n = x.shape[0]
+    run = 0
     for k in range(N):
+        g = gate if run < max_consecutive_gated else np.inf
         nis, gated = ekf_step(x, P, x_lin, z[k], pitch[k], roll[k], att_jac[k], rates[k], dt[k],
                               increments[k], q_rate, mag_var, att_var, extra_R, bias_idx,
-                              lag_idx, gate, mode)
+                              lag_idx, g, mode)
+        if gated and np.isfinite(nis):
+            run += 1
+        elif not gated:
+            run = 0
         out_nis[k] = nis
         out_gated[k] = gated
         for i in range(n):

@@ -1,0 +1,285 @@
+"""Public estimation API: record in, estimate table out (the output contract of issue 3).
+
+Output columns (one row per input sample, same order): ``time_s``, ``heading_mag_deg``,
+``heading_mag_sigma_deg``, ``heading_deg`` (true = magnetic + declination), ``declination_deg``,
+``inclination_deg``, ``inclination_sigma_deg``, ``field_nT``, ``field_sigma_nT``, ``a`` … ``k``,
+``P_nT``, ``Q_nT``, ``R_nT``, each coefficient with a ``_sigma`` column, ``nis``, ``gated``,
+``warmup`` (inside the start window), and with the optional states ``yaw_rate_bias_dps``,
+``lag_s`` (+ sigmas) and ``ins_heading_corrected_deg`` (the INS heading corrected by the filter).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ..frames import tilt_compensated_heading, wrap_angle, wrap_deg_360
+from ..record import COEFF_NAMES, FlightRecord
+from .ekf import FilterConfig, FilterKind, FilterResult, run_filter
+from .inputs import FilterInputs, SiteOverride, prepare_inputs
+from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
+
+__all__ = [
+    "EstimatorKind",
+    "EstimateOptions",
+    "EstimateOutput",
+    "estimate",
+    "estimate_frame",
+    "OUTPUT_COLUMNS",
+]
+
+_COEFF_COLS = (*COEFF_NAMES, "P_nT", "Q_nT", "R_nT")
+OUTPUT_COLUMNS: tuple[str, ...] = (
+    "time_s",
+    "heading_mag_deg",
+    "heading_mag_sigma_deg",
+    "heading_deg",
+    "declination_deg",
+    "inclination_deg",
+    "inclination_sigma_deg",
+    "field_nT",
+    "field_sigma_nT",
+    *_COEFF_COLS,
+    *(f"{c}_sigma" for c in _COEFF_COLS),
+    "nis",
+    "gated",
+)
+
+
+class EstimatorKind(str, enum.Enum):
+    """Estimators selectable with ``--filter``."""
+
+    ANCHORED = "anchored"  # default: consistent, batch-started first-estimate-Jacobian filter
+    EKF = "ekf"  # the paper's EKF
+    SWING = "swing"  # fixed deviation A–E from a ground compass swing (traditional)
+    BATCH = "batch"  # fixed full 3×3 + hard-iron batch least-squares fit (autopilot style)
+
+
+@dataclass(frozen=True)
+class EstimateOptions:
+    """What to run and how (see :class:`FilterConfig` for the filter tuning)."""
+
+    kind: EstimatorKind = EstimatorKind.ANCHORED
+    config: FilterConfig = field(default_factory=FilterConfig)
+    site: SiteOverride = field(default_factory=SiteOverride)
+    field_model: str = "auto"
+    anomaly: Any = None
+    axis_map: str | None = None
+    swing: pd.DataFrame | None = None  # columns heading_mag_deg, compass_deg (swing baseline)
+    swing_noise_deg: float = 0.1
+
+
+@dataclass(frozen=True)
+class EstimateOutput:
+    """Result of :func:`estimate`: the output table and a summary dictionary."""
+
+    frame: pd.DataFrame
+    summary: dict[str, Any]
+    inputs: FilterInputs
+    result: FilterResult | None = None
+
+
+def estimate_frame(
+    inputs: FilterInputs, layout: StateLayout, x: np.ndarray, sigma: np.ndarray,
+    nis: np.ndarray, gated: np.ndarray, warmup: np.ndarray,
+) -> pd.DataFrame:
+    """Build the output table from state estimates ``x`` and σ, both (N, n)."""
+    dec = inputs.prior.declination_rad
+    cols: dict[str, Any] = {"time_s": inputs.time_s}
+    psi = x[:, HEADING]
+    cols["heading_mag_deg"] = wrap_deg_360(np.degrees(psi))
+    cols["heading_mag_sigma_deg"] = np.degrees(sigma[:, HEADING])
+    cols["heading_deg"] = wrap_deg_360(np.degrees(psi + dec))
+    cols["declination_deg"] = np.degrees(dec)
+    cols["inclination_deg"] = np.degrees(x[:, INCLINATION])
+    cols["inclination_sigma_deg"] = np.degrees(sigma[:, INCLINATION])
+    cols["field_nT"] = x[:, FIELD]
+    cols["field_sigma_nT"] = sigma[:, FIELD]
+    coef = np.column_stack([x[:, INDUCED], x[:, PERMANENT]])
+    coef_s = np.column_stack([sigma[:, INDUCED], sigma[:, PERMANENT]])
+    for i, c in enumerate(_COEFF_COLS):
+        cols[c] = coef[:, i]
+    for i, c in enumerate(_COEFF_COLS):
+        cols[f"{c}_sigma"] = coef_s[:, i]
+    cols["nis"] = nis
+    cols["gated"] = gated.astype(bool)
+    cols["warmup"] = warmup.astype(bool)
+    if layout.yaw_rate_bias:
+        b = layout.bias_index
+        cols["yaw_rate_bias_dps"] = np.degrees(x[:, b])
+        cols["yaw_rate_bias_dps_sigma"] = np.degrees(sigma[:, b])
+    if layout.lag:
+        j = layout.lag_index
+        cols["lag_s"] = x[:, j]
+        cols["lag_s_sigma"] = sigma[:, j]
+    if inputs.ins_yaw_rad is not None:
+        # the INS heading error is ins_yaw − true heading; the corrected INS heading removes it
+        cols["ins_heading_corrected_deg"] = cols["heading_deg"].copy()
+        cols["ins_heading_error_deg"] = np.degrees(wrap_angle(inputs.ins_yaw_rad - (psi + dec)))
+    return pd.DataFrame(cols)
+
+
+def _heading_sigma_from_noise(inputs: FilterInputs, config: FilterConfig) -> np.ndarray:
+    """σ of a compass heading from fluxgate and attitude noise alone (rad), per sample."""
+    inc = inputs.prior.inclination_rad
+    h = inputs.prior.total_nT * np.cos(inc)
+    var = (config.mag_noise_nT / h) ** 2 + (np.tan(inc) * np.radians(config.attitude_noise_deg)) ** 2
+    return np.sqrt(var)
+
+
+def _fixed_coefficient_frame(
+    inputs: FilterInputs, config: FilterConfig, A: np.ndarray, p: np.ndarray,
+    heading: np.ndarray, heading_sigma: np.ndarray, coef_sigma: np.ndarray,
+) -> pd.DataFrame:
+    lay = StateLayout()
+    n = len(inputs)
+    x = np.zeros((n, lay.size))
+    s = np.zeros((n, lay.size))
+    x[:, HEADING] = heading
+    s[:, HEADING] = heading_sigma
+    x[:, INCLINATION] = inputs.prior.inclination_rad
+    x[:, FIELD] = inputs.prior.total_nT
+    s[:, INCLINATION] = np.radians(config.inclination_sigma0_deg)
+    s[:, FIELD] = config.field_sigma0_nT
+    x[:, INDUCED] = A.ravel()
+    x[:, PERMANENT] = p
+    s[:, 3:15] = coef_sigma
+    nan = np.full(n, np.nan)
+    gated = ~np.all(np.isfinite(inputs.mag_nT), axis=1)
+    return estimate_frame(inputs, lay, x, s, nan, gated, np.zeros(n, bool))
+
+
+def _compensated_heading(inputs: FilterInputs, A: np.ndarray, p: np.ndarray) -> np.ndarray:
+    corrected = np.linalg.solve(np.eye(3) + A, (inputs.mag_nT - p).T).T
+    return tilt_compensated_heading(corrected, inputs.pitch_rad, inputs.roll_rad)
+
+
+def _run_batch(inputs: FilterInputs, config: FilterConfig) -> pd.DataFrame:
+    """Batch full 3×3 + hard-iron fit over the whole log, applied as fixed coefficients."""
+    from .batch import cumulative_offsets, fit_window
+    from .ekf import initial_state, smoothed_attitude
+
+    x0, P0 = initial_state(inputs, replace(config, yaw_rate_bias=False, lag=False))
+    n = len(inputs)
+    step = max(1, n // 3000)
+    idx = np.arange(0, n, step)
+    cum_all, tk_all = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
+    dt_med = float(np.median(inputs.dt_s[1:])) if n > 1 else 0.0
+    att_jac = smoothed_attitude(inputs.pitch_rad, inputs.roll_rad,
+                                config.jacobian_attitude_samples(dt_med))
+    fit = fit_window(x0, P0, inputs.mag_nT[idx], inputs.pitch_rad[idx], inputs.roll_rad[idx],
+                     np.ascontiguousarray(att_jac[idx]), inputs.rates_rad_s[idx], cum_all[idx],
+                     tk_all[idx], config.mag_noise_nT**2 * step, config.att_var * step)
+    A = fit.theta[INDUCED].reshape(3, 3)
+    p = fit.theta[PERMANENT]
+    heading = _compensated_heading(inputs, A, p)
+    sig = _heading_sigma_from_noise(inputs, config)
+    coef_sigma = np.sqrt(np.diag(fit.covariance)[3:15])
+    return _fixed_coefficient_frame(inputs, config, A, p, heading, sig, coef_sigma)
+
+
+def simulate_ground_swing(
+    record: FlightRecord, rng: np.random.Generator, noise_deg: float = 0.1, headings: int = 8
+) -> pd.DataFrame:
+    """A ground compass swing with the record's true coefficients at its first sample.
+
+    Level, at ``headings`` equally spaced magnetic headings; the compass reads the
+    tilt-compensated heading of the distorted field plus white noise ``noise_deg``.
+    """
+    from ..frames import body_field
+
+    A, p = record.true_coefficients()
+    inc = np.radians(record.column("true_inclination_deg")[0])
+    tot = record.column("true_field_nT")[0]
+    psi = np.radians(np.arange(headings) * 360.0 / headings)
+    H = body_field(psi, 0.0, 0.0, tot, inc)
+    r = H @ (np.eye(3) + A[0]).T + p[0]
+    comp = tilt_compensated_heading(r, 0.0, 0.0) + np.radians(noise_deg) * rng.standard_normal(
+        headings)
+    return pd.DataFrame({"heading_mag_deg": np.degrees(psi),
+                         "compass_deg": wrap_deg_360(np.degrees(comp))})
+
+
+def _run_swing(inputs: FilterInputs, config: FilterConfig, swing: pd.DataFrame) -> pd.DataFrame:
+    """Traditional compass: raw tilt-compensated heading corrected by the swing's A–E curve."""
+    from ..deviation import deviation_curve_exact, fit_deviation_from_swing
+
+    missing = {"heading_mag_deg", "compass_deg"} - set(swing.columns)
+    if missing:
+        raise ValueError(f"swing table lacks column(s) {sorted(missing)}")
+    coeffs = fit_deviation_from_swing(np.radians(swing["heading_mag_deg"].to_numpy(float)),
+                                      np.radians(swing["compass_deg"].to_numpy(float)))
+    compass = tilt_compensated_heading(inputs.mag_nT, inputs.pitch_rad, inputs.roll_rad)
+    # δ = ψ_m − ψ_c is a function of ψ_m: fixed-point iteration ψ_m = ψ_c + δ(ψ_m)
+    psi = compass.copy()
+    for _ in range(4):
+        psi = wrap_angle(compass + deviation_curve_exact(coeffs, psi))
+    sig = np.hypot(_heading_sigma_from_noise(inputs, config), np.radians(0.1))
+    n = len(inputs)
+    nan = np.full(12, np.nan)
+    frame = _fixed_coefficient_frame(inputs, config, np.zeros((3, 3)), np.zeros(3), psi, sig,
+                                     nan)
+    for c in _COEFF_COLS:
+        frame[c] = np.nan
+    frame.attrs["deviation_deg"] = {k: float(v) for k, v in zip(
+        "ABCDE", np.degrees(coeffs.as_array()), strict=True)}
+    del n
+    return frame
+
+
+def estimate(record: FlightRecord, options: EstimateOptions | None = None) -> EstimateOutput:
+    """Estimate heading (and the carrier field, inclination, field modulus) over a record.
+
+    Parameters
+    ----------
+    record : FlightRecord
+    options : EstimateOptions, optional
+
+    Returns
+    -------
+    EstimateOutput
+        ``frame`` follows the output contract (module docstring); ``summary`` has counts and
+        final values.
+    """
+    opt = options or EstimateOptions()
+    inputs = prepare_inputs(record, site=opt.site, field_model=opt.field_model,
+                            anomaly=opt.anomaly, axis_map=opt.axis_map)
+    result: FilterResult | None = None
+    if opt.kind in (EstimatorKind.ANCHORED, EstimatorKind.EKF):
+        kind = FilterKind.ANCHORED if opt.kind is EstimatorKind.ANCHORED else FilterKind.EKF
+        cfg = replace(opt.config, kind=kind)
+        result = run_filter(inputs, cfg)
+        frame = estimate_frame(inputs, cfg.layout, result.x, result.sigma, result.nis,
+                               result.gated, result.warmup)
+    elif opt.kind is EstimatorKind.BATCH:
+        frame = _run_batch(inputs, opt.config)
+    elif opt.kind is EstimatorKind.SWING:
+        swing = opt.swing
+        if swing is None:
+            if not record.has_truth:
+                raise ValueError("the swing baseline needs a compass swing table (--swing FILE "
+                                 "with columns heading_mag_deg, compass_deg)")
+            swing = simulate_ground_swing(record, np.random.default_rng(0), opt.swing_noise_deg)
+        frame = _run_swing(inputs, opt.config, swing)
+    else:  # pragma: no cover
+        raise ValueError(f"unknown estimator {opt.kind}")
+    last = frame.iloc[-1]
+    summary: dict[str, Any] = {
+        "estimator": opt.kind.value,
+        "samples": int(len(frame)),
+        "duration_s": float(inputs.time_s[-1] - inputs.time_s[0]),
+        "gated": int(frame["gated"].sum()),
+        "field_model": inputs.prior.model,
+        "final_heading_mag_deg": float(last["heading_mag_deg"]),
+        "final_heading_mag_sigma_deg": float(last["heading_mag_sigma_deg"]),
+        "final_inclination_deg": float(last["inclination_deg"]),
+        "final_field_nT": float(last["field_nT"]),
+        "notes": list(inputs.notes) + (list(result.notes) if result else []),
+    }
+    if "nis" in frame and np.isfinite(frame["nis"]).any():
+        summary["mean_nis"] = float(np.nanmean(frame["nis"][~frame["gated"]]))
+    return EstimateOutput(frame, summary, inputs, result)
