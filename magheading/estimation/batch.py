@@ -88,6 +88,76 @@ def normal_equations(
     return lam, g, cost, used
 
 
+@jit
+def whitened_residuals(
+    theta: np.ndarray,
+    z: np.ndarray,
+    pitch: np.ndarray,
+    roll: np.ndarray,
+    att_jac: np.ndarray,
+    rates: np.ndarray,
+    cum: np.ndarray,
+    tk: np.ndarray,
+    mag_var: float,
+    att_var: np.ndarray,
+    bias_idx: int,
+    lag_idx: int,
+    res: np.ndarray,
+    jac: np.ndarray,
+) -> None:
+    """Whitened residuals ``L⁻¹(z − h)`` (3N,) and their Jacobian ``−L⁻¹H`` (3N, n), in place.
+
+    Same model as :func:`normal_equations` (``R = L Lᵀ``); rows of NaN samples are zero.
+    """
+    n = theta.shape[0]
+    h = np.zeros(3)
+    H = np.zeros((3, n))
+    J = np.zeros((3, 2))
+    H2 = np.zeros((3, n))
+    J2 = np.zeros((3, 2))
+    xk = theta.copy()
+    for k in range(z.shape[0]):
+        r0 = 3 * k
+        if not (np.isfinite(z[k, 0]) and np.isfinite(z[k, 1]) and np.isfinite(z[k, 2])):
+            for i in range(3):
+                res[r0 + i] = 0.0
+                for j in range(n):
+                    jac[r0 + i, j] = 0.0
+            continue
+        for i in range(n):
+            xk[i] = theta[i]
+        xk[HEADING] += cum[k, 0]
+        if bias_idx >= 0:
+            xk[HEADING] -= theta[bias_idx] * tk[k]
+        xk[INCLINATION] += cum[k, 1]
+        xk[FIELD] += cum[k, 2]
+        measurement_model(xk, att_jac[k, 0], att_jac[k, 1], rates[k, 0], rates[k, 1],
+                          rates[k, 2], bias_idx, lag_idx, h, H, J)
+        measurement_model(xk, pitch[k], roll[k], rates[k, 0], rates[k, 1], rates[k, 2],
+                          bias_idx, lag_idx, h, H2, J2)
+        if bias_idx >= 0:
+            for i in range(3):
+                H[i, bias_idx] -= tk[k] * H[i, HEADING]
+        R = np.zeros((3, 3))
+        for i in range(3):
+            R[i, i] += mag_var
+            for j in range(3):
+                R[i, j] += J[i, 0] * J[j, 0] * att_var[0] + J[i, 1] * J[j, 1] * att_var[1]
+        L = np.linalg.cholesky(R)
+        e = z[k] - h
+        # forward substitution L y = e and L Y = H
+        for i in range(3):
+            acc = e[i]
+            for m in range(i):
+                acc -= L[i, m] * res[r0 + m]
+            res[r0 + i] = acc / L[i, i]
+            for j in range(n):
+                acc = H[i, j]
+                for m in range(i):
+                    acc -= L[i, m] * (-jac[r0 + m, j])
+                jac[r0 + i, j] = -acc / L[i, i]
+
+
 def cumulative_offsets(
     rates: np.ndarray, dt: np.ndarray, increments: np.ndarray, start: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -145,9 +215,9 @@ def fit_window(
     bias_idx: int = -1,
     lag_idx: int = -1,
     heading_offsets_rad: np.ndarray | None = None,
-    max_iterations: int = 20,
+    max_iterations: int = 40,
 ) -> BatchFit:
-    """Regularized Gauss–Newton (Levenberg–Marquardt damped) MAP fit, multi-start in heading.
+    """Regularized nonlinear least-squares MAP fit (scipy's trust-region solver), multi-start.
 
     Parameters
     ----------
@@ -161,57 +231,60 @@ def fit_window(
         Start points of the heading relative to ``theta0`` (default: 0, ±15°, ±30°, ±45°, ±60°),
         a guard against the local minima of the heading.
     """
+    from scipy.optimize import least_squares
+
     n = theta0.size
     free = np.flatnonzero(np.diag(P0) > 0)
     P0f = P0[np.ix_(free, free)]
-    info0 = np.linalg.inv(P0f)
+    Lp_inv = np.linalg.inv(np.linalg.cholesky(P0f))
+    info0 = Lp_inv.T @ Lp_inv
     if heading_offsets_rad is None:
         heading_offsets_rad = np.radians([0.0, 15, -15, 30, -30, 45, -45, 60, -60])
+    N = z.shape[0]
+    res = np.zeros(3 * N)
+    jac = np.zeros((3 * N, n))
+    hcol = int(np.flatnonzero(free == HEADING)[0]) if HEADING in free else -1
 
-    def prior_pen(th: np.ndarray) -> float:
-        d = (th - theta0)[free]
-        d[free == HEADING] = wrap_angle(d[free == HEADING])
-        return float(d @ info0 @ d)
+    def full(v: np.ndarray) -> np.ndarray:
+        th = theta0.copy()
+        th[free] = v
+        return th
 
+    def prior_dev(v: np.ndarray) -> np.ndarray:
+        d = v - theta0[free]
+        if hcol >= 0:
+            d[hcol] = wrap_angle(d[hcol])
+        return d
+
+    def fun(v: np.ndarray) -> np.ndarray:
+        whitened_residuals(full(v), z, pitch, roll, att_jac, rates, cum, tk, mag_var, att_var,
+                           bias_idx, lag_idx, res, jac)
+        return np.concatenate([res, Lp_inv @ prior_dev(v)])
+
+    def jacf(v: np.ndarray) -> np.ndarray:
+        whitened_residuals(full(v), z, pitch, roll, att_jac, rates, cum, tk, mag_var, att_var,
+                           bias_idx, lag_idx, res, jac)
+        return np.vstack([jac[:, free], Lp_inv])
+
+    scale = np.sqrt(np.diag(P0f))
     best: BatchFit | None = None
     for off in heading_offsets_rad:
-        th = theta0.copy()
-        th[HEADING] = wrap_angle(th[HEADING] + off)
-        lam, g, cost, used = normal_equations(th, z, pitch, roll, att_jac, rates, cum, tk, mag_var,
-                                              att_var, bias_idx, lag_idx)
-        total = cost + prior_pen(th)
-        mu = 1e-3
-        it = 0
-        for it in range(1, max_iterations + 1):
-            d0 = (th - theta0)[free]
-            d0[free == HEADING] = wrap_angle(d0[free == HEADING])
-            A = lam[np.ix_(free, free)] + info0
-            b = g[free] - info0 @ d0
-            scale = np.sqrt(np.diag(A))
-            An = A / np.outer(scale, scale)
-            accepted = False
-            for _ in range(10):
-                step = np.linalg.solve(An + mu * np.eye(free.size), b / scale) / scale
-                cand = th.copy()
-                cand[free] += step
-                cand[HEADING] = wrap_angle(cand[HEADING])
-                lam_c, g_c, cost_c, used_c = normal_equations(
-                    cand, z, pitch, roll, att_jac, rates, cum, tk, mag_var, att_var, bias_idx, lag_idx)
-                total_c = cost_c + prior_pen(cand)
-                if total_c <= total:
-                    accepted = True
-                    rel = (total - total_c) / max(total, 1.0)
-                    th, lam, g, cost, used, total = cand, lam_c, g_c, cost_c, used_c, total_c
-                    mu = max(mu / 10.0, 1e-9)
-                    break
-                mu *= 10.0
-            if not accepted or rel < 1e-10:
-                break
+        v0 = theta0[free].copy()
+        if hcol >= 0:
+            v0[hcol] = wrap_angle(v0[hcol] + off)
+        sol = least_squares(fun, v0, jac=jacf, method="trf", x_scale=scale,
+                            max_nfev=max_iterations * 5, xtol=1e-10, ftol=1e-12, gtol=1e-10)
+        th = full(sol.x)
+        th[HEADING] = wrap_angle(th[HEADING])
+        lam, g, cost, used = normal_equations(th, z, pitch, roll, att_jac, rates, cum, tk,
+                                              mag_var, att_var, bias_idx, lag_idx)
+        d = prior_dev(sol.x)
+        pen = float(d @ info0 @ d)
         A = lam[np.ix_(free, free)] + info0
         cov = np.zeros((n, n))
         cov[np.ix_(free, free)] = np.linalg.inv(A)
         cov = 0.5 * (cov + cov.T)
-        fit = BatchFit(th, cov, float(cost), prior_pen(th), int(used), it)
+        fit = BatchFit(th, cov, float(cost), pen, int(used), int(sol.nfev))
         if best is None or fit.cost + fit.prior_cost < best.cost + best.prior_cost:
             best = fit
     assert best is not None

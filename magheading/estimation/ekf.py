@@ -56,7 +56,7 @@ class FilterConfig:
 
     Priors (1σ): heading 20°, inclination 0.5°, field 300 nT, induced coefficients 0.1,
     permanent field 5000 nT — the values of SPEC §3.  Random walks are intensities per √s; the
-    inclination and field walks (0.002°/√s, 1 nT/√s) cover an unmapped crustal anomaly crossed
+    inclination and field walks (0.01°/√s, 5 nT/√s) cover an unmapped crustal anomaly crossed
     at 60 m/s.  Innovations beyond the ``gate_probability`` χ²(3) quantile are rejected, but
     never more than ``max_consecutive_gated`` in a row (then the update is taken: a persistent
     disagreement is the model's problem, not an outlier).
@@ -71,8 +71,8 @@ class FilterConfig:
     induced_prior: tuple[float, ...] = (0.0,) * 9
     permanent_prior_nT: tuple[float, float, float] = (0.0, 0.0, 0.0)
     heading_rw_deg_rts: float = 0.02
-    inclination_rw_deg_rts: float = 0.002
-    field_rw_nT_rts: float = 1.0
+    inclination_rw_deg_rts: float = 0.01
+    field_rw_nT_rts: float = 5.0
     induced_rw_rts: float = 1e-6
     permanent_rw_nT_rts: float = 0.05
     mag_noise_nT: float = 10.0
@@ -322,7 +322,11 @@ class HeadingFilter:
         del self._att_hist[:-m]
         hist = np.array(self._att_hist[::-1])
         att_jac = _endpoint_weights(hist.shape[0]) @ hist
-        gate = self._gate if self._gated_run < self.config.max_consecutive_gated else np.inf
+        gate = self._gate
+        if self._gated_run >= self.config.max_consecutive_gated:
+            gate = np.inf
+            if st.mode == MODE_ANCHORED:
+                st.x_lin[:] = st.x
         nis, gated = ekf_step(st.x, st.P, st.x_lin, z, float(pitch_rad), float(roll_rad), att_jac,
                               rates, float(dt_s), inc, self._q, self.config.mag_noise_nT**2,
                               self._att, self._extra, self.layout.bias_index,

@@ -250,13 +250,19 @@ def run_sequence(
     (N, 3); outputs
     ``out_x``/``out_sigma`` (N, n), ``out_nis`` (N,), ``out_gated`` (N,) bool.
     ``x``, ``P`` and ``x_lin`` end as the final values.  After ``max_consecutive_gated`` gated
-    samples in a row the next update is taken whatever its NIS.
+    samples in a row the next update is taken whatever its NIS (and, anchored, the anchor is
+    moved to the current estimate first).
     """
     N = z.shape[0]
     n = x.shape[0]
     run = 0
     for k in range(N):
-        g = gate if run < max_consecutive_gated else np.inf
+        g = gate
+        if run >= max_consecutive_gated:
+            g = np.inf
+            if mode == MODE_ANCHORED:  # a persistent disagreement: re-linearize at the estimate
+                for i in range(n):
+                    x_lin[i] = x[i]
         nis, gated = ekf_step(x, P, x_lin, z[k], pitch[k], roll[k], att_jac[k], rates[k], dt[k],
                               increments[k], q_rate, mag_var, att_var, extra_R, bias_idx,
                               lag_idx, g, mode)

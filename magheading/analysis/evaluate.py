@@ -1,0 +1,113 @@
+"""Accuracy and consistency of an estimate against a simulated truth (``magheading evaluate``)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import pandas as pd
+
+from ..frames import wrap_angle
+from ..record import FlightRecord
+
+__all__ = ["Evaluation", "evaluate"]
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Heading metrics after convergence (``time_s >= settle_s``); angles in degrees.
+
+    ``nees_heading`` is the mean of ``(error/σ)²`` (1 for a consistent filter),
+    ``inside_2sigma`` the share of samples with ``|error| < 2σ`` (≈ 0.954 when Gaussian and
+    consistent), ``mean_nis`` the mean NIS of the accepted updates (3 for a consistent filter),
+    ``rmse_over_pcrb`` the RMSE divided by the rms PCRB over the same samples (when given).
+    """
+
+    settle_s: float
+    samples: int
+    heading_rmse_deg: float
+    heading_bias_deg: float
+    heading_max_error_deg: float
+    heading_mean_sigma_deg: float
+    true_heading_rmse_deg: float
+    time_to_converge_s: float
+    nees_heading: float
+    inside_2sigma: float
+    mean_nis: float
+    pcrb_heading_rms_deg: float
+    rmse_over_pcrb: float
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def evaluate(
+    estimate: pd.DataFrame,
+    truth: FlightRecord,
+    settle_s: float = 300.0,
+    pcrb_heading_rad: np.ndarray | None = None,
+    converge_tolerance_deg: float = 1.0,
+) -> Evaluation:
+    """Compare an estimate table (output contract) with the truth of a simulated record.
+
+    Parameters
+    ----------
+    estimate : DataFrame
+        One row per truth sample, same order (checked through ``time_s``).
+    truth : FlightRecord
+        Simulated record with truth columns.
+    settle_s : float
+        Metrics use samples with ``time_s >= settle_s`` (default: after the first 5 minutes).
+    pcrb_heading_rad : ndarray (N,), optional
+        PCRB σ of the magnetic heading (from :func:`magheading.analysis.bounds.pcrb`).
+    converge_tolerance_deg : float
+        Time to converge = first time after which ``|error|`` stays below this.
+    """
+    if not truth.has_truth:
+        raise ValueError("the truth record has no truth columns (true_heading_mag_deg, ...)")
+    if len(estimate) != len(truth):
+        raise ValueError(f"estimate has {len(estimate)} rows, truth {len(truth)}: one row per "
+                         "sample is required")
+    t = truth.time_s
+    if not np.allclose(estimate["time_s"].to_numpy(float), t, atol=1e-6):
+        raise ValueError("estimate time_s does not match the truth record's time_s")
+    err = np.degrees(wrap_angle(np.radians(estimate["heading_mag_deg"].to_numpy(float)
+                                           - truth.column("true_heading_mag_deg"))))
+    err_true = np.degrees(wrap_angle(np.radians(estimate["heading_deg"].to_numpy(float)
+                                                - truth.column("true_heading_deg"))))
+    sig = estimate["heading_mag_sigma_deg"].to_numpy(float)
+    m = (t - t[0] >= settle_s) & np.isfinite(err)
+    if not m.any():
+        raise ValueError(f"no samples after settle_s = {settle_s} s")
+    e = err[m]
+    s = sig[m]
+    big = np.flatnonzero(np.abs(err) >= converge_tolerance_deg)
+    t_conv = float(t[big[-1] + 1] - t[0]) if big.size and big[-1] + 1 < len(t) else (
+        float("nan") if big.size else 0.0)
+    nis = estimate["nis"].to_numpy(float) if "nis" in estimate else np.full(len(t), np.nan)
+    gated = estimate["gated"].to_numpy(bool) if "gated" in estimate else np.zeros(len(t), bool)
+    nis_ok = nis[m & ~gated & np.isfinite(nis)]
+    rmse = float(np.sqrt(np.mean(e**2)))
+    if pcrb_heading_rad is not None:
+        pc = float(np.sqrt(np.mean(np.degrees(pcrb_heading_rad[m]) ** 2)))
+        ratio = rmse / pc if pc > 0 else float("inf")
+    else:
+        pc = float("nan")
+        ratio = float("nan")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nees = float(np.mean((e / s) ** 2)) if np.all(s > 0) else float("inf")
+    return Evaluation(
+        settle_s=settle_s,
+        samples=int(m.sum()),
+        heading_rmse_deg=rmse,
+        heading_bias_deg=float(np.mean(e)),
+        heading_max_error_deg=float(np.max(np.abs(e))),
+        heading_mean_sigma_deg=float(np.mean(s)),
+        true_heading_rmse_deg=float(np.sqrt(np.mean(err_true[m] ** 2))),
+        time_to_converge_s=t_conv,
+        nees_heading=nees,
+        inside_2sigma=float(np.mean(np.abs(e) < 2 * s)),
+        mean_nis=float(np.mean(nis_ok)) if nis_ok.size else float("nan"),
+        pcrb_heading_rms_deg=pc,
+        rmse_over_pcrb=ratio,
+    )

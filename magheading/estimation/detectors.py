@@ -1,0 +1,248 @@
+"""Comparators of the switching filter: detectors bolted onto one heading filter (SPEC §4).
+
+``run_cusum``
+    The filter plus a one-sided CUSUM on its normalized innovation squared,
+    ``g_k = max(0, g_{k−1} + min(NIS_k, cap) − m − drift)`` (``m = 3`` measurements).  On an
+    alarm the coefficient covariance is restored (``P += Q_jump``) and the anchor moved to the
+    current estimate.
+``run_glr``
+    Windowed generalized likelihood ratio of Willsky and Jones for a jump ``ν`` of the 12
+    coefficients at an unknown time ``θ`` inside the last ``glr_window_s``.  For each candidate
+    ``θ`` the innovation signature ``G_k = H_k (E − F_{k−1})`` and the filter response
+    ``F_k = F_{k−1} + K_k G_k`` (``Φ = I``) give ``d = Σ Gᵀ S⁻¹ γ`` and
+    ``C = Σ Gᵀ S⁻¹ G``; the statistic is ``dᵀ (C + Q_jump⁻¹)⁻¹ d`` (the jump prior regularizes
+    directions the window does not observe).  On an alarm the state is corrected,
+    ``x += (E − F) ν̂``, ``P += (E − F) (C + Q_jump⁻¹)⁻¹ (E − F)ᵀ``.
+``run_known_time``
+    Covariance restoration at given event times (a release signal, or the oracle that knows the
+    simulated change time).  With no event times it is the plain filter.
+
+All start like the switching filter (:func:`~.switching.start_filter`) and return a
+:class:`~.switching.ChangeRun`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from .inputs import FilterInputs
+from .layout import INDUCED, PERMANENT
+from .switching import (
+    ChangeMethod,
+    ChangeRun,
+    SwitchingConfig,
+    _alloc,
+    _fill_start,
+    _mark_settling,
+    _store,
+    build_events,
+    jump_covariance,
+    start_filter,
+)
+
+__all__ = ["run_cusum", "run_glr", "run_known_time"]
+
+
+def _known_indices(inputs: FilterInputs, start: int, times: tuple[float, ...]) -> set[int]:
+    t = inputs.time_s
+    out = set()
+    for tt in times:
+        if not np.isfinite(tt) or tt < t[0] or tt > t[-1]:
+            raise ValueError(f"event time {tt} s is outside the log ({t[0]:.1f}–{t[-1]:.1f} s)")
+        k = int(np.searchsorted(t, tt, side="left"))
+        if k < start:
+            raise ValueError(f"event time {tt} s falls inside the start window (before "
+                             f"{t[start]:.1f} s); events there are not supported")
+        out.add(k)
+    return out
+
+
+def _restore(ch, Qj: np.ndarray) -> None:  # type: ignore[no-untyped-def]
+    ch.P += Qj
+    ch.reanchor()
+
+
+def run_known_time(
+    inputs: FilterInputs,
+    config: SwitchingConfig | None = None,
+    event_times_s: tuple[float, ...] = (),
+    progress: Callable[[float], None] | None = None,
+) -> ChangeRun:
+    """Heading filter with covariance restoration at known event times (the oracle)."""
+    cfg = config or SwitchingConfig()
+    lay = cfg.filter.layout
+    N = len(inputs)
+    out = _alloc(N, lay.size)
+    sf = start_filter(inputs, cfg.filter)
+    _fill_start(out, sf)
+    known = _known_indices(inputs, sf.start, tuple(event_times_s))
+    Qj = jump_covariance(lay, cfg)
+    ch = sf.channel
+    det: list[tuple[int, float]] = []
+    for k in range(sf.start, N):
+        if k in known:
+            _restore(ch, Qj)
+            det.append((k, 1.0))
+        nis, g, _ = ch.step(inputs, sf.att_jac, k)
+        out["nis"][k], out["gated"][k] = nis, g
+        out["prob"][k] = 1.0 if k in known else 0.0
+        _store(out, k, ch.x, ch.P)
+        if progress is not None and k % 5000 == 0:
+            progress(k / N)
+    _mark_settling(out["structure"], inputs.time_s, [d[0] for d in det], cfg.settle_s)
+    events = build_events(inputs, out["x"], out["sigma"], det, cfg.settle_s,
+                          ChangeMethod.KNOWN_TIME)
+    return ChangeRun(lay, out["x"], out["sigma"], out["nis"], out["gated"], out["warmup"],
+                     out["prob"], out["structure"], out["disturbed"], events)
+
+
+def run_cusum(
+    inputs: FilterInputs,
+    config: SwitchingConfig | None = None,
+    event_times_s: tuple[float, ...] = (),
+    progress: Callable[[float], None] | None = None,
+) -> ChangeRun:
+    """Heading filter + CUSUM on NIS + covariance reset (see module docstring).
+
+    ``change_prob`` holds ``g_k / threshold`` clipped to [0, 1].
+    """
+    cfg = config or SwitchingConfig()
+    lay = cfg.filter.layout
+    N = len(inputs)
+    out = _alloc(N, lay.size)
+    sf = start_filter(inputs, cfg.filter)
+    _fill_start(out, sf)
+    known = _known_indices(inputs, sf.start, tuple(event_times_s))
+    Qj = jump_covariance(lay, cfg)
+    ch = sf.channel
+    t = inputs.time_s
+    g = 0.0
+    last = -np.inf
+    det: list[tuple[int, float]] = []
+    for k in range(sf.start, N):
+        if k in known:
+            _restore(ch, Qj)
+            det.append((k, 1.0))
+            g = 0.0
+            last = t[k]
+        nis, gated, _ = ch.step(inputs, sf.att_jac, k)
+        out["nis"][k], out["gated"][k] = nis, gated
+        if np.isfinite(nis):
+            g = max(0.0, g + min(nis, cfg.cusum_nis_cap) - 3.0 - cfg.cusum_drift)
+        if g > cfg.cusum_threshold and t[k] - last >= cfg.rearm_s:
+            _restore(ch, Qj)
+            det.append((k, 1.0))
+            g = 0.0
+            last = t[k]
+        out["prob"][k] = min(g / cfg.cusum_threshold, 1.0)
+        _store(out, k, ch.x, ch.P)
+        if progress is not None and k % 5000 == 0:
+            progress(k / N)
+    _mark_settling(out["structure"], t, [d[0] for d in det], cfg.settle_s)
+    events = build_events(inputs, out["x"], out["sigma"], det, cfg.settle_s,
+                          ChangeMethod.EKF_CUSUM)
+    return ChangeRun(lay, out["x"], out["sigma"], out["nis"], out["gated"], out["warmup"],
+                     out["prob"], out["structure"], out["disturbed"], events)
+
+
+def run_glr(
+    inputs: FilterInputs,
+    config: SwitchingConfig | None = None,
+    event_times_s: tuple[float, ...] = (),
+    progress: Callable[[float], None] | None = None,
+) -> ChangeRun:
+    """Heading filter + windowed Willsky–Jones GLR with state correction (module docstring).
+
+    ``change_prob`` holds the largest window statistic / threshold, clipped to [0, 1].
+    """
+    cfg = config or SwitchingConfig()
+    lay = cfg.filter.layout
+    n = lay.size
+    N = len(inputs)
+    out = _alloc(N, n)
+    sf = start_filter(inputs, cfg.filter)
+    _fill_start(out, sf)
+    known = _known_indices(inputs, sf.start, tuple(event_times_s))
+    Qj = jump_covariance(lay, cfg)
+    idx = np.r_[np.arange(n)[INDUCED], np.arange(n)[PERMANENT]]
+    q = len(idx)
+    E = np.zeros((n, q))
+    E[idx, np.arange(q)] = 1.0
+    Qj_inv = np.diag(1.0 / np.diag(Qj)[idx])
+    t = inputs.time_s
+    dt = inputs.dt_s[1:]
+    dt_med = float(np.median(dt[dt > 0])) if np.any(dt > 0) else 1.0
+    L = max(2, int(round(cfg.glr_window_s / dt_med)))
+    # candidate stacks (oldest first): F (c, n, q), C (c, q, q), d (c, q)
+    F = np.zeros((0, n, q))
+    C = np.zeros((0, q, q))
+    d = np.zeros((0, q))
+    ch = sf.channel
+    last = -np.inf
+    det: list[tuple[int, float]] = []
+    for k in range(sf.start, N):
+        if k in known:
+            _restore(ch, Qj)
+            det.append((k, 1.0))
+            F, C, d = F[:0], C[:0], d[:0]
+            last = t[k]
+        # a new candidate onset at this sample
+        F = np.concatenate([F, np.zeros((1, n, q))])[-L:]
+        C = np.concatenate([C, np.zeros((1, q, q))])[-L:]
+        d = np.concatenate([d, np.zeros((1, q))])[-L:]
+        P_prior_needed = True
+        nis, gated, ll = ch.step(inputs, sf.att_jac, k)
+        del P_prior_needed
+        out["nis"][k], out["gated"][k] = nis, gated
+        stat = 0.0
+        if np.isfinite(ll):
+            H, S, nu = ch.H, ch.S, ch.nu
+            Si = np.linalg.inv(S)
+            G = np.einsum("mi,cij->cmj", H, E[None] - F)  # (c, 3, q)
+            GtSi = np.einsum("cmj,mr->cjr", G, Si)  # (c, q, 3)
+            C = C + np.einsum("cjr,crl->cjl", GtSi, G)
+            d = d + GtSi @ nu
+            if not gated:
+                # gain of the update just taken: K = P⁻ Hᵀ S⁻¹; P⁻ recovered from the
+                # relation K = P⁺ Hᵀ R⁻¹ would need R, so use the innovation form instead
+                K = _gain_from_posterior(ch.P, H, S, Si)
+                F = F + np.einsum("im,cmj->cij", K, G)
+            A = C + Qj_inv
+            nu_hat = np.linalg.solve(A, d[..., None])[..., 0]
+            stats = np.einsum("cj,cj->c", d, nu_hat)
+            j = int(np.argmax(stats))
+            stat = float(stats[j])
+            if stat > cfg.glr_threshold and t[k] - last >= cfg.rearm_s:
+                M = E - F[j]
+                ch.x += M @ nu_hat[j]
+                ch.P += M @ np.linalg.inv(A[j]) @ M.T
+                ch.P[:] = 0.5 * (ch.P + ch.P.T)
+                ch.reanchor()
+                det.append((k, 1.0))
+                last = t[k]
+                F, C, d = F[:0], C[:0], d[:0]
+        out["prob"][k] = min(stat / cfg.glr_threshold, 1.0)
+        _store(out, k, ch.x, ch.P)
+        if progress is not None and k % 5000 == 0:
+            progress(k / N)
+    _mark_settling(out["structure"], t, [dd[0] for dd in det], cfg.settle_s)
+    events = build_events(inputs, out["x"], out["sigma"], det, cfg.settle_s, ChangeMethod.GLR)
+    return ChangeRun(lay, out["x"], out["sigma"], out["nis"], out["gated"], out["warmup"],
+                     out["prob"], out["structure"], out["disturbed"], events)
+
+
+def _gain_from_posterior(P_post: np.ndarray, H: np.ndarray, S: np.ndarray,
+                         S_inv: np.ndarray) -> np.ndarray:
+    """Kalman gain from the posterior covariance: ``K = P⁺ Hᵀ R⁻¹`` with ``R = S − H P⁻ Hᵀ``.
+
+    Equivalent form used: ``P⁻ Hᵀ = P⁺ Hᵀ + K H P⁻ Hᵀ`` ⇒ with ``B = H P⁺ Hᵀ`` one has
+    ``H P⁻ Hᵀ = B (I − S⁻¹ H P⁻ Hᵀ)⁻¹``; solved through ``K = P⁺ Hᵀ (S − H P⁻ Hᵀ)⁻¹``.
+    """
+    B = H @ P_post @ H.T
+    # H P⁻ Hᵀ = X solves X = B + B S⁻¹ X ... closed form: X = (I − B S⁻¹)⁻¹ B
+    X = np.linalg.solve(np.eye(3) - B @ S_inv, B)
+    R = S - X
+    R = 0.5 * (R + R.T)
+    return P_post @ H.T @ np.linalg.inv(R)
