@@ -106,7 +106,8 @@ def heading_nees(ds: xr.Dataset, probability: float = 0.95) -> xr.Dataset:
     """Heading NEES over time with its χ²(N)/N band: variables ``nees``, ``lo``, ``hi``."""
     e = nees(ds).sel(state="heading_mag")
     lo, hi = chi2_band(1, ds.sizes["run"], probability)
-    return xr.Dataset({"nees": e, "lo": lo, "hi": hi})
+    ones = np.ones(e.sizes["time"])
+    return xr.Dataset({"nees": e, "lo": ("time", lo * ones), "hi": ("time", hi * ones)})
 
 
 def final_nees(ds: xr.Dataset, probability: float = 0.95) -> dict[str, float]:
