@@ -192,9 +192,7 @@ def run_glr(
         F = np.concatenate([F, np.zeros((1, n, q))])[-L:]
         C = np.concatenate([C, np.zeros((1, q, q))])[-L:]
         d = np.concatenate([d, np.zeros((1, q))])[-L:]
-        P_prior_needed = True
         nis, gated, ll = ch.step(inputs, sf.att_jac, k)
-        del P_prior_needed
         out["nis"][k], out["gated"][k] = nis, gated
         stat = 0.0
         if np.isfinite(ll):
@@ -205,9 +203,7 @@ def run_glr(
             C = C + np.einsum("cjr,crl->cjl", GtSi, G)
             d = d + GtSi @ nu
             if not gated:
-                # gain of the update just taken: K = P⁻ Hᵀ S⁻¹; P⁻ recovered from the
-                # relation K = P⁺ Hᵀ R⁻¹ would need R, so use the innovation form instead
-                K = _gain_from_posterior(ch.P, H, S, Si)
+                K = ch.PHt @ Si  # gain of the update just taken
                 F = F + np.einsum("im,cmj->cij", K, G)
             A = C + Qj_inv
             nu_hat = np.linalg.solve(A, d[..., None])[..., 0]
@@ -232,17 +228,3 @@ def run_glr(
     return ChangeRun(lay, out["x"], out["sigma"], out["nis"], out["gated"], out["warmup"],
                      out["prob"], out["structure"], out["disturbed"], events)
 
-
-def _gain_from_posterior(P_post: np.ndarray, H: np.ndarray, S: np.ndarray,
-                         S_inv: np.ndarray) -> np.ndarray:
-    """Kalman gain from the posterior covariance: ``K = P⁺ Hᵀ R⁻¹`` with ``R = S − H P⁻ Hᵀ``.
-
-    Equivalent form used: ``P⁻ Hᵀ = P⁺ Hᵀ + K H P⁻ Hᵀ`` ⇒ with ``B = H P⁺ Hᵀ`` one has
-    ``H P⁻ Hᵀ = B (I − S⁻¹ H P⁻ Hᵀ)⁻¹``; solved through ``K = P⁺ Hᵀ (S − H P⁻ Hᵀ)⁻¹``.
-    """
-    B = H @ P_post @ H.T
-    # H P⁻ Hᵀ = X solves X = B + B S⁻¹ X ... closed form: X = (I − B S⁻¹)⁻¹ B
-    X = np.linalg.solve(np.eye(3) - B @ S_inv, B)
-    R = S - X
-    R = 0.5 * (R + R.T)
-    return P_post @ H.T @ np.linalg.inv(R)

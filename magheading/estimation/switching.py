@@ -39,7 +39,7 @@ import pandas as pd
 from ._jit import jit
 from .ekf import FilterConfig, FilterKind, FilterResult, run_filter, smoothed_attitude
 from .inputs import FilterInputs, SiteOverride, prepare_inputs
-from .kalman import MODE_ANCHORED, MODE_COVARIANCE, MODE_EKF, ekf_step, joseph_update
+from .kalman import MODE_ANCHORED, MODE_COVARIANCE, ekf_step, joseph_update
 from .layout import HEADING, INDUCED, PERMANENT, StateLayout
 from .models import measurement_model
 
@@ -231,14 +231,16 @@ def channel_step(
     nu_out: np.ndarray,
     H_out: np.ndarray,
     S_out: np.ndarray,
+    PHt_out: np.ndarray,
 ) -> tuple[float, bool, float]:
     """Predict + update of one channel, returning also the log-likelihood of the measurement.
 
     The prediction is :func:`~.kalman.ekf_step` with no measurement; the update builds
     ``h, H, R`` with :func:`~.models.measurement_model` the way ``ekf_step`` does (Jacobian at
     the estimate or at the anchor, attitude noise mapped into R) and calls
-    :func:`~.kalman.joseph_update`.  ``nu_out`` (3,), ``H_out`` (3, n) and ``S_out`` (3, 3)
-    receive the innovation, Jacobian and innovation covariance (prior to the update).
+    :func:`~.kalman.joseph_update`.  ``nu_out`` (3,), ``H_out`` (3, n), ``S_out`` (3, 3) and
+    ``PHt_out`` (n, 3) receive the innovation, Jacobian, innovation covariance and ``P⁻Hᵀ``
+    (prior to the update; the gain of the update is ``P⁻Hᵀ S⁻¹``).
 
     Returns
     -------
@@ -269,7 +271,9 @@ def channel_step(
         for j in range(3):
             R[i, j] += J[i, 0] * J[j, 0] * att_var[0] + J[i, 1] * J[j, 1] * att_var[1]
     nu = z - h
-    S = H @ P @ H.T + R
+    PHt = P @ H.T
+    S = H @ PHt + R
+    PHt_out[:, :] = PHt
     for i in range(3):
         nu_out[i] = nu[i]
         for j in range(3):
@@ -313,6 +317,7 @@ class Channel:
         self.nu = np.zeros(3)
         self.H = np.zeros((3, n))
         self.S = np.zeros((3, 3))
+        self.PHt = np.zeros((n, 3))
 
     def copy(self) -> Channel:
         c = Channel(self.x, self.P, self.x_lin, self.mode, self.config)
@@ -340,7 +345,7 @@ class Channel:
             self.x, self.P, self.x_lin, inputs.mag_nT[k], inputs.pitch_rad[k],
             inputs.roll_rad[k], att_jac[k], inputs.rates_rad_s[k], inputs.dt_s[k],
             inputs.increments[k], *self._args, g, self.mode, skip_update, self.nu, self.H,
-            self.S)
+            self.S, self.PHt)
         if gated and np.isfinite(nis):
             self._run += 1
         elif not gated:
@@ -646,7 +651,3 @@ def estimate_switching(
 def events_to_json(events: list[ChangeEvent], method: ChangeMethod) -> dict[str, Any]:
     """JSON-ready dictionary of an events list (the ``EST.events.json`` content)."""
     return {"method": ChangeMethod(method).value, "events": [e.to_dict() for e in events]}
-
-
-def _unused() -> tuple[int, ...]:  # keep linters quiet about re-exported mode constants
-    return (MODE_EKF,)
