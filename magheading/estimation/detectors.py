@@ -32,6 +32,7 @@ from .layout import INDUCED, PERMANENT
 from .switching import (
     ChangeMethod,
     ChangeRun,
+    StartedFilter,
     SwitchingConfig,
     _alloc,
     _fill_start,
@@ -69,17 +70,18 @@ def run_known_time(
     config: SwitchingConfig | None = None,
     event_times_s: tuple[float, ...] = (),
     progress: Callable[[float], None] | None = None,
+    started: StartedFilter | None = None,
 ) -> ChangeRun:
     """Heading filter with covariance restoration at known event times (the oracle)."""
     cfg = config or SwitchingConfig()
     lay = cfg.filter.layout
     N = len(inputs)
     out = _alloc(N, lay.size)
-    sf = start_filter(inputs, cfg.filter)
+    sf = started or start_filter(inputs, cfg.filter)
     _fill_start(out, sf)
     known = _known_indices(inputs, sf.start, tuple(event_times_s))
     Qj = jump_covariance(lay, cfg)
-    ch = sf.channel
+    ch = sf.channel.copy()
     det: list[tuple[int, float]] = []
     for k in range(sf.start, N):
         if k in known:
@@ -103,6 +105,7 @@ def run_cusum(
     config: SwitchingConfig | None = None,
     event_times_s: tuple[float, ...] = (),
     progress: Callable[[float], None] | None = None,
+    started: StartedFilter | None = None,
 ) -> ChangeRun:
     """Heading filter + CUSUM on NIS + covariance reset (see module docstring).
 
@@ -112,11 +115,11 @@ def run_cusum(
     lay = cfg.filter.layout
     N = len(inputs)
     out = _alloc(N, lay.size)
-    sf = start_filter(inputs, cfg.filter)
+    sf = started or start_filter(inputs, cfg.filter)
     _fill_start(out, sf)
     known = _known_indices(inputs, sf.start, tuple(event_times_s))
     Qj = jump_covariance(lay, cfg)
-    ch = sf.channel
+    ch = sf.channel.copy()
     t = inputs.time_s
     g = 0.0
     last = -np.inf
@@ -152,6 +155,7 @@ def run_glr(
     config: SwitchingConfig | None = None,
     event_times_s: tuple[float, ...] = (),
     progress: Callable[[float], None] | None = None,
+    started: StartedFilter | None = None,
 ) -> ChangeRun:
     """Heading filter + windowed Willsky–Jones GLR with state correction (module docstring).
 
@@ -162,7 +166,7 @@ def run_glr(
     n = lay.size
     N = len(inputs)
     out = _alloc(N, n)
-    sf = start_filter(inputs, cfg.filter)
+    sf = started or start_filter(inputs, cfg.filter)
     _fill_start(out, sf)
     known = _known_indices(inputs, sf.start, tuple(event_times_s))
     Qj = jump_covariance(lay, cfg)
@@ -179,7 +183,7 @@ def run_glr(
     F = np.zeros((0, n, q))
     C = np.zeros((0, q, q))
     d = np.zeros((0, q))
-    ch = sf.channel
+    ch = sf.channel.copy()
     last = -np.inf
     det: list[tuple[int, float]] = []
     for k in range(sf.start, N):

@@ -49,6 +49,8 @@ __all__ = [
     "ChangeEvent",
     "ChangeRun",
     "Channel",
+    "StartedFilter",
+    "start_filter",
     "jump_covariance",
     "run_switching",
     "estimate_switching",
@@ -486,6 +488,7 @@ def run_switching(
     inputs: FilterInputs,
     config: SwitchingConfig | None = None,
     progress: Callable[[float], None] | None = None,
+    started: StartedFilter | None = None,
 ) -> ChangeRun:
     """Two-structure switching filter over a whole log.
 
@@ -495,6 +498,9 @@ def run_switching(
     config : SwitchingConfig, optional
     progress : callable, optional
         Called with the fraction done (0–1) every few thousand samples.
+    started : StartedFilter, optional
+        A start already computed by :func:`start_filter` for these inputs (shared between
+        methods in Monte Carlo loops; it is not modified).
 
     Returns
     -------
@@ -507,10 +513,10 @@ def run_switching(
     lay = fcfg.layout
     N, n = len(inputs), lay.size
     out = _alloc(N, n)
-    sf = start_filter(inputs, fcfg)
+    sf = started or start_filter(inputs, fcfg)
     _fill_start(out, sf)
     Qj = jump_covariance(lay, cfg)
-    ch0 = sf.channel
+    ch0 = sf.channel.copy()
     ch1 = ch0.copy()
     log_mu0, log_mu1 = 0.0, -np.inf
     detections: list[tuple[int, float]] = []
@@ -595,6 +601,7 @@ def estimate_switching(
     axis_map: str | None = None,
     inputs: FilterInputs | None = None,
     progress: Callable[[float], None] | None = None,
+    started: StartedFilter | None = None,
 ) -> tuple[pd.DataFrame, list[ChangeEvent]]:
     """Estimate heading over a record while following abrupt changes of the carrier field.
 
@@ -611,6 +618,8 @@ def estimate_switching(
     inputs : FilterInputs, optional
         Prepared inputs (skips :func:`prepare_inputs`; for Monte Carlo loops).
     progress : callable, optional
+    started : StartedFilter, optional
+        See :func:`run_switching`.
 
     Returns
     -------
@@ -630,15 +639,15 @@ def estimate_switching(
     if method is ChangeMethod.KNOWN_TIME and not event_times_s:
         raise ValueError("method known-time needs at least one event time (--event-time)")
     if method is ChangeMethod.SWITCHING and not event_times_s:
-        run = run_switching(inputs, cfg, progress)
+        run = run_switching(inputs, cfg, progress, started)
     elif method is ChangeMethod.EKF_CUSUM:
-        run = run_cusum(inputs, cfg, event_times_s, progress)
+        run = run_cusum(inputs, cfg, event_times_s, progress, started)
     elif method is ChangeMethod.GLR:
-        run = run_glr(inputs, cfg, event_times_s, progress)
+        run = run_glr(inputs, cfg, event_times_s, progress, started)
     elif method in (ChangeMethod.KNOWN_TIME, ChangeMethod.NONE) or event_times_s:
         if method is ChangeMethod.SWITCHING:
             raise ValueError("known event times with the switching filter: use known-time")
-        run = run_known_time(inputs, cfg, event_times_s, progress)
+        run = run_known_time(inputs, cfg, event_times_s, progress, started)
     else:  # pragma: no cover
         raise ValueError(f"unknown change method {method}")
     frame = estimate_frame(inputs, run.layout, run.x, run.sigma, run.nis, run.gated, run.warmup)
