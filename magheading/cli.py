@@ -166,3 +166,63 @@ def convert_command(
     dropped = rec.meta.get("dropped_mag_rows")
     if dropped:
         typer.echo(f"  dropped {dropped} magnetometer rows outside the attitude span")
+
+
+# --- montecarlo, report (Monte Carlo campaigns and their HTML report) ----------------------
+@app.command("montecarlo")
+def montecarlo_command(
+    scenario: str = typer.Argument(..., help="Bundled scenario name or TOML path."),
+    runs: int = typer.Option(..., "--runs", help="Number of runs."),
+    output: str = typer.Option(..., "-o", "--output", help="Results file (.nc)."),
+    filter_kind: str = typer.Option("anchored", "--filter", help="anchored | ekf."),
+    minutes: float = typer.Option(None, "--minutes", help="Keep only the first minutes."),
+    seed: int = typer.Option(None, "--seed", help="Master seed (default: the scenario's)."),
+    workers: int = typer.Option(None, "--workers", help="Dask LocalCluster with K workers."),
+    scheduler: str = typer.Option(None, "--scheduler", help="Address of a Dask scheduler."),
+    store_every_s: float = typer.Option(1.0, "--store-every-s", help="Stored time spacing, s."),
+    pcrb: bool = typer.Option(False, "--pcrb", help="Also store the PCRB along run 0."),
+) -> None:
+    """Monte Carlo campaign: seeded runs of a scenario through a filter, saved as netCDF.
+
+    Finished runs are kept in OUTPUT.parts/; rerunning the same command resumes.
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    from magheading.analysis.montecarlo import CampaignSpec, Engine, run_campaign
+    from magheading.scenario import ScenarioError
+
+    if workers is not None and scheduler is not None:
+        _fail("give either --workers or --scheduler, not both")
+        return
+    engine = Engine.DASK if (workers is not None or scheduler is not None) else Engine.LOCAL
+    try:
+        spec = CampaignSpec(scenario, runs=runs, seed=seed, filter=filter_kind,
+                            minutes=minutes, store_every_s=store_every_s)
+        with Progress("[progress.description]{task.description}", BarColumn(),
+                      MofNCompleteColumn(), TimeRemainingColumn()) as bar:
+            task = bar.add_task(f"{scenario} ({engine.value})", total=runs)
+            ds = run_campaign(spec, output, engine=engine, workers=workers, scheduler=scheduler,
+                              progress=lambda d, n: bar.update(task, completed=d, total=n),
+                              pcrb=pcrb)
+    except (ScenarioError, ValueError, KeyError, OSError) as exc:
+        _fail(str(exc))
+        return
+    typer.echo(f"{output}: {ds.sizes['run']} runs × {ds.sizes['time']} times × "
+               f"{ds.sizes['state']} states ({spec.filter}, seed {ds.attrs['seed']})")
+
+
+@app.command("report")
+def report_command(
+    results: str = typer.Argument(..., help="Campaign results (.nc) from `montecarlo`."),
+    output: str = typer.Option(..., "-o", "--output", help="HTML file to write."),
+    after_s: float = typer.Option(None, "--after-s", help="Start of the converged window, s."),
+) -> None:
+    """Self-contained HTML report (figures, tables, scenario, versions) of a campaign."""
+    from magheading.analysis.report import write_report
+
+    try:
+        path = write_report(results, output, after_s=after_s)
+    except (ValueError, KeyError, OSError) as exc:
+        _fail(str(exc))
+        return
+    typer.echo(f"{results} -> {path}")
