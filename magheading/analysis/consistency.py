@@ -187,7 +187,8 @@ def window_summary(ds: xr.Dataset, after_s: float | None = None,
     dict
         ``after_s``, ``runs``, ``nees_band`` (χ²(N)/N, conservative, see module docstring),
         ``nis`` (window mean and band), ``final_nees`` and ``states``: a dict per state with
-        ``rmse``, ``bias``, ``mean_sigma``, ``nees``, ``nees_inside_band`` and ``share_inside_2sigma``.
+        ``rmse``, ``bias``, ``mean_sigma``, ``nees``, ``nees_inside_band`` and
+        ``share_inside_2sigma``.
     """
     t0 = convergence_time_s(ds) if after_s is None else float(after_s)
     w = ds.sel(time=ds["time"] >= t0)

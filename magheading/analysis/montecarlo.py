@@ -94,7 +94,7 @@ WHITENESS_LAGS: tuple[int, ...] = (1, 2, 5, 10, 20, 50)
 ProgressCallback = Callable[[int, int], None]
 
 
-class Engine(str, enum.Enum):
+class Engine(enum.StrEnum):
     """Where the runs are computed."""
 
     LOCAL = "local"
@@ -136,7 +136,8 @@ class CampaignSpec:
         if int(self.runs) < 1:
             raise ValueError(f"CampaignSpec.runs must be >= 1, got {self.runs}")
         if self.filter not in ("anchored", "ekf"):
-            raise ValueError(f"CampaignSpec.filter must be 'anchored' or 'ekf', got {self.filter!r}")
+            raise ValueError(
+                f"CampaignSpec.filter must be 'anchored' or 'ekf', got {self.filter!r}")
         if self.minutes is not None and not self.minutes > 0:
             raise ValueError(f"CampaignSpec.minutes must be > 0, got {self.minutes}")
         if self.store_every_s < 0:
