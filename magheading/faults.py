@@ -52,6 +52,10 @@ __all__ = [
     "inject_duplicate_time",
     "inject_carrier_step",
     "inject",
+    "REPORTED_AS",
+    "FaultScore",
+    "heading_error_deg",
+    "score_faults",
 ]
 
 _MAG = ("mag_x_nT", "mag_y_nT", "mag_z_nT")
@@ -340,4 +344,90 @@ def inject(log: Any, specs: Sequence[tuple[FaultKind | str, dict[str, Any]]],
             out = inject_duplicate_time(out, rng, **kw)
         else:
             out = funcs[k](out, **kw)
+    return out
+
+
+#: Which reported kinds (:class:`magheading.robust.DataFault` values) count as reporting a fault.
+REPORTED_AS: dict[FaultKind, tuple[str, ...]] = {
+    FaultKind.DROPOUT: ("gap",),
+    FaultKind.MISSING: ("missing_mag",),
+    FaultKind.SPIKES: ("spike", "gated"),
+    FaultKind.SATURATION: ("saturation",),
+    FaultKind.STUCK_AXIS: ("stuck_axis",),
+    FaultKind.FROZEN_ATTITUDE: ("frozen_attitude",),
+    FaultKind.TIME_JUMP: ("gap", "time_reset", "out_of_order"),
+    FaultKind.DUPLICATE_TIME: ("duplicate_time",),
+    FaultKind.CARRIER_STEP: ("divergence",),
+}
+
+
+@dataclass(frozen=True)
+class FaultScore:
+    """How one injected fault was handled (scored against the truth columns).
+
+    Attributes
+    ----------
+    fault : InjectedFault
+    reported_fraction : float
+        Fraction of the fault's rows (±2 rows) flagged with a matching kind.
+    max_error_after_deg : float
+        Largest |heading error| from the fault's end to the end of the log, degrees.
+    recovery_s : float
+        Time from the fault's end until |error| ≤ 2σ holds for ``hold_s`` (inf: never).
+    """
+
+    fault: InjectedFault
+    reported_fraction: float
+    max_error_after_deg: float
+    recovery_s: float
+
+    @property
+    def reported(self) -> bool:
+        return self.reported_fraction > 0.0
+
+
+def heading_error_deg(log: FaultyLog, frame: pd.DataFrame) -> np.ndarray:
+    """Heading error (estimate − truth), wrapped to (−180, 180], degrees, one per row."""
+    truth = log.data["true_heading_mag_deg"].to_numpy(float)
+    return (frame["heading_mag_deg"].to_numpy(float) - truth + 180.0) % 360.0 - 180.0
+
+
+def score_faults(log: FaultyLog, frame: pd.DataFrame, hold_s: float = 5.0) -> list[FaultScore]:
+    """Score every injected fault of ``log`` against a robust estimate ``frame``.
+
+    ``frame`` must have one row per row of ``log.data`` and the ``fault`` column of
+    :func:`magheading.robust.estimate_robust`.
+    """
+    if len(frame) != len(log.data):
+        raise ValueError(f"frame has {len(frame)} rows for {len(log.data)} input rows")
+    err = np.abs(heading_error_deg(log, frame))
+    sig = frame["heading_mag_sigma_deg"].to_numpy(float)
+    t = log.original_time_s
+    labels = [set(s.split(",")) if s else set() for s in frame["fault"]]
+    n = len(frame)
+    out = []
+    for f in log.faults:
+        want = set(REPORTED_AS[f.kind])
+        rows = np.asarray(f.rows, int)
+        hit = 0
+        for r in rows:
+            near = range(max(0, r - 2), min(n, r + 3))
+            hit += any(labels[j] & want for j in near)
+        if f.kind is FaultKind.CARRIER_STEP:  # detection comes one or two NIS windows later
+            hit = int(any(labels[j] & want for j in range(rows[0], min(n, rows[0] + 400))))
+        frac = hit / max(rows.size, 1)
+        after = t >= f.end_time_s
+        max_err = float(np.nanmax(err[after])) if after.any() else float("nan")
+        inside = (err <= 2.0 * sig) & after
+        rec = np.inf
+        idx = np.flatnonzero(after)
+        for i in idx:
+            if not inside[i]:
+                continue
+            j = np.flatnonzero(after & (t <= t[i] + hold_s))
+            j = j[j >= i]
+            if inside[j].all():
+                rec = float(t[i] - f.end_time_s)
+                break
+        out.append(FaultScore(f, frac, max_err, rec))
     return out

@@ -124,7 +124,7 @@ class HealthConfig:
 
     nis_window_s: float = 10.0
     nis_alpha: float = 1e-3
-    nis_limit_factor: float = 10.0
+    nis_limit_factor: float = 6.0
     consecutive_windows: int = 2
     max_restarts: int = 5
     restart_heading_sigma_deg: float = 5.0
@@ -528,6 +528,41 @@ def _restart_config(base: Any, row: pd.Series, health: HealthConfig, full_inflat
                    start_window_s=min(base.start_window_s, health.restart_start_window_s))
 
 
+def _hard_iron_from_innovation(
+    data: pd.DataFrame, healthy: int, cut: int, row: pd.Series, samples: int = 10,
+) -> tuple[float, float, float] | None:
+    """Permanent field that explains the measurements just after ``cut`` with the heading
+    propagated by the heading-rate input from the last healthy row ``healthy`` (whose estimate is
+    ``row``): the divergence is attributed to a change of the permanent field (payload release,
+    equipment switched on), the common case; the heading stays continuous across the restart."""
+    from .frames import body_field
+    from .record import COEFF_NAMES
+
+    if "yaw_rate_dps" in data:
+        rate = np.radians(data["yaw_rate_dps"].to_numpy(float))
+        t = data["time_s"].to_numpy(float)
+        step = np.r_[0.0, rate[1:] * np.diff(t)]
+    elif "ins_yaw_deg" in data:
+        step = np.r_[0.0, np.diff(np.unwrap(np.radians(data["ins_yaw_deg"].to_numpy(float))))]
+    else:
+        return None
+    step = np.where(np.isfinite(step), step, 0.0)
+    end = min(cut + samples, len(data))
+    psi = np.radians(float(row["heading_mag_deg"])) + np.cumsum(step[healthy + 1: end])
+    psi = psi[cut - healthy - 1:]
+    sl = slice(cut, end)
+    z = data[_MAG].to_numpy(float)[sl]
+    ok = np.all(np.isfinite(z), axis=1)
+    if psi.size != z.shape[0] or not ok.any():
+        return None
+    A = np.array([float(row[c]) for c in COEFF_NAMES]).reshape(3, 3)
+    H = body_field(psi, np.radians(data["pitch_deg"].to_numpy(float)[sl]),
+                   np.radians(data["roll_deg"].to_numpy(float)[sl]), float(row["field_nT"]),
+                   np.radians(float(row["inclination_deg"])))
+    p = np.mean((z - H @ (np.eye(3) + A).T)[ok], axis=0)
+    return (float(p[0]), float(p[1]), float(p[2])) if np.all(np.isfinite(p)) else None
+
+
 def _nan_frame(columns: list[str], n: int) -> pd.DataFrame:
     return pd.DataFrame({c: np.full(n, np.nan) for c in columns})
 
@@ -595,8 +630,16 @@ def estimate_robust(
             prev = pieces[-1][1]
             ok_rows = prev[np.isfinite(prev["heading_mag_deg"])]
             if len(ok_rows):
-                cfg = _restart_config(base_cfg, ok_rows.iloc[-1], hcfg,
+                last_row = ok_rows.iloc[-1]
+                cfg = _restart_config(base_cfg, last_row, hcfg,
                                       full_inflate=why is DataFault.DIVERGENCE)
+                if why is DataFault.DIVERGENCE:
+                    healthy = pieces[-1][0] + int(ok_rows.index[-1])
+                    p_new = _hard_iron_from_innovation(data, healthy, s, last_row)
+                    if p_new is not None:
+                        cfg = replace(cfg, permanent_prior_nT=p_new,
+                                      induced_sigma0=max(hcfg.induced_sigma_floor,
+                                                         0.1 * base_cfg.induced_sigma0))
             restart_rows.append(s)
             rep.restarts.append(Restart(int(rep.kept_rows[s]), float(t[s]), why,
                                         float(cfg.heading_sigma0_deg)))
@@ -629,7 +672,7 @@ def estimate_robust(
                 n_div += 1
                 cut = s + div
                 rep.events.append(FaultEvent(DataFault.DIVERGENCE, int(rep.kept_rows[cut]),
-                                             int(rep.kept_rows[e - 1]), e - cut, float(t[cut]),
+                                             int(rep.kept_rows[cut]), 1, float(t[cut]),
                                              "NIS run test failed: restarted from the last "
                                              "healthy estimate with inflated covariance"))
                 frame = frame.iloc[:div].reset_index(drop=True)
