@@ -168,6 +168,172 @@ def convert_command(
         typer.echo(f"  dropped {dropped} magnetometer rows outside the attitude span")
 
 
+# --- estimation: estimate / evaluate / observability (lead) -------------------------------
+
+
+def _read_any_log(path: str):  # noqa: ANN202 - FlightRecord
+    """Read a canonical file or any supported log format."""
+    from pathlib import Path
+
+    from .record import RecordError, read_record
+
+    p = Path(path)
+    if p.suffix.lower() in (".csv", ".parquet", ".pq", ".nc"):
+        try:
+            return read_record(p)
+        except RecordError:
+            if p.suffix.lower() != ".csv":
+                raise
+    from .io import read_log
+
+    return read_log(p)
+
+
+@app.command("estimate")
+def estimate_command(
+    log: str = typer.Argument(..., help="Flight log (canonical CSV/Parquet/netCDF or a supported format)."),
+    output: str = typer.Option(..., "-o", "--output", help="Output estimate file (.csv or .parquet)."),
+    filter_kind: str = typer.Option("anchored", "--filter", help="anchored (default) | ekf | swing | batch."),
+    date: str = typer.Option(None, "--date", help="Date YYYY-MM-DD when the log has none."),
+    lat: float = typer.Option(None, "--lat", help="Latitude, deg, when the log has none."),
+    lon: float = typer.Option(None, "--lon", help="Longitude, deg, when the log has none."),
+    alt: float = typer.Option(None, "--alt", help="Height above the ellipsoid, m, when the log has none."),
+    field_model: str = typer.Option("auto", "--field-model", help="wmm2025 | igrf14 | auto."),
+    anomaly_map: str = typer.Option(None, "--anomaly-map", help="Crustal anomaly grid file (netCDF/GeoTIFF/.mat)."),
+    axis_map: str = typer.Option(None, "--axis-map", help="Sensor-to-body axis map, e.g. 'x,-y,-z'."),
+    swing: str = typer.Option(None, "--swing", help="Compass swing CSV (heading_mag_deg, compass_deg) for --filter swing."),
+    fix_field: bool = typer.Option(False, "--fix-field", help="Hold T at the field model."),
+    fix_inclination: bool = typer.Option(False, "--fix-inclination", help="Hold I at the field model."),
+    yaw_rate_bias: bool = typer.Option(False, "--yaw-rate-bias", help="Estimate the heading-rate bias (INS heading correction)."),
+    lag: bool = typer.Option(False, "--lag", help="Estimate the fluxgate time constant."),
+    mag_noise_nT: float = typer.Option(10.0, "--mag-noise-nT", help="Fluxgate white noise, nT."),
+    attitude_noise_deg: float = typer.Option(0.05, "--attitude-noise-deg", help="Attitude reference noise, deg."),
+) -> None:
+    """Estimate magnetic and true heading, the 12 Poisson coefficients, I and T over a log."""
+    import datetime as _dt
+    import json
+    from dataclasses import replace
+    from pathlib import Path
+
+    import pandas as pd
+
+    from .estimation.api import EstimateOptions, EstimatorKind, estimate
+    from .estimation.ekf import FilterConfig
+    from .estimation.inputs import SiteOverride
+
+    try:
+        kind = EstimatorKind(filter_kind)
+    except ValueError:
+        _fail(f"--filter {filter_kind!r}: choose one of {[k.value for k in EstimatorKind]}")
+    try:
+        when = _dt.date.fromisoformat(date) if date else None
+    except ValueError:
+        _fail(f"--date {date!r} is not YYYY-MM-DD")
+    try:
+        record = _read_any_log(log)
+        anomaly = None
+        if anomaly_map:
+            from .field.anomaly import read_grid
+
+            anomaly = read_grid(anomaly_map)
+        cfg = replace(FilterConfig(), fix_field=fix_field, fix_inclination=fix_inclination,
+                      yaw_rate_bias=yaw_rate_bias, lag=lag, mag_noise_nT=mag_noise_nT,
+                      attitude_noise_deg=attitude_noise_deg)
+        opts = EstimateOptions(kind=kind, config=cfg,
+                               site=SiteOverride(lat, lon, alt, when), field_model=field_model,
+                               anomaly=anomaly, axis_map=axis_map,
+                               swing=pd.read_csv(swing) if swing else None)
+        out = estimate(record, opts)
+    except (ValueError, KeyError, OSError) as exc:
+        _fail(str(exc))
+    path = Path(output)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() in (".parquet", ".pq"):
+        out.frame.to_parquet(path, index=False)
+    else:
+        out.frame.to_csv(path, index=False, float_format="%.9g")
+    typer.echo(json.dumps(out.summary, indent=2, default=str))
+
+
+@app.command("evaluate")
+def evaluate_command(
+    est: str = typer.Argument(..., help="Estimate file written by 'magheading estimate'."),
+    truth: str = typer.Option(..., "--truth", help="The simulated flight (with truth columns)."),
+    settle_s: float = typer.Option(300.0, "--settle-s", help="Metrics after this time, s."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+    no_pcrb: bool = typer.Option(False, "--no-pcrb", help="Skip the PCRB (faster)."),
+) -> None:
+    """Heading accuracy and consistency of an estimate against the simulated truth."""
+    import json
+
+    import pandas as pd
+
+    from .analysis.evaluate import evaluate
+    from .record import read_record
+
+    try:
+        rec = read_record(truth)
+        frame = pd.read_parquet(est) if est.endswith((".parquet", ".pq")) else pd.read_csv(est)
+        bound = None
+        if not no_pcrb:
+            from .analysis.bounds import pcrb
+            from .estimation.inputs import prepare_inputs
+
+            bound = pcrb(rec, prepare_inputs(rec))[:, 0]
+        ev = evaluate(frame, rec, settle_s=settle_s, pcrb_heading_rad=bound)
+    except (ValueError, KeyError, OSError) as exc:
+        _fail(str(exc))
+    if as_json:
+        typer.echo(json.dumps(ev.as_dict()))
+    else:
+        for k, v in ev.as_dict().items():
+            typer.echo(f"{k:24s} {v:.6g}" if isinstance(v, float) else f"{k:24s} {v}")
+
+
+@app.command("observability")
+def observability_command(
+    log: str = typer.Argument(..., help="Flight log."),
+    date: str = typer.Option(None, "--date", help="Date YYYY-MM-DD when the log has none."),
+    lat: float = typer.Option(None, "--lat"),
+    lon: float = typer.Option(None, "--lon"),
+    alt: float = typer.Option(None, "--alt"),
+) -> None:
+    """Information-matrix spectrum of a flight and its unobservable combinations."""
+    import datetime as _dt
+
+    import numpy as np
+
+    from .analysis.bounds import observability, truth_states
+    from .estimation.api import EstimateOptions, estimate
+    from .estimation.ekf import FilterConfig, initial_state, smoothed_attitude
+    from .estimation.inputs import SiteOverride
+
+    try:
+        record = _read_any_log(log)
+        site = SiteOverride(lat, lon, alt, _dt.date.fromisoformat(date) if date else None)
+        out = estimate(record, EstimateOptions(site=site))
+        inp = out.inputs
+        cfg = FilterConfig()
+        dt_med = float(np.median(inp.dt_s[1:]))
+        att = smoothed_attitude(inp.pitch_rad, inp.roll_rad, cfg.jacobian_attitude_samples(dt_med))
+        if record.has_truth:
+            states = truth_states(record)
+            source = "truth"
+            if "true_pitch_deg" in record.data:
+                att = np.radians(record.data[["true_pitch_deg", "true_roll_deg"]].to_numpy(float))
+        else:
+            states = out.result.x[:, :15]
+            source = "estimate"
+        _, P0 = initial_state(inp, cfg)
+        ob = observability(states, att[:, 0], att[:, 1], inp.rates_rad_s,
+                           np.sqrt(np.diag(P0))[:15], cfg)
+    except (ValueError, KeyError, OSError) as exc:
+        _fail(str(exc))
+    typer.echo(f"linearized along the {source}; {len(record)} samples")
+    for line in ob.lines():
+        typer.echo(line)
+
+
 # --- montecarlo, report (Monte Carlo campaigns and their HTML report) ----------------------
 @app.command("montecarlo")
 def montecarlo_command(

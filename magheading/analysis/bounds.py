@@ -189,7 +189,7 @@ class Observability:
 def _describe(vec: np.ndarray) -> tuple[str, list[tuple[str, float]]]:
     w = vec / np.max(np.abs(vec))
     order = np.argsort(-np.abs(w))
-    comps = [(CORE_LABELS[i], float(w[i])) for i in order if abs(w[i]) >= 0.2][:5]
+    comps = [(CORE_LABELS[i], float(w[i])) for i in order if abs(w[i]) >= 0.02][:6]
     present = {lbl for lbl, _ in comps}
     for desc, must, any_of in _GROUPS:
         if must <= present and present & any_of:
