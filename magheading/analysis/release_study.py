@@ -1,0 +1,329 @@
+"""The payload-release study (issue 4): change-following filters in a Monte Carlo campaign.
+
+For each run ``i`` (seed from child ``i`` of ``SeedSequence(master_seed).spawn(runs)``) the
+bundled ``payload-release`` scenario is simulated twice: with its change event (to measure
+detection delay and heading error after the change) and with the event removed (to count false
+alarms and measure steady-state error).  Every method of :class:`ChangeMethod` is run on the same
+record from one shared start of the heading filter; ``KNOWN_TIME`` is the oracle that knows the
+simulated change time.  The posterior Cramér–Rao bound with the known change time (jump
+covariance added at the change) comes from :func:`magheading.analysis.bounds.pcrb`.
+
+Metrics per method: heading RMSE before the change (after the start window), 0–60 s and
+60–300 s after it; detection delay (median and 90th percentile) of the first declared change
+after the true one; false alarms per flight-hour on the runs without change (and declarations
+before the true change on the runs with it).
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "ReleaseStudyConfig",
+    "release_scenario",
+    "run_release_study",
+    "study_markdown",
+    "write_study",
+    "METHODS",
+]
+
+WINDOWS_S = {"before": (None, 0.0), "after_0_60": (0.0, 60.0), "after_60_300": (60.0, 300.0)}
+
+
+def _methods() -> tuple[Any, ...]:
+    from ..estimation.switching import ChangeMethod
+
+    return (ChangeMethod.NONE, ChangeMethod.KNOWN_TIME, ChangeMethod.SWITCHING,
+            ChangeMethod.EKF_CUSUM, ChangeMethod.GLR)
+
+
+METHODS = ("none", "known-time", "switching", "ekf-cusum", "glr")
+
+
+@dataclass(frozen=True)
+class ReleaseStudyConfig:
+    """What the study runs.
+
+    Parameters
+    ----------
+    runs : int
+        Monte Carlo runs (each: one flight with and one without the change).
+    master_seed : int
+    scenario : str
+        Bundled scenario name or TOML path (must have exactly one carrier event).
+    minutes : float | None
+        Truncate the flights (None: full scenario).
+    event_time_s : float | None
+        Move the change to this time (None: the scenario's).
+    switching : SwitchingConfig | None
+        Tuning shared by all methods (None: defaults).
+    """
+
+    runs: int = 20
+    master_seed: int = 2026
+    scenario: str = "payload-release"
+    minutes: float | None = None
+    event_time_s: float | None = None
+    switching: Any = None
+    methods: tuple[str, ...] = field(default=METHODS)
+
+    def __post_init__(self) -> None:
+        if self.runs < 1:
+            raise ValueError(f"ReleaseStudyConfig.runs must be >= 1, got {self.runs}")
+        bad = set(self.methods) - set(METHODS)
+        if bad:
+            raise ValueError(f"ReleaseStudyConfig.methods: unknown {sorted(bad)} (have {METHODS})")
+
+
+def release_scenario(name: str = "payload-release", event_times_s: tuple[float, ...] | None = None,
+                     keep_events: bool = True) -> Any:
+    """The scenario with its change events moved (``event_times_s``) or removed.
+
+    ``event_times_s`` gives the time of each event of the scenario in order (extra times repeat
+    the last event's jump); ``keep_events=False`` removes them all.
+    """
+    from ..scenario import load_scenario, scenario_from_dict
+
+    p = Path(name)
+    if p.suffix.lower() == ".toml":
+        text = p.read_text(encoding="utf-8")
+    else:
+        entry = resources.files("magheading") / "scenarios" / f"{name}.toml"
+        if not entry.is_file():
+            return load_scenario(name)  # raises the proper error
+        text = entry.read_text(encoding="utf-8")
+    data = tomllib.loads(text)
+    events = list(data.get("carrier", {}).get("events", []))
+    if not keep_events:
+        events = []
+    elif event_times_s is not None:
+        if not events:
+            raise ValueError(f"scenario {name}: has no carrier event to move")
+        new = []
+        for i, t in enumerate(event_times_s):
+            ev = dict(events[min(i, len(events) - 1)])
+            ev["time_s"] = float(t)
+            new.append(ev)
+        events = new
+    data.setdefault("carrier", {})["events"] = events
+    return scenario_from_dict(data, source=name)
+
+
+def _heading_error_rad(frame: Any, record: Any) -> np.ndarray:
+    from ..frames import wrap_angle
+
+    est = np.radians(frame["heading_mag_deg"].to_numpy(float))
+    tru = np.radians(record.column("true_heading_mag_deg"))
+    return np.asarray(wrap_angle(est - tru))
+
+
+def _window_mask(t: np.ndarray, t_change: float, t_start: float, lo: float | None,
+                 hi: float) -> np.ndarray:
+    if lo is None:
+        return (t >= t_start) & (t < t_change)
+    return (t >= t_change + lo) & (t < t_change + hi)
+
+
+def _one_run(cfg: ReleaseStudyConfig, index: int, keep_figure: bool) -> dict[str, Any]:
+    from ..estimation.inputs import prepare_inputs
+    from ..estimation.switching import (
+        ChangeMethod,
+        SwitchingConfig,
+        estimate_switching,
+        jump_covariance,
+        start_filter,
+    )
+    from ..scenario import simulate
+    from .bounds import pcrb
+
+    scfg = cfg.switching or SwitchingConfig()
+    seed = int(np.random.SeedSequence(cfg.master_seed).spawn(cfg.runs)[index]
+               .generate_state(1)[0])
+    ev_times = None if cfg.event_time_s is None else (cfg.event_time_s,)
+    out: dict[str, Any] = {"seed": seed, "methods": {}}
+    for with_change in (True, False):
+        sc = release_scenario(cfg.scenario, ev_times, keep_events=with_change)
+        rec = simulate(sc, seed=seed, minutes=cfg.minutes)
+        inputs = prepare_inputs(rec)
+        t = inputs.time_s
+        ev = rec.column("true_event") if "true_event" in rec.data else np.zeros(len(t))
+        idx = np.flatnonzero(np.diff(ev) != 0) + 1
+        t_change = float(t[idx[0]]) if (with_change and idx.size) else None
+        started = start_filter(inputs, scfg.filter)
+        t_start = float(t[started.start])
+        hours = float(t[-1] - t_start) / 3600.0
+        for name in cfg.methods:
+            method = ChangeMethod(name)
+            if method is ChangeMethod.KNOWN_TIME and t_change is None:
+                continue
+            known = (t_change,) if method is ChangeMethod.KNOWN_TIME else ()
+            frame, events = estimate_switching(rec, method, scfg, event_times_s=known,
+                                               inputs=inputs, started=started)
+            err = _heading_error_rad(frame, rec)
+            m = out["methods"].setdefault(name, {})
+            det_t = np.array([e.time_s for e in events])
+            if t_change is not None:
+                for w, (lo, hi) in WINDOWS_S.items():
+                    mask = _window_mask(t, t_change, t_start, lo, hi)
+                    m[f"sse_{w}"] = float(np.sum(err[mask] ** 2))
+                    m[f"n_{w}"] = int(mask.sum())
+                after = det_t[det_t >= t_change]
+                m["delay_s"] = float(after[0] - t_change) if after.size else None
+                m["early_alarms"] = int(np.sum(det_t < t_change))
+                m["hours_before"] = float(t_change - t_start) / 3600.0
+                if keep_figure and index == 0:
+                    m["trace"] = {"time_s": t.tolist()[::5],
+                                  "heading_error_deg": np.degrees(err).tolist()[::5],
+                                  "change_prob": frame["change_prob"].to_numpy().tolist()[::5],
+                                  "sigma_deg": frame["heading_mag_sigma_deg"].tolist()[::5]}
+            else:
+                steady = t >= t_start
+                m["false_alarms"] = int(len(events))
+                m["hours_nochange"] = hours
+                m["sse_steady"] = float(np.sum(err[steady] ** 2))
+                m["n_steady"] = int(steady.sum())
+        if t_change is not None:
+            bound = pcrb(rec, inputs, scfg.filter, jump_covariance(scfg.filter.layout, scfg))
+            b = bound[:, 0]
+            pc = out["methods"].setdefault("pcrb", {})
+            for w, (lo, hi) in WINDOWS_S.items():
+                mask = _window_mask(t, t_change, t_start, lo, hi)
+                pc[f"sse_{w}"] = float(np.sum(b[mask] ** 2))
+                pc[f"n_{w}"] = int(mask.sum())
+            out["t_change_s"] = t_change
+    return out
+
+
+def _summarize(runs: list[dict[str, Any]], methods: tuple[str, ...]) -> dict[str, Any]:
+    table: dict[str, Any] = {}
+    for name in (*methods, "pcrb"):
+        rows = [r["methods"][name] for r in runs if name in r["methods"]]
+        s: dict[str, Any] = {}
+        for w in (*WINDOWS_S, "steady"):
+            sse = sum(r.get(f"sse_{w}", 0.0) for r in rows)
+            n = sum(r.get(f"n_{w}", 0) for r in rows)
+            s[f"rmse_{w}_deg"] = float(np.degrees(np.sqrt(sse / n))) if n else None
+        if name not in ("pcrb", "none", "known-time"):
+            d = [r["delay_s"] for r in rows if r.get("delay_s") is not None]
+            s["detected"] = len(d)
+            s["delay_median_s"] = float(np.median(d)) if d else None
+            s["delay_p90_s"] = float(np.percentile(d, 90)) if d else None
+        if name not in ("pcrb", "known-time"):
+            fa = sum(r.get("false_alarms", 0) for r in rows)
+            hrs = sum(r.get("hours_nochange", 0.0) for r in rows)
+            early = sum(r.get("early_alarms", 0) for r in rows)
+            hb = sum(r.get("hours_before", 0.0) for r in rows)
+            s["false_alarms"] = int(fa + early)
+            s["flight_hours"] = float(hrs + hb)
+            s["false_alarms_per_hour"] = float((fa + early) / (hrs + hb)) if hrs + hb else None
+        table[name] = s
+    return table
+
+
+def run_release_study(
+    config: ReleaseStudyConfig | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Run the study; returns ``{"config", "table", "runs", "trace"}`` (JSON-ready).
+
+    ``progress(done, total)`` is called after each run.
+    """
+    cfg = config or ReleaseStudyConfig()
+    runs = []
+    for i in range(cfg.runs):
+        runs.append(_one_run(cfg, i, keep_figure=True))
+        if progress is not None:
+            progress(i + 1, cfg.runs)
+    trace = {k: v.pop("trace") for k, v in runs[0]["methods"].items() if "trace" in v}
+    for r in runs[1:]:
+        for v in r["methods"].values():
+            v.pop("trace", None)
+    return {
+        "config": {"runs": cfg.runs, "master_seed": cfg.master_seed, "scenario": cfg.scenario,
+                   "minutes": cfg.minutes, "methods": list(cfg.methods)},
+        "table": _summarize(runs, cfg.methods),
+        "runs": runs,
+        "trace": trace,
+        "t_change_s": runs[0].get("t_change_s"),
+    }
+
+
+def _fmt(v: Any, p: int = 3) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, int):
+        return str(v)
+    return f"{v:.{p}f}"
+
+
+def study_markdown(study: dict[str, Any]) -> str:
+    """Markdown table of a study result."""
+    c = study["config"]
+    lines = [
+        f"# Payload-release study ({c['runs']} runs, scenario {c['scenario']}, "
+        f"seed {c['master_seed']})",
+        "",
+        "Heading RMSE (deg) before the change, 0–60 s and 60–300 s after it, and on the flights "
+        "without change (steady); detection delay of the first declaration after the change; "
+        "false alarms on the flights without change plus declarations before the change.",
+        "",
+        "| method | before | 0–60 s | 60–300 s | steady | delay median s | delay p90 s "
+        "| detected | false alarms | per flight-hour |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, s in study["table"].items():
+        lines.append(
+            f"| {name} | {_fmt(s.get('rmse_before_deg'), 4)} | {_fmt(s.get('rmse_after_0_60_deg'), 4)}"
+            f" | {_fmt(s.get('rmse_after_60_300_deg'), 4)} | {_fmt(s.get('rmse_steady_deg'), 4)}"
+            f" | {_fmt(s.get('delay_median_s'), 2)} | {_fmt(s.get('delay_p90_s'), 2)}"
+            f" | {_fmt(s.get('detected'))} | {_fmt(s.get('false_alarms'))}"
+            f" | {_fmt(s.get('false_alarms_per_hour'), 3)} |")
+    lines += ["", "`known-time` is the oracle (covariance restoration at the true change time); "
+              "`pcrb` is the posterior Cramér–Rao bound with the known change time.", ""]
+    return "\n".join(lines)
+
+
+def plot_study(study: dict[str, Any], path: str | Path) -> Path:
+    """Figure: heading error and change probability of run 0 around the change."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tc = study.get("t_change_s") or 0.0
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(9, 6))
+    for name, tr in study["trace"].items():
+        t = np.asarray(tr["time_s"]) - tc
+        ax1.plot(t, tr["heading_error_deg"], label=name, lw=0.8)
+        ax2.plot(t, tr["change_prob"], label=name, lw=0.8)
+    ax1.set_ylabel("heading error, deg")
+    ax1.set_ylim(-1.0, 1.0)
+    ax1.legend(fontsize=8)
+    ax2.set_ylabel("change_prob")
+    ax2.set_xlabel("time after the change, s")
+    ax1.set_xlim(-60, 300)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_study(study: dict[str, Any], directory: str | Path) -> dict[str, Path]:
+    """Write ``release_study.json``, ``release_study.md`` and ``release_study.png``."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    paths = {"json": d / "release_study.json", "md": d / "release_study.md",
+             "png": d / "release_study.png"}
+    paths["json"].write_text(json.dumps(study, indent=1), encoding="utf-8")
+    paths["md"].write_text(study_markdown(study), encoding="utf-8")
+    plot_study(study, paths["png"])
+    return paths
