@@ -431,3 +431,106 @@ def score_faults(log: FaultyLog, frame: pd.DataFrame, hold_s: float = 5.0) -> li
                 break
         out.append(FaultScore(f, frac, max_err, rec))
     return out
+
+
+#: Faults of the suite (issue 7) with the heading-error bound stated for each (degrees, over
+#: the rest of the flight after the fault) and the time allowed to get back within 2σ (s).
+SUITE: tuple[tuple[str, list[tuple[str, dict[str, Any]]], float, float], ...] = (
+    ("dropout 10 s", [("dropout", {"start_s": 160.0, "duration_s": 10.0})], 3.0, 30.0),
+    ("missing 10 s", [("missing", {"start_s": 160.0, "duration_s": 10.0})], 3.0, 30.0),
+    ("spikes 10 µT", [("spikes", {"count": 10, "start_s": 150.0})], 3.0, 30.0),
+    ("saturation", [("saturation", {"limit_nT": 56500.0, "start_s": 150.0})], 3.0, 30.0),
+    ("stuck axis 30 s", [("stuck_axis", {"start_s": 160.0, "duration_s": 30.0, "axis": 1})],
+     3.0, 30.0),
+    ("frozen attitude 20 s", [("frozen_attitude", {"start_s": 160.0, "duration_s": 20.0})],
+     3.0, 30.0),
+    ("time jump +30 s", [("time_jump", {"at_s": 170.0, "offset_s": 30.0})], 3.0, 30.0),
+    ("time jump -50 s", [("time_jump", {"at_s": 170.0, "offset_s": -50.0})], 3.0, 30.0),
+    ("duplicate times", [("duplicate_time", {"count": 5})], 3.0, 30.0),
+    ("carrier step 3 µT", [("carrier_step", {"at_s": 170.0, "step_nT": [3000.0, -2000.0, 1000.0]})],
+     3.0, 60.0),
+    ("combined", [("dropout", {"start_s": 150.0, "duration_s": 10.0}),
+                  ("stuck_axis", {"start_s": 175.0, "duration_s": 15.0, "axis": 2}),
+                  ("spikes", {"count": 5, "start_s": 150.0}),
+                  ("time_jump", {"at_s": 200.0, "offset_s": -20.0})], 3.0, 30.0),
+)
+
+
+@dataclass(frozen=True)
+class SuiteRow:
+    """One line of the fault-suite table."""
+
+    name: str
+    survived: bool
+    one_row_per_sample: bool
+    reported: bool
+    max_error_after_deg: float
+    bound_deg: float
+    recovery_s: float
+    recovery_limit_s: float
+    message: str = ""
+
+    @property
+    def passed(self) -> bool:
+        return (self.survived and self.one_row_per_sample and self.reported
+                and self.max_error_after_deg <= self.bound_deg
+                and self.recovery_s <= self.recovery_limit_s)
+
+
+def run_suite(record: FlightRecord, rng: np.random.Generator, options: Any = None,
+              cases: Sequence[tuple[str, list[tuple[str, dict[str, Any]]], float, float]] = SUITE,
+              ) -> list[SuiteRow]:
+    """Inject each case of ``cases`` into ``record``, run the robust estimator and score it."""
+    from .robust import estimate_robust
+
+    rows = []
+    for name, specs, bound, limit in cases:
+        try:
+            log = inject(record, specs, rng)
+            frame, _ = estimate_robust(log.data, options)
+            scores = score_faults(log, frame)
+        except Exception as exc:  # the suite reports crashes instead of stopping on them
+            rows.append(SuiteRow(name, False, False, False, np.nan, bound, np.inf, limit,
+                                 f"{type(exc).__name__}: {exc}"))
+            continue
+        rows.append(SuiteRow(
+            name, True, len(frame) == len(log.data), all(s.reported for s in scores),
+            max(s.max_error_after_deg for s in scores), bound,
+            max(s.recovery_s for s in scores), limit))
+    return rows
+
+
+def bad_inputs(record: FlightRecord) -> list[tuple[str, pd.DataFrame]]:
+    """Tables that no cleaning can repair (each must be rejected with a clear message)."""
+    d = record.data.reset_index(drop=True)
+    out = [("missing mag_z_nT", d.drop(columns=["mag_z_nT"])),
+           ("no heading-rate column", d.drop(columns=[c for c in ("yaw_rate_dps", "ins_yaw_deg")
+                                                      if c in d])),
+           ("magnetometer in µT", d.assign(mag_x_nT=d.mag_x_nT / 1e3, mag_y_nT=d.mag_y_nT / 1e3,
+                                           mag_z_nT=d.mag_z_nT / 1e3)),
+           ("text in pitch_deg", d.assign(pitch_deg=d.pitch_deg.astype(object).where(
+               d.index != 3, "n/a"))),
+           ("one row", d.iloc[:1]),
+           ("all timestamps NaN", d.assign(time_s=np.nan)),
+           ("all timestamps equal", d.assign(time_s=0.0)),
+           ("magnetometer all NaN", d.assign(mag_x_nT=np.nan))]
+    return out
+
+
+def try_bad_inputs(record: FlightRecord, options: Any = None) -> list[tuple[str, bool, str]]:
+    """Run the robust estimator on :func:`bad_inputs`: ``(name, rejected cleanly, message)``."""
+    from .record import RecordError
+    from .robust import estimate_robust
+
+    out = []
+    for name, df in bad_inputs(record):
+        try:
+            estimate_robust(df, options)
+        except RecordError as exc:
+            out.append((name, bool(str(exc)), str(exc)))
+            continue
+        except Exception as exc:
+            out.append((name, False, f"{type(exc).__name__}: {exc}"))
+            continue
+        out.append((name, False, "accepted"))
+    return out

@@ -18,7 +18,8 @@ Decisions (documented once here)
   dropout, and either leaves the heading propagation unverified).
 * **Irregular steps** (outside 0.5–1.5 × median): counted only.
 * **Missing magnetometer samples** (NaN/inf), **saturation** (an axis at or beyond
-  ``saturation_limit_nT``, or repeating its extreme value on a rail for ``rail_min_samples``),
+  ``saturation_limit_nT``, or holding, for ``rail_min_samples``, one value within 10 % of its
+  largest magnitude that the neighbouring samples never exceed),
   **a stuck axis** (one axis exactly constant for ``stuck_min_s`` while the others move) and
   **frozen attitude** (pitch and roll exactly constant for ``frozen_min_s``): the magnetometer
   sample becomes NaN, which the filter treats as prediction only.  The heading rate of a frozen
@@ -395,10 +396,17 @@ def clean_record(
         with np.errstate(invalid="ignore"):
             if cfg.saturation_limit_nT is not None:
                 sat |= np.abs(v) >= cfg.saturation_limit_nT
-            for extreme in (np.nanmax(v), np.nanmin(v)) if np.isfinite(v).any() else ():
-                for a, b in _runs(v == extreme):
-                    if b - a + 1 >= cfg.rail_min_samples:
-                        sat[a: b + 1] = True
+            if not np.isfinite(v).any():
+                continue
+            top = float(np.nanmax(np.abs(v)))
+            const = _constant_runs(v, cfg.rail_min_samples)
+            for a, b in _runs(const):
+                # a rail: one value near the axis's extreme that its neighbours never exceed
+                lo, hi = max(a - 1 - (b - a + 1), 0), min(b + 1 + (b - a + 1), v.size)
+                around = np.abs(np.r_[v[lo: max(a - 1, 0)], v[b + 1: hi]])
+                around = around[np.isfinite(around)]
+                if abs(v[b]) >= 0.9 * top and (around.size == 0 or around.max() <= abs(v[b])):
+                    sat[max(a - 1, 0): b + 1] = True
     sat &= ~miss
     add(DataFault.SATURATION, kept[sat], "sample at the rail: prediction only")
     unusable |= sat
