@@ -37,7 +37,7 @@ import numpy as np
 import pandas as pd
 
 from ._jit import jit
-from .ekf import FilterConfig, FilterKind, FilterResult, run_filter, smoothed_attitude
+from .ekf import FilterConfig, FilterResult, run_filter, smoothed_attitude
 from .inputs import FilterInputs, SiteOverride, prepare_inputs
 from .kalman import MODE_ANCHORED, MODE_COVARIANCE, ekf_step, joseph_update
 from .layout import HEADING, INDUCED, PERMANENT, StateLayout
@@ -404,21 +404,19 @@ def slice_inputs(inputs: FilterInputs, sl: slice) -> FilterInputs:
 def start_filter(inputs: FilterInputs, config: FilterConfig) -> StartedFilter:
     """Run the heading filter over its start window and return the channel after it.
 
-    With ``FilterKind.ANCHORED`` the filter is run (by :func:`~.ekf.run_filter`) over the start
-    window plus one sample, so the returned channel is already anchored; with ``FilterKind.EKF``
-    the change filter starts at sample 1.
+    The filter is run (by :func:`~.ekf.run_filter`) over the start window (``start_window_s``)
+    plus one sample; with ``FilterKind.ANCHORED`` the returned channel is already anchored, with
+    ``FilterKind.EKF`` it is the paper's EKF.  Change detection is armed after the start window
+    in both cases (the EKF's own convergence transient would look like changes).
     """
     N = len(inputs)
     dt = inputs.dt_s
     dt_med = float(np.median(dt[1:])) if N > 1 else 0.0
     att_jac = np.ascontiguousarray(smoothed_attitude(
         inputs.pitch_rad, inputs.roll_rad, config.jacobian_attitude_samples(dt_med)))
-    if config.kind is FilterKind.EKF:
-        start = min(1, N)
-    else:
-        elapsed = np.cumsum(np.r_[0.0, dt[1:]])
-        w_end = int(np.searchsorted(elapsed, config.start_window_s, side="left"))
-        start = min(w_end + 2, N)
+    elapsed = np.cumsum(np.r_[0.0, dt[1:]])
+    w_end = int(np.searchsorted(elapsed, config.start_window_s, side="left"))
+    start = min(w_end + 2, N)
     res = run_filter(slice_inputs(inputs, slice(0, start)), config)
     st = res.final_state
     ch = Channel(st.x, st.P, st.x_lin, st.mode, config)

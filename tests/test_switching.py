@@ -1,0 +1,183 @@
+"""Switching-structure filter (SPEC §4, issue 4): detection, accuracy after a change, no false
+alarms, and the building blocks (channel step, wrapped mixing)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from magheading.analysis.release_study import release_scenario
+from magheading.estimation.api import OUTPUT_COLUMNS
+from magheading.estimation.ekf import FilterConfig, FilterKind, initial_state
+from magheading.estimation.inputs import prepare_inputs
+from magheading.estimation.kalman import MODE_ANCHORED, MODE_EKF, ekf_step
+from magheading.estimation.switching import (
+    ChangeMethod,
+    SwitchingConfig,
+    channel_step,
+    estimate_switching,
+    events_to_json,
+    mix_pair,
+    start_filter,
+)
+from magheading.frames import wrap_angle
+from magheading.scenario import simulate
+
+SEEDS = (11, 12, 13)
+T_CHANGE = 200.0
+# the EKF start keeps the default tests short; the slow study uses the anchored start
+CFG = SwitchingConfig(filter=FilterConfig(kind=FilterKind.EKF))
+
+
+def _flight(seed: int, events: tuple[float, ...], minutes: float = 4.0):
+    rec = simulate(release_scenario("payload-release", events, keep_events=bool(events)),
+                   seed=seed, minutes=minutes)
+    inputs = prepare_inputs(rec)
+    return rec, inputs, start_filter(inputs, CFG.filter)
+
+
+def _err_deg(frame, rec) -> np.ndarray:
+    return np.degrees(wrap_angle(np.radians(frame["heading_mag_deg"].to_numpy())
+                                 - np.radians(rec.column("true_heading_mag_deg"))))
+
+
+@pytest.fixture(scope="module")
+def change_runs():
+    out = []
+    for s in SEEDS:
+        rec, inp, sf = _flight(s, (T_CHANGE,))
+        runs = {m: estimate_switching(rec, m, CFG, inputs=inp, started=sf,
+                                      event_times_s=(T_CHANGE,) if m is ChangeMethod.KNOWN_TIME
+                                      else ())
+                for m in (ChangeMethod.SWITCHING, ChangeMethod.KNOWN_TIME, ChangeMethod.NONE)}
+        out.append((rec, inp, runs))
+    return out
+
+
+@pytest.fixture(scope="module")
+def nochange_runs():
+    out = []
+    for s in SEEDS:
+        rec, inp, sf = _flight(s, ())
+        runs = {m: estimate_switching(rec, m, CFG, inputs=inp, started=sf)
+                for m in (ChangeMethod.SWITCHING, ChangeMethod.NONE)}
+        out.append((rec, inp, runs))
+    return out
+
+
+def test_detects_change_within_2_s(change_runs):
+    for _, _, runs in change_runs:
+        _, events = runs[ChangeMethod.SWITCHING]
+        times = [e.time_s for e in events]
+        assert len(times) == 1, times  # one declaration, none before the change
+        assert 0.0 <= times[0] - T_CHANGE <= 2.0
+        assert events[0].probability > CFG.threshold
+
+
+def test_heading_after_change_close_to_oracle(change_runs):
+    sse = {m: 0.0 for m in (ChangeMethod.SWITCHING, ChangeMethod.KNOWN_TIME, ChangeMethod.NONE)}
+    for rec, inp, runs in change_runs:
+        mask = (inp.time_s >= T_CHANGE) & (inp.time_s < T_CHANGE + 40.0)
+        for m, (frame, _) in runs.items():
+            sse[m] += float(np.sum(_err_deg(frame, rec)[mask] ** 2))
+    assert sse[ChangeMethod.SWITCHING] <= 1.2**2 * sse[ChangeMethod.KNOWN_TIME]
+    # the plain filter is far worse: the test can tell a missed change
+    assert sse[ChangeMethod.NONE] > 10 * sse[ChangeMethod.KNOWN_TIME]
+
+
+def test_estimated_jump_matches_truth(change_runs):
+    rec, inp, runs = change_runs[0]
+    _, events = runs[ChangeMethod.SWITCHING]
+    A, p = rec.true_coefficients()
+    k = events[0].index
+    true_jump = np.r_[(A[-1] - A[k - 30]).ravel(), p[-1] - p[k - 30]]
+    names = ("a", "b", "c", "d", "e", "f", "g", "h", "k", "P_nT", "Q_nT", "R_nT")
+    z = [(events[0].jump[c] - tj) / events[0].jump_sigma[c] for c, tj in zip(names, true_jump)]
+    # most coefficient jumps within 3σ (level flight leaves cZ+P-type mixtures weak)
+    assert sum(abs(v) < 3.0 for v in z) >= 9, np.round(z, 2)
+    doc = json.loads(json.dumps(events_to_json(events, ChangeMethod.SWITCHING)))
+    assert doc["events"][0]["jump"]["P_nT"] == pytest.approx(events[0].jump["P_nT"])
+
+
+def test_no_false_alarm_and_steady_rmse(nochange_runs):
+    sse_sw = sse_plain = 0.0
+    for rec, inp, runs in nochange_runs:
+        frame, events = runs[ChangeMethod.SWITCHING]
+        assert events == []
+        assert frame["change_prob"].max() < CFG.threshold
+        mask = inp.time_s >= CFG.filter.start_window_s
+        sse_sw += float(np.sum(_err_deg(frame, rec)[mask] ** 2))
+        sse_plain += float(np.sum(_err_deg(runs[ChangeMethod.NONE][0], rec)[mask] ** 2))
+    assert math.sqrt(sse_sw) <= 1.1 * math.sqrt(sse_plain)
+
+
+def test_output_columns(change_runs):
+    frame, _ = change_runs[0][2][ChangeMethod.SWITCHING]
+    for c in (*OUTPUT_COLUMNS, "change_prob", "structure", "disturbed"):
+        assert c in frame.columns, c
+    cp = frame["change_prob"].to_numpy()
+    assert np.all((cp >= 0) & (cp <= 1))
+    assert set(np.unique(frame["structure"])) <= {0, 1}
+    assert frame.loc[frame.time_s.between(T_CHANGE + 1, T_CHANGE + 10), "structure"].all()
+
+
+def test_repeated_changes_are_followed():
+    rec, inp, sf = _flight(21, (160.0, 215.0))
+    _, events = estimate_switching(rec, ChangeMethod.SWITCHING, CFG, inputs=inp, started=sf)
+    times = np.array([e.time_s for e in events])
+    assert len(times) == 2, times
+    assert np.all((times - np.array([160.0, 215.0]) >= 0) & (times - [160.0, 215.0] <= 2.0))
+
+
+def test_mix_pair_wraps_heading():
+    n = 15
+    x0 = np.zeros(n)
+    x1 = np.zeros(n)
+    x0[0], x1[0] = math.radians(179.0), math.radians(-179.0)
+    P = np.eye(n)
+    xm, Pm = mix_pair(x0, P, 0.5, x1, P, 0.5)
+    assert abs(abs(xm[0]) - math.pi) < 1e-9  # 180°, not 0°
+    assert Pm[0, 0] == pytest.approx(1.0 + math.radians(1.0) ** 2)
+    # unequal weights: mean and spread of a two-point mixture
+    y0, y1 = np.zeros(n), np.zeros(n)
+    y1[12] = 100.0
+    xm, Pm = mix_pair(y0, P, 0.75, y1, P, 0.25)
+    assert xm[12] == pytest.approx(25.0)
+    assert Pm[12, 12] == pytest.approx(1.0 + 0.75 * 25.0**2 + 0.25 * 75.0**2)
+
+
+@pytest.mark.parametrize("mode", [MODE_EKF, MODE_ANCHORED])
+def test_channel_step_equals_ekf_step_and_gives_gaussian_loglik(change_runs, mode):
+    _, inp, _ = change_runs[0]
+    cfg = FilterConfig()
+    x0, P0 = initial_state(inp, cfg)
+    rng = np.random.default_rng(5)
+    k = 400
+    xa, Pa = x0 + 0.01 * rng.standard_normal(15), P0.copy()
+    xl = xa + 0.001 * rng.standard_normal(15)
+    xb, Pb, xlb = xa.copy(), Pa.copy(), xl.copy()
+    att = np.array([inp.pitch_rad[k], inp.roll_rad[k]])
+    args = (inp.mag_nT[k], inp.pitch_rad[k], inp.roll_rad[k], att, inp.rates_rad_s[k], 0.1,
+            inp.increments[k], cfg.q_rate, cfg.mag_noise_nT**2, cfg.att_var, np.zeros((3, 3)),
+            -1, -1, np.inf, mode)
+    nis_a, _ = ekf_step(xa, Pa, xl, *args)
+    nu, H, S, PHt = np.zeros(3), np.zeros((3, 15)), np.zeros((3, 3)), np.zeros((15, 3))
+    nis_b, _, ll = channel_step(xb, Pb, xlb, *args, False, nu, H, S, PHt)
+    np.testing.assert_allclose(xb, xa, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Pb, Pa, rtol=1e-10, atol=1e-14)
+    assert nis_b == pytest.approx(nis_a)
+    assert ll == pytest.approx(multivariate_normal(np.zeros(3), S).logpdf(nu), rel=1e-9)
+    assert nu @ np.linalg.solve(S, nu) == pytest.approx(nis_a)
+
+
+def test_bad_config_and_method():
+    with pytest.raises(ValueError, match="threshold"):
+        SwitchingConfig(threshold=1.5)
+    with pytest.raises(ValueError, match="hazard"):
+        SwitchingConfig(hazard_per_s=0.0)
+    with pytest.raises(ValueError, match="event time"):
+        estimate_switching(None, ChangeMethod.KNOWN_TIME, inputs=object())  # type: ignore[arg-type]
