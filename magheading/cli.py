@@ -392,3 +392,119 @@ def report_command(
         _fail(str(exc))
         return
     typer.echo(f"{results} -> {path}")
+
+
+# ---------------------------------------------------------------- faults (robustness suite, issue 7)
+@app.command("faults")
+def faults_command(
+    scenario: str = typer.Option("seed-paper", "--scenario", help="Bundled scenario or .toml."),
+    minutes: float = typer.Option(4.0, "--minutes", help="Flight length simulated, minutes."),
+    seed: int = typer.Option(11, "--seed", help="Simulation and injection seed."),
+    filter_kind: str = typer.Option("ekf", "--filter", help="Estimator: ekf | anchored | ..."),
+) -> None:
+    """Inject each fault of the suite, run the robust estimator and print the table."""
+    import numpy as np
+
+    from magheading import faults as F
+    from magheading.estimation.api import EstimateOptions, EstimatorKind
+    from magheading.record import RecordError
+    from magheading.scenario import ScenarioError, load_scenario, simulate
+
+    try:
+        kind = EstimatorKind(filter_kind)
+        record = simulate(load_scenario(scenario), seed=seed, minutes=minutes)
+    except (ScenarioError, RecordError, ValueError) as exc:
+        _fail(str(exc))
+        return
+    opts = EstimateOptions(kind=kind)
+    rows = F.run_suite(record, np.random.default_rng(seed), opts)
+    typer.echo(f"{scenario}, {minutes:g} min, seed {seed}, estimator {kind.value}")
+    typer.echo(f"{'fault':<22} {'survived':>8} {'rows ok':>7} {'reported':>8} "
+               f"{'max err°':>8} {'bound°':>6} {'to 2σ s':>7} {'limit s':>7}")
+    for r in rows:
+        typer.echo(f"{r.name:<22} {str(r.survived):>8} {str(r.one_row_per_sample):>7} "
+                   f"{str(r.reported):>8} {r.max_error_after_deg:8.3f} {r.bound_deg:6.1f} "
+                   f"{r.recovery_s:7.1f} {r.recovery_limit_s:7.0f}" +
+                   (f"  {r.message}" if r.message else ""))
+    n = len(rows)
+    typer.echo(f"faults injected {n}, survived {sum(r.survived for r in rows)}, "
+               f"reported {sum(r.reported for r in rows)}, within bound "
+               f"{sum(r.max_error_after_deg <= r.bound_deg for r in rows)}")
+    bad = F.try_bad_inputs(record, opts)
+    n_ok = sum(ok for _, ok, _ in bad)
+    typer.echo(f"bad inputs tried {len(bad)}, rejected with a message {n_ok}")
+    for name, ok, msg in bad:
+        typer.echo(f"  {'rejected' if ok else 'NOT REJECTED'}: {name}: {msg}")
+
+
+# ---------------------------------------------------------------- abrupt carrier-field changes
+@app.command("estimate-switching")
+def estimate_switching_command(
+    log: str = typer.Argument(..., help="Canonical flight record (CSV/Parquet/netCDF)."),
+    output: str = typer.Option(..., "-o", "--output", help="Estimate table (CSV)."),
+    filter_name: str = typer.Option(
+        "switching", "--filter", help="switching | ekf-cusum | glr | known-time | none."
+    ),
+    event_time: list[float] = typer.Option(  # noqa: B008
+        None, "--event-time", help="Known change time, s (repeatable; a release signal)."
+    ),
+) -> None:
+    """Heading estimate following abrupt changes of the carrier field; writes EST.events.json."""
+    import json
+    from pathlib import Path
+
+    from magheading.estimation.switching import ChangeMethod, estimate_switching, events_to_json
+    from magheading.record import RecordError, read_record
+
+    try:
+        method = ChangeMethod(filter_name)
+    except ValueError:
+        _fail(f"--filter {filter_name!r}: choose one of {[m.value for m in ChangeMethod]}")
+        return
+    times = tuple(event_time or ())
+    if times and method is ChangeMethod.SWITCHING:
+        method = ChangeMethod.KNOWN_TIME
+    try:
+        rec = read_record(log)
+        frame, events = estimate_switching(rec, method, event_times_s=times)
+    except (RecordError, ValueError, OSError) as exc:
+        _fail(str(exc))
+        return
+    out = Path(output)
+    frame.to_csv(out, index=False)
+    ev_path = out.with_suffix("").with_name(out.with_suffix("").name + ".events.json")
+    ev_path.write_text(json.dumps(events_to_json(events, method), indent=1), encoding="utf-8")
+    typer.echo(f"{log} -> {out} ({len(frame)} rows), {ev_path}: {len(events)} change(s)")
+    for e in events:
+        typer.echo(f"  change at {e.time_s:.2f} s (p={e.probability:.3f}): "
+                   f"dP,dQ,dR = {e.jump['P_nT']:.0f}, {e.jump['Q_nT']:.0f}, {e.jump['R_nT']:.0f} nT")
+
+
+study_app = typer.Typer(no_args_is_help=True, help="Monte Carlo studies.")
+app.add_typer(study_app, name="study")
+
+
+@study_app.command("payload-release")
+def study_payload_release_command(
+    runs: int = typer.Option(20, "--runs", help="Monte Carlo runs (each with and without change)."),
+    output_dir: str = typer.Option("release-study", "-o", "--output", help="Output directory."),
+    seed: int = typer.Option(2026, "--seed", help="Master seed."),
+    minutes: float = typer.Option(None, "--minutes", help="Truncate the flights."),
+) -> None:
+    """Switching filter vs plain filter, CUSUM, GLR and the known-time oracle; Markdown+JSON+PNG."""
+    from magheading.analysis.release_study import (
+        ReleaseStudyConfig,
+        run_release_study,
+        study_markdown,
+        write_study,
+    )
+
+    try:
+        cfg = ReleaseStudyConfig(runs=runs, master_seed=seed, minutes=minutes)
+    except ValueError as exc:
+        _fail(str(exc))
+        return
+    study = run_release_study(cfg, progress=lambda i, n: typer.echo(f"run {i}/{n}", err=True))
+    paths = write_study(study, output_dir)
+    typer.echo(study_markdown(study))
+    typer.echo(f"written: {', '.join(str(p) for p in paths.values())}")
