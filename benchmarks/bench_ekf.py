@@ -1,0 +1,99 @@
+"""EKF speed: one predict+update of the 15-state filter vs filterpy's ExtendedKalmanFilter on the
+same model in the same process, and a batch of independent filters (Monte Carlo).
+
+The last line printed is JSON: ekf_step_us, filterpy_step_us, speedup, batch_filter_steps_per_s.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from synth import synth_flight  # noqa: E402
+
+from magheading.estimation.ekf import FilterConfig, FilterKind, initial_state  # noqa: E402
+from magheading.estimation.kalman import MODE_EKF, run_many, run_sequence  # noqa: E402
+from magheading.estimation.models import measurement_model  # noqa: E402
+
+
+def main() -> None:
+    f = synth_flight(np.random.default_rng(1), minutes=10)
+    inp = f.inputs
+    cfg = FilterConfig(kind=FilterKind.EKF, gate_probability=1.0)
+    x0, P0 = initial_state(inp, cfg)
+    n, N = x0.size, len(inp)
+    att = np.column_stack([inp.pitch_rad, inp.roll_rad])
+    outs = (np.empty((N, n)), np.empty((N, n)), np.empty(N), np.zeros(N, np.bool_))
+
+    def ours() -> float:
+        x, P = x0.copy(), P0.copy()
+        t = time.perf_counter()
+        run_sequence(x, P, x.copy(), inp.mag_nT, inp.pitch_rad, inp.roll_rad, att,
+                     inp.rates_rad_s, inp.dt_s, inp.increments, cfg.q_rate,
+                     cfg.mag_noise_nT**2, cfg.att_var, np.zeros((3, 3)), -1, -1, np.inf,
+                     MODE_EKF, *outs)
+        return (time.perf_counter() - t) / N
+
+    ours()  # compile
+    ekf_us = min(ours() for _ in range(5)) * 1e6
+
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    ekf = ExtendedKalmanFilter(dim_x=n, dim_z=3)
+    ekf.x = x0.copy()
+    ekf.P = P0.copy()
+    h = np.zeros(3)
+    H = np.zeros((3, n))
+    J = np.zeros((3, 2))
+
+    def run_filterpy(steps: int) -> float:
+        t = time.perf_counter()
+        for k in range(1, steps + 1):
+            dt = inp.dt_s[k]
+            ekf.x[0] += inp.rates_rad_s[k, 0] * dt
+            ekf.Q = np.diag(cfg.q_rate * dt)
+            ekf.predict()
+            pitch, roll = inp.pitch_rad[k], inp.roll_rad[k]
+            measurement_model(ekf.x, pitch, roll, 0.0, 0.0, 0.0, -1, -1, h, H, J)
+            R = cfg.mag_noise_nT**2 * np.eye(3) + (J * cfg.att_var) @ J.T
+            ekf.update(inp.mag_nT[k], lambda x, H=H: H.copy(), lambda x, h=h: h.copy(), R=R)
+        return (time.perf_counter() - t) / steps
+
+    run_filterpy(50)
+    fp_us = min(run_filterpy(2000) for _ in range(3)) * 1e6
+
+    B, M = 2000, 1000
+    X = np.repeat(x0[None], B, axis=0)
+    Ps = np.repeat(P0[None], B, axis=0)
+    Z = np.repeat(inp.mag_nT[None, :M], B, axis=0)
+    pitch = np.repeat(inp.pitch_rad[None, :M], B, axis=0)
+    roll = np.repeat(inp.roll_rad[None, :M], B, axis=0)
+    rates = np.repeat(inp.rates_rad_s[None, :M], B, axis=0)
+    dt = np.repeat(inp.dt_s[None, :M], B, axis=0)
+    oh, os_ = np.empty((B, M)), np.empty((B, M))
+    run_many(X[:2].copy(), Ps[:2].copy(), Z[:2], pitch[:2], roll[:2], rates[:2], dt[:2],
+             cfg.q_rate, cfg.mag_noise_nT**2, cfg.att_var, np.inf, oh[:2], os_[:2])
+    best = np.inf
+    for _ in range(3):
+        Xc, Pc = X.copy(), Ps.copy()
+        t = time.perf_counter()
+        run_many(Xc, Pc, Z, pitch, roll, rates, dt, cfg.q_rate, cfg.mag_noise_nT**2,
+                 cfg.att_var, np.inf, oh, os_)
+        best = min(best, time.perf_counter() - t)
+    batch_rate = B * M / best
+    print(f"compiled EKF step (predict + Joseph update, 15 states, 3 measurements): {ekf_us:.2f} µs")
+    print(f"filterpy ExtendedKalmanFilter on the same model:                   {fp_us:.1f} µs")
+    print(f"batch of {B} independent filters × {M} steps: {batch_rate:.3g} filter-steps/s")
+    print(json.dumps({"ekf_step_us": round(ekf_us, 3), "filterpy_step_us": round(fp_us, 2),
+                      "speedup": round(fp_us / ekf_us, 1),
+                      "batch_filter_steps_per_s": round(batch_rate)}))
+
+
+if __name__ == "__main__":
+    main()
