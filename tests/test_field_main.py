@@ -248,14 +248,12 @@ def test_validity_windows():
 
 
 def _invoke(args: list[str]):
-    import click
-    import typer
     from typer.testing import CliRunner
 
     from magheading.cli import app
 
-    # a Typer app with a single command runs it without the command name
-    prefix = ["field"] if isinstance(typer.main.get_command(app), click.Group) else []
+    # the app has several commands: name the one under test
+    prefix = ["field"]
     return CliRunner().invoke(app, prefix + args)
 
 
