@@ -315,7 +315,8 @@ def observability_command(
         inp = out.inputs
         cfg = FilterConfig()
         dt_med = float(np.median(inp.dt_s[1:]))
-        att = smoothed_attitude(inp.pitch_rad, inp.roll_rad, cfg.jacobian_attitude_samples(dt_med))
+        att = smoothed_attitude(inp.pitch_rad, inp.roll_rad, cfg.jacobian_attitude_samples(dt_med),
+                                np.radians(cfg.attitude_noise_deg))
         if record.has_truth:
             states = truth_states(record)
             source = "truth"

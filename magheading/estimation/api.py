@@ -170,7 +170,8 @@ def _run_batch(inputs: FilterInputs, config: FilterConfig) -> pd.DataFrame:
     cum_all, tk_all = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
     dt_med = float(np.median(inputs.dt_s[1:])) if n > 1 else 0.0
     att_jac = smoothed_attitude(inputs.pitch_rad, inputs.roll_rad,
-                                config.jacobian_attitude_samples(dt_med))
+                                config.jacobian_attitude_samples(dt_med),
+                                np.radians(config.attitude_noise_deg))
     fit = fit_window(x0, P0, inputs.mag_nT[idx], inputs.pitch_rad[idx], inputs.roll_rad[idx],
                      np.ascontiguousarray(att_jac[idx]), inputs.rates_rad_s[idx], cum_all[idx],
                      tk_all[idx], config.mag_noise_nT**2 * step, config.att_var * step)

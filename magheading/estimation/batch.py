@@ -182,14 +182,19 @@ class BatchFit:
     theta : ndarray (n,)
         MAP estimate at the window start.
     covariance : ndarray (n, n)
-        Posterior covariance (inverse of prior + data information at ``theta``).
+        Posterior covariance of ``theta`` (prior + data information at the fit, knots
+        marginalized out when present).
     cost : float
         Final data cost (sum of whitened squared residuals).
     prior_cost : float
-        Final prior penalty.
+        Final prior penalty (including the random-walk penalty of the knots).
     n_used : int
         Measurements used.
     iterations : int
+        Function evaluations of the best start.
+    offsets : ndarray (N, 3)
+        Fitted random-walk offsets of heading, inclination and field at each window sample
+        (zeros without knots); the state at sample k is ``theta`` moved by ``cum[k] + offsets[k]``.
     """
 
     theta: np.ndarray
@@ -198,6 +203,28 @@ class BatchFit:
     prior_cost: float
     n_used: int
     iterations: int
+    offsets: np.ndarray
+
+    def state_at(self, k: int, cum: np.ndarray, tk: np.ndarray, bias_idx: int = -1) -> np.ndarray:
+        """The fitted state at window sample ``k``."""
+        x = self.theta.copy()
+        x[HEADING] = wrap_angle(x[HEADING] + cum[k, 0] + self.offsets[k, 0]
+                                - (x[bias_idx] * tk[k] if bias_idx >= 0 else 0.0))
+        x[INCLINATION] += cum[k, 1] + self.offsets[k, 1]
+        x[FIELD] += cum[k, 2] + self.offsets[k, 2]
+        return x
+
+
+def _knot_weights(tk: np.ndarray, spacing_s: float) -> np.ndarray:
+    """Linear-interpolation weights (N, K) of knots 1…K (knot 0 at the window start is fixed)."""
+    span = float(tk[-1]) if tk.size else 0.0
+    k = max(1, int(np.ceil(span / spacing_s))) if span > 0 else 0
+    if k == 0:
+        return np.zeros((tk.size, 0))
+    knots = np.linspace(0.0, span, k + 1)
+    eye = np.eye(k + 1)
+    w = np.column_stack([np.interp(tk, knots, eye[j]) for j in range(1, k + 1)])
+    return w
 
 
 def fit_window(
@@ -216,6 +243,9 @@ def fit_window(
     lag_idx: int = -1,
     heading_offsets_rad: np.ndarray | None = None,
     max_iterations: int = 40,
+    knot_spacing_s: float | None = None,
+    walk_rates: np.ndarray | None = None,
+    accept_cost_factor: float = 1.5,
 ) -> BatchFit:
     """Regularized nonlinear least-squares MAP fit (scipy's trust-region solver), multi-start.
 
@@ -230,6 +260,14 @@ def fit_window(
     heading_offsets_rad : ndarray | None
         Start points of the heading relative to ``theta0`` (default: 0, ±15°, ±30°, ±45°, ±60°),
         a guard against the local minima of the heading.
+    knot_spacing_s : float | None
+        When given, heading, inclination and field may wander over the window: piecewise-linear
+        offsets with knots this far apart, penalized as random walks with intensities
+        ``walk_rates`` (3,) (rad²/s, rad²/s, nT²/s).  This keeps an unmapped crustal anomaly
+        crossed during the window from biasing the coefficients.
+    accept_cost_factor : float
+        Stop trying further heading starts once the data cost is below this many times its
+        expectation (3 per measurement).
     """
     from scipy.optimize import least_squares
 
@@ -237,55 +275,101 @@ def fit_window(
     free = np.flatnonzero(np.diag(P0) > 0)
     P0f = P0[np.ix_(free, free)]
     Lp_inv = np.linalg.inv(np.linalg.cholesky(P0f))
-    info0 = Lp_inv.T @ Lp_inv
     if heading_offsets_rad is None:
         heading_offsets_rad = np.radians([0.0, 15, -15, 30, -30, 45, -45, 60, -60])
     N = z.shape[0]
     res = np.zeros(3 * N)
     jac = np.zeros((3 * N, n))
     hcol = int(np.flatnonzero(free == HEADING)[0]) if HEADING in free else -1
+    nf = free.size
+    if knot_spacing_s and walk_rates is not None:
+        W = _knot_weights(tk, knot_spacing_s)
+        walk_cols = [c for c, q in zip((HEADING, INCLINATION, FIELD), walk_rates, strict=True)
+                     if q > 0 and c in free]
+        walk_q = [float(walk_rates[(HEADING, INCLINATION, FIELD).index(c)]) for c in walk_cols]
+    else:
+        W = np.zeros((N, 0))
+        walk_cols, walk_q = [], []
+    K = W.shape[1]
+    nk = K * len(walk_cols)
+    if K:
+        knot_t = np.linspace(0.0, float(tk[-1]), K + 1)
+        dk = np.diff(knot_t)
+        D = np.eye(K) - np.eye(K, k=-1)  # successive differences, knot 0 = 0
+    cum_eff = cum.copy()
+
+    def offsets_of(v: np.ndarray) -> np.ndarray:
+        off = np.zeros((N, 3))
+        for i, c in enumerate(walk_cols):
+            off[:, (HEADING, INCLINATION, FIELD).index(c)] = W @ v[nf + i * K : nf + (i + 1) * K]
+        return off
 
     def full(v: np.ndarray) -> np.ndarray:
         th = theta0.copy()
-        th[free] = v
+        th[free] = v[:nf]
         return th
 
     def prior_dev(v: np.ndarray) -> np.ndarray:
-        d = v - theta0[free]
+        d = v[:nf] - theta0[free]
         if hcol >= 0:
             d[hcol] = wrap_angle(d[hcol])
         return d
 
+    def walk_res(v: np.ndarray) -> np.ndarray:
+        out = []
+        for i, q in enumerate(walk_q):
+            out.append((D @ v[nf + i * K : nf + (i + 1) * K]) / np.sqrt(q * dk))
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def evaluate(v: np.ndarray) -> None:
+        cum_eff[:] = cum + offsets_of(v)
+        whitened_residuals(full(v), z, pitch, roll, att_jac, rates, cum_eff, tk, mag_var,
+                           att_var, bias_idx, lag_idx, res, jac)
+
     def fun(v: np.ndarray) -> np.ndarray:
-        whitened_residuals(full(v), z, pitch, roll, att_jac, rates, cum, tk, mag_var, att_var,
-                           bias_idx, lag_idx, res, jac)
-        return np.concatenate([res, Lp_inv @ prior_dev(v)])
+        evaluate(v)
+        return np.concatenate([res, Lp_inv @ prior_dev(v), walk_res(v)])
 
     def jacf(v: np.ndarray) -> np.ndarray:
-        whitened_residuals(full(v), z, pitch, roll, att_jac, rates, cum, tk, mag_var, att_var,
-                           bias_idx, lag_idx, res, jac)
-        return np.vstack([jac[:, free], Lp_inv])
+        evaluate(v)
+        blocks = [jac[:, free]]
+        for c in walk_cols:
+            blocks.append((jac[:, c].reshape(N, 3)[:, :, None] * W[:, None, :]).reshape(3 * N, K))
+        top = np.hstack(blocks)
+        pri = np.hstack([Lp_inv, np.zeros((nf, nk))])
+        rows = [top, pri]
+        for i, q in enumerate(walk_q):
+            blk = np.zeros((K, nf + nk))
+            blk[:, nf + i * K : nf + (i + 1) * K] = D / np.sqrt(q * dk)[:, None]
+            rows.append(blk)
+        return np.vstack(rows)
 
-    scale = np.sqrt(np.diag(P0f))
+    scale = np.concatenate([np.sqrt(np.diag(P0f))]
+                           + [np.full(K, np.sqrt(q * max(float(tk[-1]), 1.0))) for q in walk_q])
     best: BatchFit | None = None
     for off in heading_offsets_rad:
-        v0 = theta0[free].copy()
+        v0 = np.concatenate([theta0[free], np.zeros(nk)])
         if hcol >= 0:
             v0[hcol] = wrap_angle(v0[hcol] + off)
         sol = least_squares(fun, v0, jac=jacf, method="trf", x_scale=scale,
                             max_nfev=max_iterations * 5, xtol=1e-10, ftol=1e-12, gtol=1e-10)
         th = full(sol.x)
         th[HEADING] = wrap_angle(th[HEADING])
-        lam, g, cost, used = normal_equations(th, z, pitch, roll, att_jac, rates, cum, tk,
-                                              mag_var, att_var, bias_idx, lag_idx)
-        d = prior_dev(sol.x)
-        pen = float(d @ info0 @ d)
-        A = lam[np.ix_(free, free)] + info0
+        r_all = fun(sol.x)
+        cost = float(res @ res)
+        pen = float(r_all[3 * N :] @ r_all[3 * N :])
+        Jf = jacf(sol.x)
+        info = Jf.T @ Jf
+        cov_v = np.linalg.pinv(info)
         cov = np.zeros((n, n))
-        cov[np.ix_(free, free)] = np.linalg.inv(A)
+        cov[np.ix_(free, free)] = cov_v[:nf, :nf]
         cov = 0.5 * (cov + cov.T)
-        fit = BatchFit(th, cov, float(cost), pen, int(used), int(sol.nfev))
+        used = int(np.all(np.isfinite(z), axis=1).sum())
+        fit = BatchFit(th, cov, cost, pen, used, int(sol.nfev), offsets_of(sol.x))
         if best is None or fit.cost + fit.prior_cost < best.cost + best.prior_cost:
             best = fit
+        # a start that explains the data to within noise needs no other starts
+        if best.cost < accept_cost_factor * 3.0 * max(best.n_used, 1):
+            break
     assert best is not None
     return best

@@ -29,7 +29,13 @@ from scipy.stats import chi2
 from ..frames import tilt_compensated_heading
 from .batch import cumulative_offsets, fit_window
 from .inputs import FilterInputs
-from .kalman import MODE_ANCHORED, MODE_COVARIANCE, MODE_EKF, ekf_step, run_sequence
+from .kalman import (
+    MODE_ANCHORED,
+    MODE_COVARIANCE,
+    MODE_EKF,
+    ekf_step,
+    run_sequence,
+)
 from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
 
 __all__ = [
@@ -89,7 +95,8 @@ class FilterConfig:
     lag_sigma0_s: float = 0.3
     start_window_s: float = 120.0
     init_samples: int = 10
-    jacobian_attitude_window_s: float = 5.0
+    jacobian_attitude_window_s: float = 40.0
+    window_knot_spacing_s: float = 5.0
 
     def __post_init__(self) -> None:
         for name in ("heading_sigma0_deg", "inclination_sigma0_deg", "field_sigma0_nT",
@@ -172,25 +179,67 @@ def _endpoint_weights(m: int) -> np.ndarray:
     return (4.0 * m - 2.0 - 6.0 * j) / (m * (m + 1.0))
 
 
-def smoothed_attitude(pitch_rad: np.ndarray, roll_rad: np.ndarray, samples: int) -> np.ndarray:
+def _endpoint_fits(y: np.ndarray, m: int) -> np.ndarray:
+    """End points of least-squares lines through the last ``m`` samples, for every sample.
+
+    Samples with fewer than ``m`` predecessors use all they have.  Prefix sums make it O(N).
+    """
+    n = y.size
+    out = np.empty(n)
+    k0 = min(m - 1, n)
+    for k in range(k0):
+        out[k] = _endpoint_weights(k + 1) @ y[k::-1]
+    if n >= m:
+        j = np.arange(n, dtype=float)
+        c0 = np.concatenate([[0.0], np.cumsum(y)])
+        c1 = np.concatenate([[0.0], np.cumsum(j * y)])
+        k = np.arange(m - 1, n)
+        sy = c0[k + 1] - c0[k + 1 - m]
+        sjy = c1[k + 1] - c1[k + 1 - m]
+        sxy = sjy - (k - m + 1) * sy
+        s1 = m * (m - 1) / 2.0
+        s2 = (m - 1) * m * (2 * m - 1) / 6.0
+        slope = (m * sxy - s1 * sy) / (m * s2 - s1 * s1) if m > 1 else np.zeros_like(sy)
+        out[m - 1 :] = (sy - slope * s1) / m + slope * (m - 1)
+    return out
+
+
+def smoothed_attitude(
+    pitch_rad: np.ndarray, roll_rad: np.ndarray, samples: int, noise_rad: float | None = None
+) -> np.ndarray:
     """Causal smoothed attitude for the anchored Jacobian, shape (N, 2), rad.
 
-    The end point of a least-squares straight line through the last ``samples`` values: no lag on
-    ramps, white-noise variance reduced by about ``4/samples``.  Why: the Jacobian evaluated at a
-    noisy attitude creates spurious information in the directions that only real tilts make
-    observable (level flight), the errors-in-variables bias of a plug-in Fisher information.
+    End points of least-squares straight lines through past samples: no lag on ramps, white-noise
+    variance reduced by about ``4/M`` for ``M`` samples.  With ``noise_rad`` the window adapts per
+    sample by the intersection-of-confidence-intervals rule over ``M = 2, 4, 8, … samples``:
+    long windows while the attitude is steady, short ones in manoeuvres.  Why: the Jacobian
+    evaluated at a noisy attitude creates spurious information in the directions that only real
+    tilts make observable (level flight) — the errors-in-variables bias of a plug-in Fisher
+    information — and steady flight is exactly where that matters.
     """
-    att = np.column_stack([pitch_rad, roll_rad])
+    att = np.column_stack([pitch_rad, roll_rad]).astype(float)
     n = att.shape[0]
+    if noise_rad is None or noise_rad <= 0 or samples <= 2:
+        return np.column_stack([_endpoint_fits(att[:, c], max(samples, 1)) for c in range(2)])
+    ladder = [2]
+    while ladder[-1] * 2 <= samples:
+        ladder.append(ladder[-1] * 2)
+    gamma = 2.0
     out = np.empty_like(att)
-    for k in range(min(samples - 1, n)):
-        w = _endpoint_weights(k + 1)
-        out[k] = w @ att[k::-1]
-    if n >= samples:
-        w = _endpoint_weights(samples)
-        for c in range(2):
-            # correlate: out[k] = sum_j w_j att[k-j]
-            out[samples - 1 :, c] = np.convolve(att[:, c], w, mode="valid")
+    for c in range(2):
+        lo = np.full(n, -np.inf)
+        hi = np.full(n, np.inf)
+        alive = np.ones(n, dtype=bool)
+        chosen = att[:, c].copy()
+        for m in ladder:
+            est = _endpoint_fits(att[:, c], m)
+            mm = np.minimum(m, np.arange(1, n + 1))
+            sig = noise_rad * np.sqrt((4.0 * mm - 2.0) / (mm * (mm + 1.0)))
+            lo = np.maximum(lo, est - gamma * sig)
+            hi = np.minimum(hi, est + gamma * sig)
+            alive &= lo <= hi
+            chosen = np.where(alive, est, chosen)
+        out[:, c] = chosen
     return out
 
 
@@ -320,8 +369,9 @@ class HeadingFilter:
         m = self._m_att or 1
         self._att_hist.append((float(pitch_rad), float(roll_rad)))
         del self._att_hist[:-m]
-        hist = np.array(self._att_hist[::-1])
-        att_jac = _endpoint_weights(hist.shape[0]) @ hist
+        hist = np.array(self._att_hist)
+        att_jac = smoothed_attitude(hist[:, 0], hist[:, 1], m,
+                                    np.radians(self.config.attitude_noise_deg))[-1]
         gate = self._gate
         if self._gated_run >= self.config.max_consecutive_gated:
             gate = np.inf
@@ -376,30 +426,38 @@ def _anchored_restart(
 ) -> FilterState:
     """Fit the start window; covariance of the window from the Jacobians along the fit.
 
-    The mean at the window end is the fit propagated with the known inputs; the covariance is the
-    Kalman recursion (prior, process noise, Joseph updates) linearized along that same path, so
-    all information in it comes from one linearization point.
+    The window is fitted with heading, inclination and field free to wander as random walks
+    (knots every ``window_knot_spacing_s``), so anomalies crossed in the window do not bias the
+    coefficients.  The mean at the window end is the fitted end state; the covariance is the
+    Kalman recursion (prior, process noise, Joseph updates) with the Jacobians along the fitted
+    path, so all information in it comes from one linearization point.
     """
     lay = config.layout
     cum, tk = cumulative_offsets(rates, dt, inc, 0)
+    q = config.q_rate
+    walk = np.array([q[HEADING], q[INCLINATION], q[FIELD]])
     fit = fit_window(x0, P0, z, pitch, roll, np.ascontiguousarray(att_jac), rates, cum, tk,
-                     config.mag_noise_nT**2,
-                     config.att_var, lay.bias_index, lay.lag_index)
+                     config.mag_noise_nT**2, config.att_var, lay.bias_index, lay.lag_index,
+                     knot_spacing_s=config.window_knot_spacing_s, walk_rates=walk)
+    n = x0.size
+    N = z.shape[0]
+    # covariance along the fitted path: known increments plus the fitted offsets
+    inc_fit = np.array(inc, dtype=float, copy=True)
+    inc_fit[1:] += np.diff(fit.offsets, axis=0)
     x = fit.theta.copy()
     P = P0.copy()
     x_lin = fit.theta.copy()
-    n = x.size
-    N = z.shape[0]
     out_x = np.empty((N, n))
     out_s = np.empty((N, n))
     out_nis = np.empty(N)
     out_g = np.zeros(N, dtype=np.bool_)
     run_sequence(x, P, x_lin, np.ascontiguousarray(z), pitch, roll,
                  np.ascontiguousarray(att_jac), np.ascontiguousarray(rates),
-                 dt, np.ascontiguousarray(inc), config.q_rate, config.mag_noise_nT**2,
+                 dt, np.ascontiguousarray(inc_fit), config.q_rate, config.mag_noise_nT**2,
                  config.att_var, np.zeros((3, 3)), lay.bias_index, lay.lag_index, config.gate,
                  MODE_COVARIANCE, out_x, out_s, out_nis, out_g)
-    return FilterState(x, P, x.copy(), MODE_ANCHORED)
+    x_end = fit.state_at(N - 1, cum, tk, lay.bias_index)
+    return FilterState(x_end, P, x_end.copy(), MODE_ANCHORED)
 
 
 def run_filter(inputs: FilterInputs, config: FilterConfig | None = None) -> FilterResult:
@@ -431,7 +489,8 @@ def run_filter(inputs: FilterInputs, config: FilterConfig | None = None) -> Filt
     z, pitch, roll = inputs.mag_nT, inputs.pitch_rad, inputs.roll_rad
     rates, dt, inc = inputs.rates_rad_s, inputs.dt_s, inputs.increments
     dt_med = float(np.median(dt[1:])) if N > 1 else 0.0
-    att_jac = smoothed_attitude(pitch, roll, config.jacobian_attitude_samples(dt_med))
+    att_jac = smoothed_attitude(pitch, roll, config.jacobian_attitude_samples(dt_med),
+                                np.radians(config.attitude_noise_deg))
     notes = list(inputs.notes)
     x, P, x_lin = x0.copy(), P0.copy(), x0.copy()
     if config.kind is FilterKind.EKF:

@@ -31,6 +31,22 @@ def joseph_update(
     gate: float,
     update_mean: bool = True,
 ) -> tuple[float, bool]:
+    """Kalman update in place (see :func:`_joseph_ws`); allocates its own workspace."""
+    ws = np.zeros((nu.shape[0], 4 * x.shape[0] + 2 * nu.shape[0] + 2))
+    return _joseph_ws(x, P, nu, H, R, gate, update_mean, ws)
+
+
+@jit
+def _joseph_ws(
+    x: np.ndarray,
+    P: np.ndarray,
+    nu: np.ndarray,
+    H: np.ndarray,
+    R: np.ndarray,
+    gate: float,
+    update_mean: bool,
+    ws: np.ndarray,
+) -> tuple[float, bool]:
     """Kalman update in place, Joseph form ``P ← (I−KH) P (I−KH)ᵀ + K R Kᵀ``.
 
     Parameters
@@ -45,6 +61,8 @@ def joseph_update(
         Reject the update when the NIS exceeds this (``inf`` disables gating).
     update_mean : bool
         False updates the covariance only (the mean is a fixed linearization point).
+    ws : ndarray (m, 4n + 2m + 2)
+        Workspace (no allocation in the loop).
 
     Returns
     -------
@@ -55,15 +73,32 @@ def joseph_update(
     """
     n = x.shape[0]
     m = nu.shape[0]
-    HP = H @ P  # (m, n)
-    S = HP @ H.T + R
+    # explicit loops: for these sizes numba's BLAS calls cost more than the arithmetic
+    HP = ws[:, 0:n]
+    Kt = ws[:, n : 2 * n]
+    A1Ht_t = ws[:, 2 * n : 3 * n]
+    KR_t = ws[:, 3 * n : 4 * n]
+    S = ws[:, 4 * n : 4 * n + m]
+    L = ws[:, 4 * n + m : 4 * n + 2 * m]
+    y = ws[:, 4 * n + 2 * m]
+    tmp = ws[:, 4 * n + 2 * m + 1]
     for i in range(m):
-        for j in range(i):
-            s = 0.5 * (S[i, j] + S[j, i])
-            S[i, j] = s
-            S[j, i] = s
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += H[i, k] * P[k, j]
+            HP[i, j] = acc
+    for i in range(m):
+        for j in range(i + 1):
+            acc = 0.5 * (R[i, j] + R[j, i])
+            for k in range(n):
+                acc += HP[i, k] * H[j, k]
+            S[i, j] = acc
+            S[j, i] = acc
     # Cholesky S = L Lᵀ (m is tiny: explicit loop, fails cleanly when not PD)
-    L = np.zeros((m, m))
+    for i in range(m):
+        for j in range(m):
+            L[i, j] = 0.0
     for i in range(m):
         for j in range(i + 1):
             acc = S[i, j]
@@ -76,7 +111,6 @@ def joseph_update(
             else:
                 L[i, j] = acc / L[j, j]
     # whitened innovation y = L⁻¹ ν
-    y = np.zeros(m)
     for i in range(m):
         acc = nu[i]
         for k in range(i):
@@ -87,10 +121,8 @@ def joseph_update(
         nis += y[i] * y[i]
     if nis > gate:
         return nis, True
-    # K = P Hᵀ S⁻¹ = (HP)ᵀ L⁻ᵀ L⁻¹ : solve for Kᵀ column-wise
-    Kt = np.zeros((m, n))
+    # K = P Hᵀ S⁻¹ = (HP)ᵀ L⁻ᵀ L⁻¹, built as K (n, m) row by row
     for c in range(n):
-        tmp = np.zeros(m)
         for i in range(m):
             acc = HP[i, c]
             for k in range(i):
@@ -101,25 +133,33 @@ def joseph_update(
             for k in range(i + 1, m):
                 acc -= L[k, i] * Kt[k, c]
             Kt[i, c] = acc / L[i, i]
-    K = Kt.T.copy()
-    # state: x += K (L y)·… = K ν
     if update_mean:
-        x += K @ nu
-    # Joseph form with the structure of (I − KH): A1 = (I−KH)P, P' = A1 − (A1 Hᵀ) Kᵀ + K R Kᵀ
-    A1 = P - K @ HP
-    A1Ht = A1 @ H.T
-    KR = K @ R
-    for i in range(n):
-        for j in range(n):
-            acc = A1[i, j]
+        for i in range(n):
+            acc = 0.0
             for k in range(m):
-                acc += -A1Ht[i, k] * K[j, k] + KR[i, k] * K[j, k]
-            P[i, j] = acc
+                acc += Kt[k, i] * nu[k]
+            x[i] += acc
+    # Joseph form with the structure of (I − KH): A1 = (I−KH)P = P − K·HP,
+    # P' = A1 − (A1 Hᵀ) Kᵀ + K R Kᵀ, where A1 Hᵀ = (HP)ᵀ − K·S (S = HPHᵀ + R, symmetric)
+    # and K R Kᵀ uses KR = K·R.
     for i in range(n):
-        for j in range(i):
-            s = 0.5 * (P[i, j] + P[j, i])
-            P[i, j] = s
-            P[j, i] = s
+        for k in range(m):
+            acc = HP[k, i]
+            acc2 = 0.0
+            for l in range(m):
+                acc -= Kt[l, i] * (S[l, k] - 0.5 * (R[l, k] + R[k, l]))
+                acc2 += Kt[l, i] * R[l, k]
+            A1Ht_t[k, i] = acc
+            KR_t[k, i] = acc2
+    # lower triangle, mirrored (the Joseph product is symmetric; this also symmetrizes)
+    for i in range(n):
+        for j in range(i + 1):
+            acc = P[i, j]
+            for k in range(m):
+                acc += (-Kt[k, i] * HP[k, j] - A1Ht_t[k, i] * Kt[k, j]
+                        + KR_t[k, i] * Kt[k, j])
+            P[i, j] = acc
+            P[j, i] = acc
     return nis, False
 
 
@@ -143,6 +183,41 @@ def ekf_step(
     lag_idx: int,
     gate: float,
     mode: int,
+) -> tuple[float, bool]:
+    """One predict + update (see :func:`_ekf_step_ws`); allocates its own workspace."""
+    ws, wj = make_workspace(x.shape[0])
+    return _ekf_step_ws(x, P, x_lin, z, pitch, roll, att_jac, rates, dt, increments, q_rate,
+                        mag_var, att_var, extra_R, bias_idx, lag_idx, gate, mode, ws, wj)
+
+
+@jit
+def make_workspace(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Workspaces of :func:`_ekf_step_ws` for an n-state filter."""
+    return np.zeros((3, n + 8)), np.zeros((3, 4 * n + 8))
+
+
+@jit
+def _ekf_step_ws(
+    x: np.ndarray,
+    P: np.ndarray,
+    x_lin: np.ndarray,
+    z: np.ndarray,
+    pitch: float,
+    roll: float,
+    att_jac: np.ndarray,
+    rates: np.ndarray,
+    dt: float,
+    increments: np.ndarray,
+    q_rate: np.ndarray,
+    mag_var: float,
+    att_var: np.ndarray,
+    extra_R: np.ndarray,
+    bias_idx: int,
+    lag_idx: int,
+    gate: float,
+    mode: int,
+    ws: np.ndarray,
+    wj: np.ndarray,
 ) -> tuple[float, bool]:
     """One predict + update of the heading filter, in place.
 
@@ -179,6 +254,8 @@ def ekf_step(
         NIS gate.
     mode : int
         ``MODE_EKF``, ``MODE_ANCHORED`` or ``MODE_COVARIANCE``.
+    ws, wj : ndarray
+        Workspaces from :func:`make_workspace`.
 
     Returns
     -------
@@ -194,26 +271,30 @@ def ekf_step(
     for i in range(3):
         if not np.isfinite(z[i]):
             return np.nan, True
-    h = np.zeros(3)
-    H = np.zeros((3, n))
-    J = np.zeros((3, 2))
+    H = ws[:, 0:n]
+    J = ws[:, n : n + 2]
+    R = ws[:, n + 2 : n + 5]
+    h = ws[:, n + 5]
+    nu = ws[:, n + 6]
+    h_lin = ws[:, n + 7]
     measurement_model(x, pitch, roll, rates[0], rates[1], rates[2], bias_idx, lag_idx, h, H, J)
     if mode == MODE_ANCHORED:
         x_lin[HEADING] = x[HEADING]
-        h_lin = np.zeros(3)
         measurement_model(x_lin, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
                           lag_idx, h_lin, H, J)
     elif mode == MODE_COVARIANCE:
-        h_lin = np.zeros(3)
         measurement_model(x, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
                           lag_idx, h_lin, H, J)
-    R = extra_R.copy()
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = extra_R[i, j]
     for i in range(3):
         R[i, i] += mag_var
         for j in range(3):
             R[i, j] += J[i, 0] * J[j, 0] * att_var[0] + J[i, 1] * J[j, 1] * att_var[1]
-    nu = z - h
-    nis, gated = joseph_update(x, P, nu, H, R, gate, mode != MODE_COVARIANCE)
+    for i in range(3):
+        nu[i] = z[i] - h[i]
+    nis, gated = _joseph_ws(x, P, nu, H, R, gate, mode != MODE_COVARIANCE, wj)
     x[HEADING] = np.arctan2(np.sin(x[HEADING]), np.cos(x[HEADING]))
     return nis, gated
 
@@ -256,6 +337,7 @@ def run_sequence(
     N = z.shape[0]
     n = x.shape[0]
     run = 0
+    ws, wj = make_workspace(n)
     for k in range(N):
         g = gate
         if run >= max_consecutive_gated:
@@ -263,9 +345,9 @@ def run_sequence(
             if mode == MODE_ANCHORED:  # a persistent disagreement: re-linearize at the estimate
                 for i in range(n):
                     x_lin[i] = x[i]
-        nis, gated = ekf_step(x, P, x_lin, z[k], pitch[k], roll[k], att_jac[k], rates[k], dt[k],
-                              increments[k], q_rate, mag_var, att_var, extra_R, bias_idx,
-                              lag_idx, g, mode)
+        nis, gated = _ekf_step_ws(x, P, x_lin, z[k], pitch[k], roll[k], att_jac[k], rates[k],
+                                  dt[k], increments[k], q_rate, mag_var, att_var, extra_R,
+                                  bias_idx, lag_idx, g, mode, ws, wj)
         if gated and np.isfinite(nis):
             run += 1
         elif not gated:
@@ -306,9 +388,13 @@ def run_many(
         x_lin = x.copy()
         inc = np.zeros(3)
         extra = np.zeros((3, 3))
+        att = np.zeros(2)
+        ws, wj = make_workspace(x.shape[0])
         for k in range(N):
-            att = np.array([pitch[b, k], roll[b, k]])
-            ekf_step(x, P, x_lin, Z[b, k], pitch[b, k], roll[b, k], att, rates[b, k], dt[b, k], inc,
-                     q_rate, mag_var, att_var, extra, -1, -1, gate, MODE_EKF)
+            att[0] = pitch[b, k]
+            att[1] = roll[b, k]
+            _ekf_step_ws(x, P, x_lin, Z[b, k], pitch[b, k], roll[b, k], att, rates[b, k],
+                         dt[b, k], inc, q_rate, mag_var, att_var, extra, -1, -1, gate, MODE_EKF,
+                         ws, wj)
             out_heading[b, k] = x[0]
             out_heading_sigma[b, k] = np.sqrt(max(P[0, 0], 0.0))

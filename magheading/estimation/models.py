@@ -29,29 +29,67 @@ __all__ = ["measurement_model", "predict_state"]
 
 
 @jit
-def _rotations(angle: float, axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Passive elementary rotation about ``axis`` (0=x, 1=y, 2=z) and its two derivatives."""
-    c = np.cos(angle)
-    s = np.sin(angle)
-    r = np.zeros((3, 3))
-    d = np.zeros((3, 3))
-    dd = np.zeros((3, 3))
-    i = (axis + 1) % 3
-    j = (axis + 2) % 3
-    r[axis, axis] = 1.0
-    r[i, i] = c
-    r[i, j] = s
-    r[j, i] = -s
-    r[j, j] = c
-    d[i, i] = -s
-    d[i, j] = c
-    d[j, i] = -c
-    d[j, j] = -s
-    dd[i, i] = -c
-    dd[i, j] = -s
-    dd[j, i] = s
-    dd[j, j] = -c
-    return r, d, dd
+def _rz_u(ux: float, uz: float, c: float, s: float, order: int) -> tuple[float, float, float]:
+    """``R_z(ψ)`` (or its first/second derivative) applied to ``u = [ux, 0, uz]``."""
+    if order == 0:
+        return c * ux, -s * ux, uz
+    if order == 1:
+        return -s * ux, -c * ux, 0.0
+    return -c * ux, s * ux, 0.0
+
+
+@jit
+def _rxy(
+    vx: float, vy: float, vz: float, ct: float, st: float, cg: float, sg: float,
+    d_pitch: bool, d_roll: bool,
+) -> tuple[float, float, float]:
+    """``R_x(γ) R_y(ϑ) v`` with either factor optionally replaced by its derivative."""
+    if d_pitch:
+        ax = -st * vx - ct * vz
+        ay = 0.0
+        az = ct * vx - st * vz
+    else:
+        ax = ct * vx - st * vz
+        ay = vy
+        az = st * vx + ct * vz
+    if d_roll:
+        return 0.0, -sg * ay + cg * az, -cg * ay - sg * az
+    return ax, cg * ay + sg * az, -sg * ay + cg * az
+
+
+@jit
+def _c_u(
+    ux: float, uz: float, cp: float, sp: float, ct: float, st: float, cg: float, sg: float,
+    d_psi: int, d_pitch: bool, d_roll: bool,
+) -> tuple[float, float, float]:
+    """``R_x^(l) R_y^(j) R_z^(i) u`` for derivative orders (i = d_psi, j, l)."""
+    vx, vy, vz = _rz_u(ux, uz, cp, sp, d_psi)
+    return _rxy(vx, vy, vz, ct, st, cg, sg, d_pitch, d_roll)
+
+
+@jit
+def _m_u(
+    ux: float, uz: float, cp: float, sp: float, ct: float, st: float, cg: float, sg: float,
+    d_psi: int, tau: float, rate_psi: float, rate_pitch: float, rate_roll: float,
+) -> tuple[float, float, float]:
+    """``M u`` (d_psi = 0) or ``∂M/∂ψ u`` (d_psi = 1) with ``M = C − τ Ċ``."""
+    wx, wy, wz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, d_psi, False, False)
+    if tau != 0.0:
+        px, py, pz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, d_psi + 1, False, False)
+        tx, ty, tz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, d_psi, True, False)
+        gx, gy, gz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, d_psi, False, True)
+        wx -= tau * (rate_psi * px + rate_pitch * tx + rate_roll * gx)
+        wy -= tau * (rate_psi * py + rate_pitch * ty + rate_roll * gy)
+        wz -= tau * (rate_psi * pz + rate_pitch * tz + rate_roll * gz)
+    return wx, wy, wz
+
+
+@jit
+def _soft(x: np.ndarray, wx: float, wy: float, wz: float, out: np.ndarray, col: int) -> None:
+    """``(I + A) w`` written into column ``col`` of ``out`` (3, n)."""
+    out[0, col] = wx + x[3] * wx + x[4] * wy + x[5] * wz
+    out[1, col] = wy + x[6] * wx + x[7] * wy + x[8] * wz
+    out[2, col] = wz + x[9] * wx + x[10] * wy + x[11] * wz
 
 
 @jit
@@ -69,6 +107,10 @@ def measurement_model(
     J_att_out: np.ndarray,
 ) -> None:
     """Predicted measurement, its Jacobian, and its sensitivity to the attitude reference.
+
+    Written as scalar code (no temporaries, no BLAS calls) because it runs once per sample and
+    filter: ``M u`` is built from ``R_z`` applied to ``u = [ux, 0, uz]`` and then ``R_y``, ``R_x``
+    (or their derivatives).
 
     Parameters
     ----------
@@ -88,71 +130,58 @@ def measurement_model(
     J_att_out : ndarray (3, 2)
         Receives ``∂h/∂(pitch, roll)``, nT/rad (first-order lag terms neglected).
     """
+    n = x.shape[0]
     psi = x[HEADING]
     inc = x[INCLINATION]
     tot = x[FIELD]
-    rz, drz, ddrz = _rotations(psi, 2)
-    ry, dry, _ = _rotations(pitch, 1)
-    rx, drx, _ = _rotations(roll, 0)
-    rxy = rx @ ry
-    c = rxy @ rz
-    c_psi = rxy @ drz
-    c_th = rx @ dry @ rz
-    c_ga = drx @ ry @ rz
-    ci = np.cos(inc)
-    si = np.sin(inc)
-    u = np.array([tot * ci, 0.0, tot * si])
-    du_inc = np.array([-tot * si, 0.0, tot * ci])
-    du_tot = np.array([ci, 0.0, si])
-
-    m = c.copy()
-    m_psi = c_psi.copy()
-    c_dot = np.zeros((3, 3))
+    cp, sp = np.cos(psi), np.sin(psi)
+    ct, st = np.cos(pitch), np.sin(pitch)
+    cg, sg = np.cos(roll), np.sin(roll)
+    ci, si = np.cos(inc), np.sin(inc)
+    ux, uz = tot * ci, tot * si
+    tau = 0.0
+    rate_psi = heading_rate
     if lag_idx >= 0:
         tau = x[lag_idx]
-        psi_rate = heading_rate
         if bias_idx >= 0:
-            psi_rate = heading_rate - x[bias_idx]
-        c_dot = psi_rate * c_psi + pitch_rate * c_th + roll_rate * c_ga
-        m = c - tau * c_dot
-        m_psi = c_psi - tau * (
-            psi_rate * (rxy @ ddrz) + pitch_rate * (rx @ dry @ drz) + roll_rate * (drx @ ry @ drz)
-        )
-
-    soft = np.eye(3)
+            rate_psi = heading_rate - x[bias_idx]
     for i in range(3):
-        for j in range(3):
-            soft[i, j] += x[3 + 3 * i + j]
-    w = m @ u
-    hv = soft @ w
+        for j in range(n):
+            H_out[i, j] = 0.0
+    # h = (I + A) M u + p  (use column 0 of J_att_out as scratch for (I + A) w)
+    wx, wy, wz = _m_u(ux, uz, cp, sp, ct, st, cg, sg, 0, tau, rate_psi, pitch_rate, roll_rate)
+    _soft(x, wx, wy, wz, H_out, HEADING)
     for i in range(3):
-        h_out[i] = hv[i] + x[12 + i]
-
-    H_out[:, :] = 0.0
-    col_psi = soft @ (m_psi @ u)
-    col_inc = soft @ (m @ du_inc)
-    col_tot = soft @ (m @ du_tot)
-    for i in range(3):
-        H_out[i, HEADING] = col_psi[i]
-        H_out[i, INCLINATION] = col_inc[i]
-        H_out[i, FIELD] = col_tot[i]
-        for j in range(3):
-            H_out[i, 3 + 3 * i + j] = w[j]
+        h_out[i] = H_out[i, HEADING] + x[12 + i]
+        H_out[i, 3 + 3 * i] = wx
+        H_out[i, 4 + 3 * i] = wy
+        H_out[i, 5 + 3 * i] = wz
         H_out[i, 12 + i] = 1.0
+    # heading, inclination, field columns
+    a, b, c = _m_u(ux, uz, cp, sp, ct, st, cg, sg, 1, tau, rate_psi, pitch_rate, roll_rate)
+    _soft(x, a, b, c, H_out, HEADING)
+    a, b, c = _m_u(-tot * si, tot * ci, cp, sp, ct, st, cg, sg, 0, tau, rate_psi, pitch_rate,
+                   roll_rate)
+    _soft(x, a, b, c, H_out, INCLINATION)
+    a, b, c = _m_u(ci, si, cp, sp, ct, st, cg, sg, 0, tau, rate_psi, pitch_rate, roll_rate)
+    _soft(x, a, b, c, H_out, FIELD)
+    # attitude sensitivity (no lag terms)
+    a, b, c = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 0, True, False)
+    _soft(x, a, b, c, J_att_out, 0)
+    a, b, c = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 0, False, True)
+    _soft(x, a, b, c, J_att_out, 1)
     if lag_idx >= 0:
-        col_lag = -(soft @ (c_dot @ u))
-        for i in range(3):
-            H_out[i, lag_idx] = col_lag[i]
+        # ∂h/∂τ = −(I + A) Ċ u
+        px, py, pz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 1, False, False)
+        tx, ty, tz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 0, True, False)
+        gx, gy, gz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 0, False, True)
+        dx = -(rate_psi * px + pitch_rate * tx + roll_rate * gx)
+        dy = -(rate_psi * py + pitch_rate * ty + roll_rate * gy)
+        dz = -(rate_psi * pz + pitch_rate * tz + roll_rate * gz)
+        _soft(x, dx, dy, dz, H_out, lag_idx)
         if bias_idx >= 0:
-            col_b = x[lag_idx] * (soft @ (c_psi @ u))
-            for i in range(3):
-                H_out[i, bias_idx] = col_b[i]
-
-    j_th = soft @ (c_th @ u)
-    j_ga = soft @ (c_ga @ u)
-    for i in range(3):
-        J_att_out[i, 0] = j_th[i]
-        J_att_out[i, 1] = j_ga[i]
+            # ψ̇ = ω − b enters through −τ ψ̇ C_ψ u: ∂/∂b = τ (I + A) C_ψ u
+            _soft(x, tau * px, tau * py, tau * pz, H_out, bias_idx)
 
 
 @jit

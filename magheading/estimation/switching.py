@@ -413,7 +413,8 @@ def start_filter(inputs: FilterInputs, config: FilterConfig) -> StartedFilter:
     dt = inputs.dt_s
     dt_med = float(np.median(dt[1:])) if N > 1 else 0.0
     att_jac = np.ascontiguousarray(smoothed_attitude(
-        inputs.pitch_rad, inputs.roll_rad, config.jacobian_attitude_samples(dt_med)))
+        inputs.pitch_rad, inputs.roll_rad, config.jacobian_attitude_samples(dt_med),
+        np.radians(config.attitude_noise_deg)))
     elapsed = np.cumsum(np.r_[0.0, dt[1:]])
     w_end = int(np.searchsorted(elapsed, config.start_window_s, side="left"))
     start = min(w_end + 2, N)
