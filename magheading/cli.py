@@ -193,7 +193,8 @@ def _read_any_log(path: str):  # noqa: ANN202 - FlightRecord
 def estimate_command(
     log: str = typer.Argument(..., help="Flight log (canonical CSV/Parquet/netCDF or a supported format)."),
     output: str = typer.Option(..., "-o", "--output", help="Output estimate file (.csv or .parquet)."),
-    filter_kind: str = typer.Option("anchored", "--filter", help="anchored (default) | ekf | swing | batch."),
+    filter_kind: str = typer.Option("anchored", "--filter", help="anchored (default) | ekf | swing | batch | switching | ekf-cusum | glr."),
+    event_time: list[float] = typer.Option(None, "--event-time", help="Known carrier-field change time, s (repeatable): covariance restoration there; writes EST.events.json."),  # noqa: B008
     date: str = typer.Option(None, "--date", help="Date YYYY-MM-DD when the log has none."),
     lat: float = typer.Option(None, "--lat", help="Latitude, deg, when the log has none."),
     lon: float = typer.Option(None, "--lon", help="Longitude, deg, when the log has none."),
@@ -221,10 +222,12 @@ def estimate_command(
     from .estimation.ekf import FilterConfig
     from .estimation.inputs import SiteOverride
 
+    change_filter = filter_kind in _CHANGE_FILTERS or bool(event_time)
     try:
-        kind = EstimatorKind(filter_kind)
+        kind = None if filter_kind in _CHANGE_FILTERS else EstimatorKind(filter_kind)
     except ValueError:
-        _fail(f"--filter {filter_kind!r}: choose one of {[k.value for k in EstimatorKind]}")
+        _fail(f"--filter {filter_kind!r}: choose one of "
+              f"{[k.value for k in EstimatorKind] + list(_CHANGE_FILTERS)}")
     try:
         when = _dt.date.fromisoformat(date) if date else None
     except ValueError:
@@ -239,6 +242,11 @@ def estimate_command(
         cfg = replace(FilterConfig(), fix_field=fix_field, fix_inclination=fix_inclination,
                       yaw_rate_bias=yaw_rate_bias, lag=lag, mag_noise_nT=mag_noise_nT,
                       attitude_noise_deg=attitude_noise_deg)
+        if change_filter:
+            _estimate_with_changes(record, filter_kind, tuple(event_time or ()), cfg,
+                                   SiteOverride(lat, lon, alt, when), field_model, anomaly,
+                                   axis_map, Path(output))
+            return
         opts = EstimateOptions(kind=kind, config=cfg,
                                site=SiteOverride(lat, lon, alt, when), field_model=field_model,
                                anomaly=anomaly, axis_map=axis_map,
@@ -439,6 +447,52 @@ def faults_command(
 
 
 # ---------------------------------------------------------------- abrupt carrier-field changes
+_CHANGE_FILTERS = ("switching", "ekf-cusum", "glr")
+
+
+def _estimate_with_changes(record, filter_kind, event_times_s, filter_config, site,  # type: ignore[no-untyped-def]
+                           field_model, anomaly, axis_map, output) -> None:
+    """``estimate --filter switching|ekf-cusum|glr`` and ``--event-time``: table + EST.events.json.
+
+    With ``--filter anchored|ekf`` and event times the known-time restoration runs on that
+    filter kind; the change filters add the given times as known events.
+    """
+    import json
+    from dataclasses import replace
+
+    from .estimation.ekf import FilterKind
+    from .estimation.switching import (
+        ChangeMethod,
+        SwitchingConfig,
+        estimate_switching,
+        events_path,
+        events_to_json,
+    )
+
+    if filter_kind in _CHANGE_FILTERS:
+        method, fkind = ChangeMethod(filter_kind), FilterKind.ANCHORED
+    elif filter_kind in ("anchored", "ekf"):
+        method, fkind = ChangeMethod.KNOWN_TIME, FilterKind(filter_kind)
+    else:
+        raise ValueError(f"--event-time cannot be combined with --filter {filter_kind}")
+    cfg = SwitchingConfig(filter=replace(filter_config, kind=fkind))
+    frame, events = estimate_switching(record, method, cfg, event_times_s=event_times_s,
+                                       site=site, field_model=field_model, anomaly=anomaly,
+                                       axis_map=axis_map)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    if output.suffix.lower() in (".parquet", ".pq"):
+        frame.to_parquet(output, index=False)
+    else:
+        frame.to_csv(output, index=False, float_format="%.9g")
+    ev_path = events_path(output)
+    ev_path.write_text(json.dumps(events_to_json(events, method), indent=1), encoding="utf-8")
+    summary = {"estimator": method.value, "filter_kind": fkind.value, "samples": len(frame),
+               "changes": len(events), "events_file": str(ev_path),
+               "disturbed_samples": int(frame["disturbed"].sum()),
+               "event_times_s": [e.time_s for e in events]}
+    typer.echo(json.dumps(summary, indent=2))
+
+
 @app.command("estimate-switching")
 def estimate_switching_command(
     log: str = typer.Argument(..., help="Canonical flight record (CSV/Parquet/netCDF)."),
@@ -454,7 +508,12 @@ def estimate_switching_command(
     import json
     from pathlib import Path
 
-    from magheading.estimation.switching import ChangeMethod, estimate_switching, events_to_json
+    from magheading.estimation.switching import (
+        ChangeMethod,
+        estimate_switching,
+        events_path,
+        events_to_json,
+    )
     from magheading.record import RecordError, read_record
 
     try:
@@ -473,7 +532,7 @@ def estimate_switching_command(
         return
     out = Path(output)
     frame.to_csv(out, index=False)
-    ev_path = out.with_suffix("").with_name(out.with_suffix("").name + ".events.json")
+    ev_path = events_path(out)
     ev_path.write_text(json.dumps(events_to_json(events, method), indent=1), encoding="utf-8")
     typer.echo(f"{log} -> {out} ({len(frame)} rows), {ev_path}: {len(events)} change(s)")
     for e in events:

@@ -54,6 +54,7 @@ __all__ = [
     "jump_covariance",
     "run_switching",
     "estimate_switching",
+    "events_path",
     "events_to_json",
 ]
 
@@ -488,6 +489,7 @@ def run_switching(
     config: SwitchingConfig | None = None,
     progress: Callable[[float], None] | None = None,
     started: StartedFilter | None = None,
+    event_times_s: tuple[float, ...] = (),
 ) -> ChangeRun:
     """Two-structure switching filter over a whole log.
 
@@ -500,11 +502,15 @@ def run_switching(
     started : StartedFilter, optional
         A start already computed by :func:`start_filter` for these inputs (shared between
         methods in Monte Carlo loops; it is not modified).
+    event_times_s : tuple of float
+        Known change times, s: at each the covariance is restored on both channels and the
+        filter re-armed (a declared event with probability 1), as for the known-time oracle.
 
     Returns
     -------
     ChangeRun
     """
+    from .detectors import _known_indices
     from .disturbance import DisturbanceMonitor
 
     cfg = config or SwitchingConfig()
@@ -522,7 +528,17 @@ def run_switching(
     monitor = DisturbanceMonitor(inputs, lay) if cfg.disturbance else None
     t = inputs.time_s
     last_det = -np.inf
+    known = _known_indices(inputs, sf.start, tuple(event_times_s))
     for k in range(sf.start, N):
+        if k in known:
+            ch0.P += Qj
+            ch0.reanchor()
+            ch1.assign(ch0)
+            log_mu0, log_mu1 = 0.0, -np.inf
+            detections.append((k, 1.0))
+            last_det = t[k]
+            if monitor is not None:
+                monitor.rearm(k)
         dt = inputs.dt_s[k]
         pi = -math.expm1(-cfg.hazard_per_s * dt) if dt > 0 else 0.0
         # prediction of the structure probabilities (absorbing change structure)
@@ -637,15 +653,13 @@ def estimate_switching(
                                 axis_map=axis_map)
     if method is ChangeMethod.KNOWN_TIME and not event_times_s:
         raise ValueError("method known-time needs at least one event time (--event-time)")
-    if method is ChangeMethod.SWITCHING and not event_times_s:
-        run = run_switching(inputs, cfg, progress, started)
+    if method is ChangeMethod.SWITCHING:
+        run = run_switching(inputs, cfg, progress, started, event_times_s)
     elif method is ChangeMethod.EKF_CUSUM:
         run = run_cusum(inputs, cfg, event_times_s, progress, started)
     elif method is ChangeMethod.GLR:
         run = run_glr(inputs, cfg, event_times_s, progress, started)
-    elif method in (ChangeMethod.KNOWN_TIME, ChangeMethod.NONE) or event_times_s:
-        if method is ChangeMethod.SWITCHING:
-            raise ValueError("known event times with the switching filter: use known-time")
+    elif method in (ChangeMethod.KNOWN_TIME, ChangeMethod.NONE):
         run = run_known_time(inputs, cfg, event_times_s, progress, started)
     else:  # pragma: no cover
         raise ValueError(f"unknown change method {method}")
@@ -654,6 +668,14 @@ def estimate_switching(
     frame["structure"] = run.structure.astype(int)
     frame["disturbed"] = run.disturbed.astype(bool)
     return frame, run.events
+
+
+def events_path(estimate_path: Any) -> Any:
+    """``EST.events.json`` beside an estimate file ``EST.csv`` / ``EST.parquet`` (a Path)."""
+    from pathlib import Path
+
+    p = Path(estimate_path)
+    return p.with_name(p.with_suffix("").name + ".events.json")
 
 
 def events_to_json(events: list[ChangeEvent], method: ChangeMethod) -> dict[str, Any]:
