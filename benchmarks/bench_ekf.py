@@ -19,7 +19,7 @@ from synth import synth_flight  # noqa: E402
 
 from magheading.estimation.ekf import FilterConfig, FilterKind, initial_state  # noqa: E402
 from magheading.estimation.kalman import MODE_EKF, run_many, run_sequence  # noqa: E402
-from magheading.estimation.models import measurement_model  # noqa: E402
+from magheading.estimation.reference import measurement_reference  # noqa: E402
 
 
 def main() -> None:
@@ -48,10 +48,8 @@ def main() -> None:
     ekf = ExtendedKalmanFilter(dim_x=n, dim_z=3)
     ekf.x = x0.copy()
     ekf.P = P0.copy()
-    h = np.zeros(3)
-    H = np.zeros((3, n))
-    J = np.zeros((3, 2))
-
+    # filterpy drives the model as a filterpy user writes it: plain numpy (the reference
+    # implementation of the same equations, tested equal to the compiled one)
     def run_filterpy(steps: int) -> float:
         t = time.perf_counter()
         for k in range(1, steps + 1):
@@ -60,9 +58,10 @@ def main() -> None:
             ekf.Q = np.diag(cfg.q_rate * dt)
             ekf.predict()
             pitch, roll = inp.pitch_rad[k], inp.roll_rad[k]
-            measurement_model(ekf.x, pitch, roll, 0.0, 0.0, 0.0, -1, -1, h, H, J)
+            # one model evaluation per step, shared by Hx, HJacobian and R (kindest to filterpy)
+            h, H, J = measurement_reference(ekf.x, pitch, roll)
             R = cfg.mag_noise_nT**2 * np.eye(3) + (J * cfg.att_var) @ J.T
-            ekf.update(inp.mag_nT[k], lambda x, H=H: H.copy(), lambda x, h=h: h.copy(), R=R)
+            ekf.update(inp.mag_nT[k], lambda x, H=H: H, lambda x, h=h: h, R=R)
         return (time.perf_counter() - t) / steps
 
     run_filterpy(50)
@@ -88,7 +87,7 @@ def main() -> None:
         best = min(best, time.perf_counter() - t)
     batch_rate = B * M / best
     print(f"compiled EKF step (predict + Joseph update, 15 states, 3 measurements): {ekf_us:.2f} µs")
-    print(f"filterpy ExtendedKalmanFilter on the same model:                   {fp_us:.1f} µs")
+    print(f"filterpy ExtendedKalmanFilter, same model in numpy:               {fp_us:.1f} µs")
     print(f"batch of {B} independent filters × {M} steps: {batch_rate:.3g} filter-steps/s")
     print(json.dumps({"ekf_step_us": round(ekf_us, 3), "filterpy_step_us": round(fp_us, 2),
                       "speedup": round(fp_us / ekf_us, 1),

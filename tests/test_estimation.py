@@ -156,3 +156,19 @@ def test_paper_ekf_is_overconfident_from_a_bad_start() -> None:
                 worst_anch = max(worst_anch, float(np.median(z)))
     assert worst_anch < 2.0
     assert worst_ekf > worst_anch
+
+
+def test_compiled_model_equals_numpy_reference() -> None:
+    from magheading.estimation.reference import measurement_reference
+
+    rng = np.random.default_rng(11)
+    lay = StateLayout()
+    for _ in range(20):
+        x = _state(rng, lay)
+        pitch, roll = rng.uniform(-0.5, 0.5), rng.uniform(-1.0, 1.0)
+        h, H, J = np.zeros(3), np.zeros((3, 15)), np.zeros((3, 2))
+        measurement_model(x, pitch, roll, 0.0, 0.0, 0.0, -1, -1, h, H, J)
+        hr, Hr, Jr = measurement_reference(x, pitch, roll)
+        np.testing.assert_allclose(h, hr, rtol=1e-12, atol=1e-8)
+        np.testing.assert_allclose(H, Hr, rtol=1e-10, atol=1e-8)
+        np.testing.assert_allclose(J, Jr, rtol=1e-6, atol=1e-3)

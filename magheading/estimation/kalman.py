@@ -82,17 +82,22 @@ def _joseph_ws(
     L = ws[:, 4 * n + m : 4 * n + 2 * m]
     y = ws[:, 4 * n + 2 * m]
     tmp = ws[:, 4 * n + 2 * m + 1]
+    # H of the Poisson model is sparse (7 of 15 entries per row): visit the non-zeros only
     for i in range(m):
         for j in range(n):
-            acc = 0.0
-            for k in range(n):
-                acc += H[i, k] * P[k, j]
-            HP[i, j] = acc
+            HP[i, j] = 0.0
+        for k in range(n):
+            hik = H[i, k]
+            if hik != 0.0:
+                for j in range(n):
+                    HP[i, j] += hik * P[k, j]
     for i in range(m):
         for j in range(i + 1):
             acc = 0.5 * (R[i, j] + R[j, i])
             for k in range(n):
-                acc += HP[i, k] * H[j, k]
+                hjk = H[j, k]
+                if hjk != 0.0:
+                    acc += HP[i, k] * hjk
             S[i, j] = acc
             S[j, i] = acc
     # Cholesky S = L Lᵀ (m is tiny: explicit loop, fails cleanly when not PD)
