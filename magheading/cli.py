@@ -568,3 +568,85 @@ def study_payload_release_command(
     paths = write_study(study, output_dir)
     typer.echo(study_markdown(study))
     typer.echo(f"written: {', '.join(str(p) for p in paths.values())}")
+
+
+# ---------------------------------------------------------------- advise (manoeuvre advisor)
+@app.command("advise")
+def advise_command(
+    plans: list[str] = typer.Argument(
+        None, help="Candidate plans: bundled names (turn360, s-turns, compensation-box, "
+                   "level-cruise) or plan TOML paths. Default: all bundled plans."),
+    target_deg: float = typer.Option(0.1, "--target-deg", help="Heading-bound target, deg."),
+    rate_hz: float = typer.Option(10.0, "--rate-hz", help="Measurement rate, Hz."),
+    lat_deg: float = typer.Option(None, "--lat-deg", help="Site latitude, deg."),
+    lon_deg: float = typer.Option(None, "--lon-deg", help="Site longitude, deg."),
+    alt_m: float = typer.Option(None, "--alt-m", help="Height above the ellipsoid, m."),
+    date: str = typer.Option(None, "--date", help="Take-off UTC, ISO 8601 (e.g. 2026-05-15T07:30)."),
+    field_model: str = typer.Option("auto", "--field-model", help="wmm2025 | igrf14 | auto."),
+    heading_sigma_deg: float = typer.Option(20.0, "--heading-sigma-deg",
+                                            help="Prior σ of the heading, deg."),
+    induced_sigma: float = typer.Option(0.1, "--induced-sigma",
+                                        help="Prior σ of the induced coefficients a…k."),
+    permanent_sigma_nt: float = typer.Option(5000.0, "--permanent-sigma-nt",
+                                             help="Prior σ of the permanent field P, Q, R, nT."),
+    as_json: bool = typer.Option(False, "--json", help="Print the advice as JSON."),
+) -> None:
+    """Predicted heading PCRB and coefficient observability per segment; what to fly first."""
+    import datetime as dt
+    import json
+
+    from magheading.analysis.advisor import (
+        AdvisorConfig,
+        AdvisorError,
+        Site,
+        advise,
+        list_plans,
+    )
+    from magheading.estimation.ekf import FilterConfig
+
+    start = None
+    if date is not None:
+        try:
+            start = dt.datetime.fromisoformat(date.replace("Z", "+00:00"))
+        except ValueError:
+            _fail(f"--date: not an ISO 8601 date-time: {date!r}")
+            return
+        start = start.replace(tzinfo=dt.UTC) if start.tzinfo is None else start.astimezone(dt.UTC)
+    try:
+        fcfg = FilterConfig(heading_sigma0_deg=heading_sigma_deg, induced_sigma0=induced_sigma,
+                            permanent_sigma0_nT=permanent_sigma_nt)
+        cfg = AdvisorConfig(target_deg=target_deg, rate_hz=rate_hz, filter_config=fcfg)
+        site = Site(lat_deg, lon_deg, alt_m, start, field_model)
+        names = list(plans) if plans else [n for n, _ in list_plans()]
+        advice = advise(names, site, cfg)
+    except (AdvisorError, ValueError) as exc:
+        _fail(str(exc))
+        return
+    if as_json:
+        typer.echo(json.dumps(advice.to_dict(), indent=1, ensure_ascii=False))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"heading PCRB per segment (target {target_deg:g}°, {rate_hz:g} Hz)")
+    for col in ("plan", "seg", "type", "end s", "heading σ°", "still unobservable (≥ ½ prior σ)",
+                "weak directions"):
+        table.add_column(col, overflow="fold")
+    for c in advice.candidates:
+        for s in c.segments:
+            table.add_row(c.name, str(s.index), s.kind, f"{s.end_time_s:.0f}",
+                          f"{s.heading_sigma_deg:.3g}", " ".join(s.unobservable) or "—",
+                          "; ".join(s.weak_directions) or "—")
+        table.add_section()
+    summary = Table(title="candidates side by side")
+    for col in ("plan", "duration s", "best heading σ°", f"time to {target_deg:g}° s",
+                "stops improving at s"):
+        summary.add_column(col)
+    for c in advice.candidates:
+        summary.add_row(c.name, f"{c.duration_s:.0f}", f"{c.best_heading_sigma_deg:.3g}",
+                        "—" if c.target_time_s is None else f"{c.target_time_s:.0f}",
+                        f"{c.plateau_time_s:.0f}")
+    con = Console()
+    con.print(table)
+    con.print(summary)
+    con.print(advice.recommendation.sentence(target_deg))

@@ -281,7 +281,7 @@ class Recommendation:
             return (f"fly '{self.candidate}' first: the heading bound falls below "
                     f"{target_deg:g}° after {self.fly_s:.0f} s (during segment {self.segment_index}).")
         return (f"no candidate reaches {target_deg:g}°; fly '{self.candidate}' for "
-                f"{self.fly_s:.0f} s (to the end of segment {self.segment_index}): after that its "
+                f"{self.fly_s:.0f} s (through segment {self.segment_index}): after that its "
                 f"heading bound "
                 f"stops improving at {self.heading_sigma_deg:.3g}°.")
 
