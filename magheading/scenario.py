@@ -86,6 +86,7 @@ __all__ = [
     "ScenarioError",
     "Scenario",
     "SimulationTruth",
+    "Simulator",
     "list_scenarios",
     "load_scenario",
     "scenario_from_dict",
@@ -668,143 +669,203 @@ def _versions() -> dict[str, str]:
     return out
 
 
+class Simulator:
+    """A scenario prepared once, producing flight records per seed quickly (Monte Carlo).
+
+    Everything that does not depend on the seed is computed at construction: the trajectory,
+    the UTC stamps, the main field along the track, the deterministic part of the temporal
+    variation and — when ``anomaly_seed`` is given — the anomaly map and its samples along the
+    track.  :meth:`simulate_with_truth` then only draws the random parts.
+
+    Parameters
+    ----------
+    scenario : Scenario, str or Path
+        A loaded scenario, a bundled scenario name or a TOML path.
+    minutes : float, optional
+        Keep only the first ``minutes`` of the flight (see :func:`simulate`).
+    anomaly_seed : int, optional
+        Draw the synthetic anomaly map once, from the ``anomaly`` stream of this seed, and use it
+        for every run.  ``None`` (default): each run draws its own map from its own seed, exactly
+        as :func:`simulate` does.  Maps read from files and ``kind = "none"`` are always fixed.
+
+    Notes
+    -----
+    ``Simulator(s).simulate_with_truth(k)`` equals ``simulate_with_truth(s, seed=k)``
+    bit for bit, and so does ``Simulator(s, anomaly_seed=k).simulate_with_truth(k)``.
+    """
+
+    def __init__(self, scenario: Scenario | str | Path, *, minutes: float | None = None,
+                 anomaly_seed: int | None = None) -> None:
+        from magheading.field.main import FieldModel, decimal_year, main_field
+        from magheading.trajectory import generate_trajectory
+
+        scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        self.scenario = scn
+        self.minutes = minutes
+        self.anomaly_seed = None if anomaly_seed is None else int(anomaly_seed)
+        traj_full = generate_trajectory(scn.plan, scn.rate_hz)
+        traj = _truncate(traj_full, minutes)
+        self._traj_full = traj_full
+        self._traj = traj
+        t = traj.time_s
+        self._start = pd.Timestamp(scn.start_utc)
+        utc = self._start + pd.to_timedelta(t, unit="s")
+        self._utc_text = utc.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+        years = np.asarray(decimal_year(utc.tz_convert(None).to_numpy()), dtype=float)
+        self._model = FieldModel(scn.field_model)
+        mf = main_field(traj.lat_deg, traj.lon_deg, traj.alt_m, years, self._model)
+        self._main_ned = mf.vector_ned_nT
+        self._main_dir0: np.ndarray | None = None
+        if not isinstance(scn.spec.anomaly, NoAnomaly):
+            m0 = main_field(scn.plan.start_lat_deg, scn.plan.start_lon_deg, scn.plan.start_alt_m,
+                            years[0], self._model).vector_ned_nT
+            self._main_dir0 = m0 / np.linalg.norm(m0)
+        self._anomaly_fixed: np.ndarray | None = None
+        if isinstance(scn.spec.anomaly, NoAnomaly):
+            self._anomaly_fixed = np.zeros((t.size, 3))
+        elif isinstance(scn.spec.anomaly, FileAnomaly) or self.anomaly_seed is not None:
+            seed = 0 if self.anomaly_seed is None else self.anomaly_seed
+            self._anomaly_fixed = self._anomaly_samples(_streams(seed)["anomaly"])
+        self._temporal_fixed: np.ndarray | None = None
+        if scn.temporal is None:
+            self._temporal_fixed = np.zeros((t.size, 3))
+        elif not scn.temporal.disturbance_sigma_nT > 0.0:
+            self._temporal_fixed = self._temporal(None)
+        self._versions = _versions()
+
+    def _anomaly_samples(self, rng: np.random.Generator) -> np.ndarray:
+        scn, traj = self.scenario, self._traj
+        assert self._main_dir0 is not None
+        grid = _anomaly_grid(scn, self._traj_full, self._main_dir0, rng)
+        return np.asarray(grid.sample_ned(traj.lat_deg, traj.lon_deg, traj.alt_m,
+                                          outside=scn.spec.anomaly.outside), dtype=float)
+
+    def _temporal(self, rng: np.random.Generator | None) -> np.ndarray:
+        from magheading.field.temporal import temporal_variation_ned
+
+        traj, scn = self._traj, self.scenario
+        return np.asarray(temporal_variation_ned(traj.time_s, scn.start_utc, traj.lat_deg,
+                                                 traj.lon_deg, traj.alt_m, scn.temporal, rng),
+                          dtype=float)
+
+    def __len__(self) -> int:
+        return int(self._traj.time_s.size)
+
+    def simulate(self, seed: int | None = None) -> FlightRecord:
+        """Flight record of one seed (the scenario's seed when ``None``)."""
+        return self.simulate_with_truth(seed)[0]
+
+    def simulate_with_truth(self, seed: int | None = None
+                            ) -> tuple[FlightRecord, SimulationTruth]:
+        """Flight record and intermediate truth of one seed (see :func:`simulate`)."""
+        from magheading.frames import dcm_nav_to_body, wrap_angle, wrap_deg_360
+
+        scn, traj = self.scenario, self._traj
+        seed_used = scn.seed if seed is None else int(seed)
+        rngs = _streams(seed_used)
+        t = traj.time_s
+        n = t.size
+        main_ned = self._main_ned
+        anom_ned = (self._anomaly_fixed if self._anomaly_fixed is not None
+                    else self._anomaly_samples(rngs["anomaly"]))
+        temp_ned = (self._temporal_fixed if self._temporal_fixed is not None
+                    else self._temporal(rngs["temporal"]))
+        b_ned = main_ned + anom_ned + temp_ned
+        decl = np.arctan2(b_ned[:, 1], b_ned[:, 0])
+        incl = np.arctan2(b_ned[:, 2], np.hypot(b_ned[:, 0], b_ned[:, 1]))
+        total = np.linalg.norm(b_ned, axis=1)
+        heading_mag = wrap_angle(traj.heading_rad - decl)
+
+        c_bn = dcm_nav_to_body(traj.heading_rad, traj.pitch_rad, traj.roll_rad)
+        h_body = np.einsum("nij,nj->ni", c_bn, b_ned)
+
+        carrier = _carrier_model(scn.spec.carrier, rngs["carrier"])
+        r, a_car, p_car = carrier.field_at_sensor(t, h_body, rngs["interference"])
+        events = carrier.event_count(t)
+
+        out = scn.fluxgate.measure(t, r, rngs["fluxgate"])
+        mag = np.asarray(out.mag_nT, dtype=float)
+        saturated = np.asarray(out.saturated)
+
+        a_eff, p_eff = scn.fluxgate.effective_poisson(a_car, p_car)
+
+        att = scn.ins.measure(
+            t, traj.heading_rad, traj.pitch_rad, traj.roll_rad, traj.yaw_rate_rad_s, rngs["ins"]
+        )
+
+        cols: dict[str, Any] = {
+            "time_s": t,
+            "mag_x_nT": mag[:, 0],
+            "mag_y_nT": mag[:, 1],
+            "mag_z_nT": mag[:, 2],
+            "pitch_deg": np.degrees(att.pitch_rad),
+            "roll_deg": np.degrees(att.roll_rad),
+            "yaw_rate_dps": np.degrees(att.yaw_rate_rad_s),
+            "ins_yaw_deg": wrap_deg_360(np.degrees(att.ins_yaw_rad)),
+            "lat_deg": traj.lat_deg,
+            "lon_deg": traj.lon_deg,
+            "alt_m": traj.alt_m,
+            "time_utc": self._utc_text,
+            "true_heading_mag_deg": wrap_deg_360(np.degrees(heading_mag)),
+            "true_heading_deg": wrap_deg_360(np.degrees(traj.heading_rad)),
+            "true_declination_deg": np.degrees(decl),
+            "true_inclination_deg": np.degrees(incl),
+            "true_field_nT": total,
+        }
+        flat = a_eff.reshape(n, 9)
+        for j, name in enumerate(COEFF_NAMES):
+            cols[f"true_{name}"] = flat[:, j]
+        cols["true_P_nT"] = p_eff[:, 0]
+        cols["true_Q_nT"] = p_eff[:, 1]
+        cols["true_R_nT"] = p_eff[:, 2]
+        cols["true_pitch_deg"] = np.degrees(traj.pitch_rad)
+        cols["true_roll_deg"] = np.degrees(traj.roll_rad)
+        cols["true_event"] = events.astype(np.int64)
+        df = pd.DataFrame(cols)
+
+        meta = {
+            "scenario": scn.name,
+            "description": scn.description,
+            "seed": seed_used,
+            "field_model": self._model.value,
+            "start_utc": self._start.isoformat(),
+            "rate_hz": scn.rate_hz,
+            "minutes": self.minutes,
+            "anomaly": scn.spec.anomaly.kind,
+            "change_event_times_s": [e.time_s for e in carrier.events],
+            "saturated_samples": int(np.any(saturated.reshape(n, -1), axis=1).sum()),
+            "versions": dict(self._versions),
+            "source": f"simulate:{scn.name}",
+        }
+        record = FlightRecord(df, meta)
+        truth = SimulationTruth(
+            trajectory=traj,
+            main_ned_nT=main_ned.copy(),
+            anomaly_ned_nT=anom_ned.copy(),
+            temporal_ned_nT=temp_ned.copy(),
+            earth_body_nT=h_body,
+            sensor_field_nT=r,
+            A=a_car,
+            p_nT=p_car,
+            A_eff=a_eff,
+            p_eff_nT=p_eff,
+            event_count=events,
+            carrier=carrier,
+            saturated=saturated,
+        )
+        return record, truth
+
+
 def simulate_with_truth(
     scenario: Scenario | str | Path, *, seed: int | None = None, minutes: float | None = None
 ) -> tuple[FlightRecord, SimulationTruth]:
-    """Simulate a flight and also return the intermediate truth (see :func:`simulate`)."""
-    from magheading.field.main import FieldModel, decimal_year, main_field
-    from magheading.frames import dcm_nav_to_body, wrap_angle, wrap_deg_360
-    from magheading.trajectory import generate_trajectory
+    """Simulate a flight and also return the intermediate truth (see :func:`simulate`).
 
+    For many seeds of one scenario, prepare a :class:`Simulator` once instead.
+    """
     scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     seed_used = scn.seed if seed is None else int(seed)
-    rngs = _streams(seed_used)
-
-    traj_full = generate_trajectory(scn.plan, scn.rate_hz)
-    traj = _truncate(traj_full, minutes)
-    t = traj.time_s
-    n = t.size
-    start = pd.Timestamp(scn.start_utc)
-    utc = start + pd.to_timedelta(t, unit="s")
-    years = np.asarray(decimal_year(utc.tz_convert(None).to_numpy()), dtype=float)
-    model = FieldModel(scn.field_model)
-
-    mf = main_field(traj.lat_deg, traj.lon_deg, traj.alt_m, years, model)
-    main_ned = mf.vector_ned_nT
-
-    if isinstance(scn.spec.anomaly, NoAnomaly):
-        anom_ned = np.zeros((n, 3))
-    else:
-        m0 = main_field(
-            scn.plan.start_lat_deg, scn.plan.start_lon_deg, scn.plan.start_alt_m, years[0], model
-        ).vector_ned_nT
-        grid = _anomaly_grid(scn, traj_full, m0 / np.linalg.norm(m0), rngs["anomaly"])
-        anom_ned = grid.sample_ned(
-            traj.lat_deg, traj.lon_deg, traj.alt_m, outside=scn.spec.anomaly.outside
-        )
-
-    if scn.temporal is None:
-        temp_ned = np.zeros((n, 3))
-    else:
-        from magheading.field.temporal import temporal_variation_ned
-
-        temp_ned = np.asarray(
-            temporal_variation_ned(
-                t,
-                scn.start_utc,
-                traj.lat_deg,
-                traj.lon_deg,
-                traj.alt_m,
-                scn.temporal,
-                rngs["temporal"],
-            ),
-            dtype=float,
-        )
-
-    b_ned = main_ned + anom_ned + temp_ned
-    decl = np.arctan2(b_ned[:, 1], b_ned[:, 0])
-    incl = np.arctan2(b_ned[:, 2], np.hypot(b_ned[:, 0], b_ned[:, 1]))
-    total = np.linalg.norm(b_ned, axis=1)
-    heading_mag = wrap_angle(traj.heading_rad - decl)
-
-    c_bn = dcm_nav_to_body(traj.heading_rad, traj.pitch_rad, traj.roll_rad)
-    h_body = np.einsum("nij,nj->ni", c_bn, b_ned)
-
-    carrier = _carrier_model(scn.spec.carrier, rngs["carrier"])
-    r, a_car, p_car = carrier.field_at_sensor(t, h_body, rngs["interference"])
-    events = carrier.event_count(t)
-
-    out = scn.fluxgate.measure(t, r, rngs["fluxgate"])
-    mag = np.asarray(out.mag_nT, dtype=float)
-    saturated = np.asarray(out.saturated)
-
-    a_eff, p_eff = scn.fluxgate.effective_poisson(a_car, p_car)
-
-    att = scn.ins.measure(
-        t, traj.heading_rad, traj.pitch_rad, traj.roll_rad, traj.yaw_rate_rad_s, rngs["ins"]
-    )
-
-    cols: dict[str, Any] = {
-        "time_s": t,
-        "mag_x_nT": mag[:, 0],
-        "mag_y_nT": mag[:, 1],
-        "mag_z_nT": mag[:, 2],
-        "pitch_deg": np.degrees(att.pitch_rad),
-        "roll_deg": np.degrees(att.roll_rad),
-        "yaw_rate_dps": np.degrees(att.yaw_rate_rad_s),
-        "ins_yaw_deg": wrap_deg_360(np.degrees(att.ins_yaw_rad)),
-        "lat_deg": traj.lat_deg,
-        "lon_deg": traj.lon_deg,
-        "alt_m": traj.alt_m,
-        "time_utc": utc.strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
-        "true_heading_mag_deg": wrap_deg_360(np.degrees(heading_mag)),
-        "true_heading_deg": wrap_deg_360(np.degrees(traj.heading_rad)),
-        "true_declination_deg": np.degrees(decl),
-        "true_inclination_deg": np.degrees(incl),
-        "true_field_nT": total,
-    }
-    flat = a_eff.reshape(n, 9)
-    for j, name in enumerate(COEFF_NAMES):
-        cols[f"true_{name}"] = flat[:, j]
-    cols["true_P_nT"] = p_eff[:, 0]
-    cols["true_Q_nT"] = p_eff[:, 1]
-    cols["true_R_nT"] = p_eff[:, 2]
-    cols["true_pitch_deg"] = np.degrees(traj.pitch_rad)
-    cols["true_roll_deg"] = np.degrees(traj.roll_rad)
-    cols["true_event"] = events.astype(np.int64)
-    df = pd.DataFrame(cols)
-
-    meta = {
-        "scenario": scn.name,
-        "description": scn.description,
-        "seed": seed_used,
-        "field_model": model.value,
-        "start_utc": start.isoformat(),
-        "rate_hz": scn.rate_hz,
-        "minutes": minutes,
-        "anomaly": scn.spec.anomaly.kind,
-        "change_event_times_s": [e.time_s for e in carrier.events],
-        "saturated_samples": int(np.any(saturated.reshape(n, -1), axis=1).sum()),
-        "versions": _versions(),
-        "source": f"simulate:{scn.name}",
-    }
-    record = FlightRecord(df, meta)
-    truth = SimulationTruth(
-        trajectory=traj,
-        main_ned_nT=main_ned,
-        anomaly_ned_nT=anom_ned,
-        temporal_ned_nT=temp_ned,
-        earth_body_nT=h_body,
-        sensor_field_nT=r,
-        A=a_car,
-        p_nT=p_car,
-        A_eff=a_eff,
-        p_eff_nT=p_eff,
-        event_count=events,
-        carrier=carrier,
-        saturated=saturated,
-    )
-    return record, truth
+    return Simulator(scn, minutes=minutes, anomaly_seed=seed_used).simulate_with_truth(seed_used)
 
 
 def simulate(
