@@ -134,6 +134,7 @@ class HealthConfig:
     induced_sigma_floor: float = 0.003
     permanent_sigma_floor_nT: float = 50.0
     min_segment_s: float = 5.0
+    continue_across_interruptions: bool = True
 
     def __post_init__(self) -> None:
         if not (self.nis_window_s > 0 and 0 < self.nis_alpha < 1 and self.nis_limit_factor > 0):
@@ -179,6 +180,7 @@ class Restart:
     time_s: float
     reason: DataFault
     heading_sigma0_deg: float
+    continued: bool = False
 
 
 @dataclass
@@ -234,8 +236,9 @@ class FaultReport:
             out.append(f"{kind}: {n} rows in {len(ev)} run(s) at rows {where}{more}: "
                        f"{ev[0].action}")
         for r in self.restarts:
+            how = "state carried over, heading re-derived" if r.continued else "new start"
             out.append(f"restart at row {r.row} (t={r.time_s:.1f} s): {r.reason.value}, "
-                       f"heading σ0 {r.heading_sigma0_deg:.2g}°")
+                       f"{how}, heading σ0 {r.heading_sigma0_deg:.2g}°")
         out += [f"health: {h}" for h in self.health]
         return out
 
@@ -243,7 +246,8 @@ class FaultReport:
         return {"n_input": self.n_input, "n_used": int(self.kept_rows.size),
                 "counts": self.counts, "events": [e.to_dict() for e in self.events],
                 "restarts": [{"row": r.row, "time_s": r.time_s, "reason": r.reason.value,
-                              "heading_sigma0_deg": r.heading_sigma0_deg}
+                              "heading_sigma0_deg": r.heading_sigma0_deg,
+                              "continued": r.continued}
                              for r in self.restarts],
                 "health": list(self.health)}
 
@@ -571,6 +575,75 @@ def _hard_iron_from_innovation(
     return (float(p[0]), float(p[1]), float(p[2])) if np.all(np.isfinite(p)) else None
 
 
+def _slice_inputs(inputs: Any, s: int, e: int) -> Any:
+    """Rows ``s:e`` of a :class:`~magheading.estimation.inputs.FilterInputs`."""
+    from .estimation.inputs import FieldPrior, FilterInputs
+
+    pr = inputs.prior
+    prior = FieldPrior(pr.declination_rad[s:e], pr.inclination_rad[s:e], pr.total_nT[s:e],
+                       pr.model)
+    return FilterInputs(
+        time_s=inputs.time_s[s:e], dt_s=inputs.dt_s[s:e].copy(),
+        mag_nT=np.ascontiguousarray(inputs.mag_nT[s:e]),
+        pitch_rad=np.ascontiguousarray(inputs.pitch_rad[s:e]),
+        roll_rad=np.ascontiguousarray(inputs.roll_rad[s:e]),
+        rates_rad_s=np.ascontiguousarray(inputs.rates_rad_s[s:e]).copy(),
+        increments=np.ascontiguousarray(inputs.increments[s:e]).copy(), prior=prior,
+        ins_yaw_rad=None if inputs.ins_yaw_rad is None else inputs.ins_yaw_rad[s:e],
+        notes=inputs.notes)
+
+
+def jacobian_attitude(inputs: Any, config: Any) -> np.ndarray:
+    """Smoothed attitude (N, 2) for the Jacobians, computed as the batch filter does."""
+    from .estimation.ekf import smoothed_attitude
+
+    dt = inputs.dt_s
+    dt_med = float(np.median(dt[1:])) if dt.size > 1 else 0.0
+    return smoothed_attitude(inputs.pitch_rad, inputs.roll_rad,
+                             config.jacobian_attitude_samples(dt_med),
+                             np.radians(config.attitude_noise_deg))
+
+
+def _continue_filter(inputs: Any, att_jac: np.ndarray, state: Any, config: Any,
+                     heading_sigma_deg: float) -> Any:
+    """Carry a healthy filter state across an interruption (gap, clock reset, outage, freeze).
+
+    The carrier coefficients, inclination and field do not change because the logger stopped,
+    so their estimates and covariance are kept (with the process noise of the elapsed time).
+    Only the heading propagation through the interruption is unverified: the heading is
+    re-derived from the first measurements with the current coefficients, decorrelated from
+    the rest of the state and given the variance ``heading_sigma_deg``².  The heading-rate input
+    of the first row (which spans the interruption) is not used.
+    """
+    from .estimation.ekf import FilterResult, FilterState, initial_state
+    from .estimation.kalman import run_sequence
+    from .estimation.layout import HEADING, INDUCED, PERMANENT
+
+    lay = config.layout
+    x, P, x_lin = state.x.copy(), state.P.copy(), state.x_lin.copy()
+    guess = replace(config, induced_prior=tuple(float(v) for v in x[INDUCED]),
+                    permanent_prior_nT=tuple(float(v) for v in x[PERMANENT]))
+    x0, _ = initial_state(inputs, guess)
+    x[HEADING] = x0[HEADING]
+    x_lin[HEADING] = x0[HEADING]
+    P[HEADING, :] = 0.0
+    P[:, HEADING] = 0.0
+    P[HEADING, HEADING] = np.radians(heading_sigma_deg) ** 2
+    inputs.rates_rad_s[0, 0] = 0.0
+    inputs.increments[0, 0] = 0.0
+    N, n = len(inputs), lay.size
+    out_x, out_s = np.empty((N, n)), np.empty((N, n))
+    out_nis, out_g = np.empty(N), np.zeros(N, dtype=np.bool_)
+    run_sequence(x, P, x_lin, inputs.mag_nT, inputs.pitch_rad, inputs.roll_rad,
+                 np.ascontiguousarray(att_jac), inputs.rates_rad_s, inputs.dt_s,
+                 inputs.increments, config.q_rate, config.mag_noise_nT**2, config.att_var,
+                 np.zeros((3, 3)), lay.bias_index, lay.lag_index, config.gate, int(state.mode),
+                 out_x, out_s, out_nis, out_g, config.max_consecutive_gated)
+    final = FilterState(x, P, x_lin, int(state.mode), N, int(out_g.sum()))
+    return FilterResult(lay, out_x, out_s, out_nis, out_g, np.zeros(N, bool), final,
+                        ("continued from the previous segment",))
+
+
 def _nan_frame(columns: list[str], n: int) -> pd.DataFrame:
     return pd.DataFrame({c: np.full(n, np.nan) for c in columns})
 
@@ -602,7 +675,16 @@ def estimate_robust(
         empty when none).
     report : FaultReport
     """
-    from .estimation.api import EstimateOptions, EstimatorKind, estimate
+    from .estimation.api import (
+        EstimateOptions,
+        EstimateOutput,
+        EstimatorKind,
+        estimate,
+        estimate_frame,
+    )
+    from .estimation.ekf import FilterKind
+    from .estimation.inputs import prepare_inputs
+    from .estimation.kalman import MODE_ANCHORED, MODE_EKF
 
     opt = options or EstimateOptions()
     hcfg = health or HealthConfig()
@@ -630,10 +712,14 @@ def estimate_robust(
     n_div = 0
     base_cfg = opt.config
     t_in = (record.data if isinstance(record, FlightRecord) else record)["time_s"].to_numpy(float)
+    last_result: Any = None  # filter result of the previous, untruncated segment
+    full_inputs: Any = None
+    full_att: Any = None
     while k < len(queue):
         s, why = queue[k]
         e = queue[k + 1][0] if k + 1 < len(queue) else n
         cfg = base_cfg
+        truncated = False
         if why is not None and pieces:
             prev = pieces[-1][1]
             ok_rows = prev[np.isfinite(prev["heading_mag_deg"])]
@@ -652,9 +738,32 @@ def estimate_robust(
             rep.restarts.append(Restart(int(rep.kept_rows[s]), float(t[s]), why,
                                         float(cfg.heading_sigma0_deg)))
         sub = FlightRecord(data.iloc[s:e].reset_index(drop=True), dict(cleaned.meta))
+        warm = (why is not None and why is not DataFault.DIVERGENCE and last_result is not None
+                and hcfg.continue_across_interruptions)
+        if warm:
+            fine_prev, _ = covariance_healthy(last_result.final_state.P)
+            want_mode = MODE_ANCHORED if opt.kind is EstimatorKind.ANCHORED else MODE_EKF
+            warm = fine_prev and int(last_result.final_state.mode) == want_mode
         try:
-            out = estimate(sub, replace(opt, config=cfg))
-            frame = out.frame
+            if warm:
+                if full_inputs is None:
+                    full_inputs = prepare_inputs(cleaned, site=opt.site,
+                                                 field_model=opt.field_model,
+                                                 anomaly=opt.anomaly, axis_map=opt.axis_map)
+                    full_att = jacobian_attitude(full_inputs, base_cfg)
+                kcfg = replace(base_cfg, kind=FilterKind.ANCHORED
+                               if opt.kind is EstimatorKind.ANCHORED else FilterKind.EKF)
+                seg_in = _slice_inputs(full_inputs, s, e)
+                res_w = _continue_filter(seg_in, full_att[s:e], last_result.final_state, kcfg,
+                                         hcfg.restart_heading_sigma_deg)
+                frame = estimate_frame(seg_in, kcfg.layout, res_w.x, res_w.sigma, res_w.nis,
+                                       res_w.gated, res_w.warmup)
+                out = EstimateOutput(frame, {}, seg_in, res_w)
+                rep.restarts[-1] = replace(rep.restarts[-1], continued=True,
+                                           heading_sigma0_deg=hcfg.restart_heading_sigma_deg)
+            else:
+                out = estimate(sub, replace(opt, config=cfg))
+                frame = out.frame
         except (ValueError, np.linalg.LinAlgError) as exc:
             rep.health.append(f"segment rows {s}-{e - 1} failed: {exc}")
             rep.events.append(FaultEvent(DataFault.SEGMENT_FAILED, int(rep.kept_rows[s]),
@@ -686,6 +795,7 @@ def estimate_robust(
                 frame = frame.iloc[:div].reset_index(drop=True)
                 queue.insert(k + 1, (cut, DataFault.DIVERGENCE))
                 e = cut
+                truncated = True
             elif div is not None:
                 rep.health.append(f"NIS run test failed at row {int(rep.kept_rows[s + div])} "
                                   "but no restart was possible (limit or end of log)")
@@ -695,6 +805,7 @@ def estimate_robust(
             for a, b in _runs(np.isin(np.arange(rep.n_input), add_rows)):
                 rep.events.append(FaultEvent(DataFault.GATED, a, b, b - a + 1,
                                              float(t_in[a]), "innovation gated"))
+        last_result = out.result if (out is not None and not truncated) else None
         pieces.append((s, frame))
         seg_id[s:e] = len(pieces) - 1
         k += 1
