@@ -66,11 +66,14 @@ def test_dataset_contract(local, spec):
     assert (ds["sigma"].values > 0).all()
     # runs differ (different seeds), seeds are the spawned children
     assert ds["run_seed"].values.tolist() == [mc.run_seed(7, i) for i in range(3)]
-    assert not np.array_equal(ds["truth"][0].values, ds["truth"][1].values)
-    # truth heading matches the simulated record of that run
-    from magheading.scenario import simulate
+    # (seed-paper's truth is the same for every run over the campaign's one map; the sensor
+    # noise differs, so the estimates do)
+    assert not np.array_equal(ds["estimate"][0].values, ds["estimate"][1].values)
+    # truth heading matches the simulated record of that run (over the campaign's one map,
+    # drawn from the master seed)
+    from magheading.scenario import Simulator
 
-    rec = simulate("seed-paper", seed=mc.run_seed(7, 1), minutes=MINUTES)
+    rec = Simulator("seed-paper", minutes=MINUTES, anomaly_seed=7).simulate(mc.run_seed(7, 1))
     t_deg = rec.column("true_heading_mag_deg")[:: 10]
     got = np.degrees(ds["truth"].sel(run=1, state="heading_mag").values) % 360
     assert np.allclose(got, t_deg % 360, atol=1e-9)
@@ -92,6 +95,23 @@ def test_same_seed_same_result_and_independent_of_run_count(local, spec):
     small = mc.CampaignSpec("seed-paper", runs=2, minutes=MINUTES, filter="ekf", seed=7)
     one = mc.run_one(small, 1)
     _same(ds.isel(run=1), one, names=("truth", "error", "sigma", "nis", "P_final"))
+
+
+def test_anomaly_map_fixed_by_default_or_redrawn_per_run(spec):
+    from magheading.scenario import simulate
+
+    fixed = [mc.run_one(spec, i) for i in (0, 1)]
+    # one map per campaign: the anomaly along the (seed-independent) track is the same
+    assert np.array_equal(fixed[0]["anomaly_total_nT"].values, fixed[1]["anomaly_total_nT"].values)
+    redraw = mc.CampaignSpec("seed-paper", runs=3, minutes=MINUTES, filter="ekf", seed=7,
+                             redraw_anomaly=True)
+    r1 = mc.run_one(redraw, 1)
+    assert not np.array_equal(r1["anomaly_total_nT"].values, fixed[1]["anomaly_total_nT"].values)
+    # per-run maps reproduce a plain simulation of the run seed
+    rec = simulate("seed-paper", seed=mc.run_seed(7, 1), minutes=MINUTES)
+    got = np.degrees(r1["truth"].sel(state="heading_mag").values) % 360
+    assert np.allclose(got, rec.column("true_heading_mag_deg")[::10] % 360, atol=1e-9)
+    assert redraw.identity() != spec.identity()
 
 
 def test_resume_after_interruption(local, spec, tmp_path, monkeypatch):

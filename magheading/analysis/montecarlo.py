@@ -8,6 +8,15 @@ simulation seed of the run is drawn from that child (:func:`run_seed`).  A run t
 only on ``(s, i)`` — not on the number of runs, the engine, the worker it ran on or the runs
 already finished — so identical seeds give identical results on every engine.
 
+The crustal anomaly map is, by default, one map per campaign: it is drawn once from the master
+seed (the ``anomaly`` stream of ``SeedSequence(s)``, i.e. the map :func:`~magheading.scenario.simulate`
+draws for seed ``s``) and every run flies over it; the runs differ in everything else (sensor
+noise, INS errors, random carrier draws, disturbances).  ``CampaignSpec(redraw_anomaly=True)``
+draws a new map per run from the run's own seed instead (a campaign over terrains, ~1 s more per
+run for a 30 min flight).  Each process prepares the scenario once
+(:class:`magheading.scenario.Simulator`: trajectory, main field along it, the fixed map and its
+samples) and then only draws the random parts per run.
+
 Each run simulates the scenario, runs the heading filter and keeps, for the 15 core states, the
 truth, the estimate, the estimation error (heading wrapped to ``(-π, π]``) and the filter's σ on a
 time grid sub-sampled every ``store_every_s`` seconds, plus the NIS, the gating flags, the full
@@ -16,7 +25,9 @@ covariance at the last sample and a whiteness statistic of the full-rate NIS seq
 Engines
 -------
 ``Engine.LOCAL``
-    Serial, in this process (the simulation and the filter are the cost; numba compiles once).
+    This machine.  ``workers`` 1 (default): serial, in this process.  ``workers`` ≥ 2: a
+    ``dask.distributed.LocalCluster`` of that many single-threaded worker processes (use
+    ``workers=2`` on two cores).
 ``Engine.DASK``
     ``dask.distributed``: a ``LocalCluster(n_workers=workers)`` or an existing scheduler by
     address.  Results come back to this process, which writes them.
@@ -78,6 +89,7 @@ __all__ = [
     "CampaignSpec",
     "run_seed",
     "run_one",
+    "campaign_simulator",
     "run_campaign",
     "assemble",
     "parts_dir_for",
@@ -122,6 +134,9 @@ class CampaignSpec:
         sample.
     config : FilterConfig, optional
         Filter tuning (its ``kind`` is overridden by ``filter``).
+    redraw_anomaly : bool
+        ``False`` (default): one anomaly map for the whole campaign, drawn from the master seed.
+        ``True``: every run draws its own map from its run seed.
     """
 
     scenario: str
@@ -131,6 +146,7 @@ class CampaignSpec:
     minutes: float | None = None
     store_every_s: float = 1.0
     config: Any = None
+    redraw_anomaly: bool = False
 
     def __post_init__(self) -> None:
         if int(self.runs) < 1:
@@ -175,6 +191,7 @@ class CampaignSpec:
             "minutes": self.minutes,
             "store_every_s": float(self.store_every_s),
             "filter_config": cfg_d,
+            "redraw_anomaly": bool(self.redraw_anomaly),
         }
 
 
@@ -242,6 +259,27 @@ def _stored_indices(time_s: np.ndarray, every_s: float) -> np.ndarray:
     return idx
 
 
+_SIMULATORS: dict[tuple[Any, ...], Any] = {}
+
+
+def campaign_simulator(spec: CampaignSpec) -> Any:
+    """The :class:`~magheading.scenario.Simulator` of a campaign, prepared once per process.
+
+    The fixed anomaly map (unless ``spec.redraw_anomaly``) comes from the master seed.
+    """
+    from magheading.scenario import Simulator
+
+    anomaly_seed = None if spec.redraw_anomaly else spec.master_seed()
+    key = (str(spec.scenario), spec.minutes, anomaly_seed)
+    sim = _SIMULATORS.get(key)
+    if sim is None:
+        if len(_SIMULATORS) >= 2:
+            _SIMULATORS.pop(next(iter(_SIMULATORS)))
+        sim = Simulator(spec.scenario, minutes=spec.minutes, anomaly_seed=anomaly_seed)
+        _SIMULATORS[key] = sim
+    return sim
+
+
 def run_one(spec: CampaignSpec, index: int) -> xr.Dataset:
     """Simulate and filter run ``index`` of a campaign.
 
@@ -261,13 +299,11 @@ def run_one(spec: CampaignSpec, index: int) -> xr.Dataset:
     from magheading.estimation.inputs import prepare_inputs
     from magheading.estimation.layout import CORE_LABELS, CORE_UNITS, HEADING, N_CORE
     from magheading.frames import wrap_angle
-    from magheading.scenario import load_scenario, simulate_with_truth
 
     if not 0 <= index < spec.runs:
         raise ValueError(f"run index {index} outside 0..{spec.runs - 1}")
     seed = run_seed(spec.master_seed(), index)
-    scn = load_scenario(spec.scenario)
-    record, sim = simulate_with_truth(scn, seed=seed, minutes=spec.minutes)
+    record, sim = campaign_simulator(spec).simulate_with_truth(seed)
     cfg = spec.filter_config()
     inputs = prepare_inputs(record)
     res = run_filter(inputs, cfg)
@@ -410,9 +446,10 @@ def run_campaign(
         Final netCDF file (h5netcdf engine).  Without it and without ``parts_dir`` nothing is
         saved and nothing resumes.
     engine : Engine or str
-        ``local`` (serial, in process) or ``dask``.
+        ``local`` (this machine) or ``dask``.
     workers : int, optional
-        Workers of the Dask ``LocalCluster`` (default 2).
+        ``local``: 1 (default) runs serially in this process, ≥ 2 on a ``LocalCluster`` of that
+        many workers.  ``dask``: workers of the ``LocalCluster`` (default 2).
     scheduler : str, optional
         Address of an existing Dask scheduler (implies ``engine="dask"``).
     parts_dir : path, optional
@@ -459,7 +496,7 @@ def run_campaign(
             progress(count, total)
 
     if todo:
-        if engine is Engine.LOCAL:
+        if engine is Engine.LOCAL and (workers is None or int(workers) <= 1):
             for i in todo:
                 _keep(i, run_one(spec, i))
         else:
@@ -509,6 +546,8 @@ def _stack(per_run: list[xr.Dataset], spec: CampaignSpec) -> xr.Dataset:
         "runs": int(len(per_run)),
         "samples_per_run": int(first.attrs["samples"]),
         "store_every_s": float(spec.store_every_s),
+        "anomaly_map": ("drawn per run from the run seed" if spec.redraw_anomaly
+                        else "one map for the campaign, from the master seed"),
         "filter_config": json.dumps(ident["filter_config"], default=str),
         "change_event_times_s": first.attrs.get("change_event_times_s", "[]"),
         "versions": json.dumps(package_versions()),
@@ -531,17 +570,17 @@ def assemble(parts: str | Path, spec: CampaignSpec) -> xr.Dataset:
 
 
 def _add_pcrb(ds: xr.Dataset, spec: CampaignSpec) -> xr.Dataset:
+    from magheading.estimation.inputs import prepare_inputs
     from magheading.estimation.layout import N_CORE
-    from magheading.scenario import load_scenario, simulate
 
     try:
         from magheading.analysis.bounds import pcrb as _pcrb
     except ImportError:
         ds.attrs["pcrb_note"] = "magheading.analysis.bounds not available"
         return ds
-    record = simulate(load_scenario(spec.scenario), seed=run_seed(spec.master_seed(), 0),
-                      minutes=spec.minutes)
-    bound = np.asarray(_pcrb(record, spec.filter_config()), float)[:, :N_CORE]
+    record = campaign_simulator(spec).simulate(run_seed(spec.master_seed(), 0))
+    bound = np.asarray(_pcrb(record, prepare_inputs(record), spec.filter_config()),
+                       float)[:, :N_CORE]
     idx = _stored_indices(record.time_s, spec.store_every_s)
     ds["pcrb"] = (("time", "state"), bound[idx])
     ds["pcrb"].attrs["description"] = "posterior Cramér–Rao σ bound along run 0's truth"
