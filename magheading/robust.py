@@ -236,7 +236,8 @@ class FaultReport:
             out.append(f"{kind}: {n} rows in {len(ev)} run(s) at rows {where}{more}: "
                        f"{ev[0].action}")
         for r in self.restarts:
-            how = "state carried over, heading re-derived" if r.continued else "new start"
+            how = ("new start" if not r.continued else "state carried over" +
+                   ("" if r.reason is DataFault.MISSING_MAG else ", heading re-derived"))
             out.append(f"restart at row {r.row} (t={r.time_s:.1f} s): {r.reason.value}, "
                        f"{how}, heading σ0 {r.heading_sigma0_deg:.2g}°")
         out += [f"health: {h}" for h in self.health]
@@ -271,6 +272,17 @@ def _constant_runs(v: np.ndarray, min_len: int) -> np.ndarray:
     for a, b in _runs(same):
         if b - a + 2 >= min_len:
             out[a: b + 1] = True
+    return out
+
+
+def _bridge_breaks(mask: np.ndarray, v: np.ndarray, max_break: int = 3) -> np.ndarray:
+    """Join runs of ``mask`` separated by at most ``max_break`` samples when the value on both
+    sides is the same (a spike or a glitch on a stuck axis does not end the fault)."""
+    out = mask.copy()
+    runs = _runs(mask)
+    for (_, b0), (a1, _) in zip(runs[:-1], runs[1:], strict=True):
+        if 0 < a1 - b0 - 1 <= max_break and v[b0] == v[a1]:
+            out[b0 + 1: a1] = True
     return out
 
 
@@ -416,7 +428,8 @@ def clean_record(
     unusable |= sat
     m_stuck = max(2, int(round(cfg.stuck_min_s / med)) + 1)
     stuck = np.zeros(len(df), bool)
-    const_axes = np.column_stack([_constant_runs(mag[:, j], m_stuck) for j in range(3)])
+    const_axes = np.column_stack([_bridge_breaks(_constant_runs(mag[:, j], m_stuck), mag[:, j])
+                                  for j in range(3)])
     moving = ~np.all(np.r_[[[False] * 3], np.diff(mag, axis=0) == 0.0], axis=1)
     for j in range(3):
         stuck |= const_axes[:, j] & ~sat & ~miss
@@ -594,43 +607,68 @@ def _slice_inputs(inputs: Any, s: int, e: int) -> Any:
 
 
 def jacobian_attitude(inputs: Any, config: Any) -> np.ndarray:
-    """Smoothed attitude (N, 2) for the Jacobians, computed as the batch filter does."""
-    from .estimation.ekf import smoothed_attitude
+    """Attitude inputs of the Jacobians over a whole log, computed as the batch filter does
+    (:func:`magheading.estimation.ekf.jacobian_attitude` when the estimator has it)."""
+    from .estimation import ekf
 
     dt = inputs.dt_s
     dt_med = float(np.median(dt[1:])) if dt.size > 1 else 0.0
-    return smoothed_attitude(inputs.pitch_rad, inputs.roll_rad,
-                             config.jacobian_attitude_samples(dt_med),
-                             np.radians(config.attitude_noise_deg))
+    if hasattr(ekf, "jacobian_attitude"):
+        return np.ascontiguousarray(ekf.jacobian_attitude(inputs.pitch_rad, inputs.roll_rad,
+                                                          config, dt_med))
+    return ekf.smoothed_attitude(inputs.pitch_rad, inputs.roll_rad,
+                                 config.jacobian_attitude_samples(dt_med),
+                                 np.radians(config.attitude_noise_deg))
+
+
+def _heading_from_measurements(inputs: Any, x: np.ndarray, samples: int) -> float | None:
+    """Heading at the first row from the first ``samples`` usable measurements, compensated
+    with the coefficients of ``x`` (median of the per-sample headings, so a spike among them
+    does not move it), or ``None`` when there is no usable measurement nearby."""
+    from .estimation.batch import cumulative_offsets
+    from .estimation.layout import INDUCED, PERMANENT
+    from .frames import tilt_compensated_heading, wrap_angle
+
+    ok = np.flatnonzero(np.all(np.isfinite(inputs.mag_nT), axis=1))[:samples]
+    if ok.size == 0:
+        return None
+    A = x[INDUCED].reshape(3, 3)
+    corrected = np.linalg.solve(np.eye(3) + A, (inputs.mag_nT[ok] - x[PERMANENT]).T).T
+    psi = tilt_compensated_heading(corrected, inputs.pitch_rad[ok], inputs.roll_rad[ok])
+    cum, _ = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
+    psi0 = wrap_angle(psi - cum[ok, 0])
+    ref = psi0[0]
+    return float(wrap_angle(ref + np.median(wrap_angle(psi0 - ref))))
 
 
 def _continue_filter(inputs: Any, att_jac: np.ndarray, state: Any, config: Any,
-                     heading_sigma_deg: float) -> Any:
+                     heading_sigma_deg: float, reset_heading: bool) -> Any:
     """Carry a healthy filter state across an interruption (gap, clock reset, outage, freeze).
 
     The carrier coefficients, inclination and field do not change because the logger stopped,
     so their estimates and covariance are kept (with the process noise of the elapsed time).
-    Only the heading propagation through the interruption is unverified: the heading is
-    re-derived from the first measurements with the current coefficients, decorrelated from
-    the rest of the state and given the variance ``heading_sigma_deg``².  The heading-rate input
-    of the first row (which spans the interruption) is not used.
+    After a measurement outage the heading propagated through it with the heading-rate input
+    is kept as it is.  After a gap, a clock reset or a frozen INS (``reset_heading``) the
+    propagation is unverified: the heading-rate input of the first row is not used, the
+    heading is re-derived from the first measurements with the current coefficients,
+    decorrelated from the rest of the state and given the variance ``heading_sigma_deg``².
     """
-    from .estimation.ekf import FilterResult, FilterState, initial_state
+    from .estimation.ekf import FilterResult, FilterState
     from .estimation.kalman import run_sequence
-    from .estimation.layout import HEADING, INDUCED, PERMANENT
+    from .estimation.layout import HEADING
 
     lay = config.layout
     x, P, x_lin = state.x.copy(), state.P.copy(), state.x_lin.copy()
-    guess = replace(config, induced_prior=tuple(float(v) for v in x[INDUCED]),
-                    permanent_prior_nT=tuple(float(v) for v in x[PERMANENT]))
-    x0, _ = initial_state(inputs, guess)
-    x[HEADING] = x0[HEADING]
-    x_lin[HEADING] = x0[HEADING]
-    P[HEADING, :] = 0.0
-    P[:, HEADING] = 0.0
-    P[HEADING, HEADING] = np.radians(heading_sigma_deg) ** 2
-    inputs.rates_rad_s[0, 0] = 0.0
-    inputs.increments[0, 0] = 0.0
+    if reset_heading:
+        psi0 = _heading_from_measurements(inputs, x, max(config.init_samples, 1))
+        if psi0 is not None:
+            x[HEADING] = psi0
+            x_lin[HEADING] = psi0
+        P[HEADING, :] = 0.0
+        P[:, HEADING] = 0.0
+        P[HEADING, HEADING] = np.radians(heading_sigma_deg) ** 2
+        inputs.rates_rad_s[0, 0] = 0.0
+        inputs.increments[0, 0] = 0.0
     N, n = len(inputs), lay.size
     out_x, out_s = np.empty((N, n)), np.empty((N, n))
     out_nis, out_g = np.empty(N), np.zeros(N, dtype=np.bool_)
@@ -754,13 +792,16 @@ def estimate_robust(
                 kcfg = replace(base_cfg, kind=FilterKind.ANCHORED
                                if opt.kind is EstimatorKind.ANCHORED else FilterKind.EKF)
                 seg_in = _slice_inputs(full_inputs, s, e)
+                reset = why is not DataFault.MISSING_MAG
                 res_w = _continue_filter(seg_in, full_att[s:e], last_result.final_state, kcfg,
-                                         hcfg.restart_heading_sigma_deg)
+                                         hcfg.restart_heading_sigma_deg, reset)
                 frame = estimate_frame(seg_in, kcfg.layout, res_w.x, res_w.sigma, res_w.nis,
                                        res_w.gated, res_w.warmup)
                 out = EstimateOutput(frame, {}, seg_in, res_w)
+                sig0 = hcfg.restart_heading_sigma_deg if reset else float(
+                    np.degrees(np.sqrt(last_result.final_state.P[0, 0])))
                 rep.restarts[-1] = replace(rep.restarts[-1], continued=True,
-                                           heading_sigma0_deg=hcfg.restart_heading_sigma_deg)
+                                           heading_sigma0_deg=sig0)
             else:
                 out = estimate(sub, replace(opt, config=cfg))
                 frame = out.frame

@@ -1,0 +1,303 @@
+"""Checkpoint and resume of long estimation runs (issue 7, item 4).
+
+:func:`estimate_checkpointed` runs the same filter as :func:`magheading.estimation.api.estimate`
+in chunks and, after every chunk, stores in ``checkpoint_dir``
+
+``manifest.json``
+    A fingerprint of the filter inputs and of the options (a directory is never reused for
+    another log or other settings: that raises :class:`CheckpointError`).
+``part-<first>-<end>.npz``
+    The finished output rows ``first … end−1`` (every output column, NumPy arrays, no pickles).
+``state.json``
+    The filter state after row ``end−1`` (mean, covariance, linearization anchor, mode) and the
+    list of finished parts.
+
+Every file is written to a temporary name and renamed into place (atomic on POSIX), the part
+before the state that lists it, so a run killed at any instant leaves a consistent checkpoint:
+at worst one unlisted part, which the next run deletes and recomputes.  Calling the function
+again with the same arguments resumes after the last listed part, and the final table is the
+same, bit for bit, as that of an uninterrupted run (the chunks use the compiled sequence kernel
+with the Jacobian attitude computed once over the whole log, exactly like the batch run, and a
+chunk always ends on a sample whose update was taken, so the gating run counter — which the
+kernel restarts at zero on each call — is zero at every chunk boundary of the batch run too).
+
+The fixed-coefficient baselines (``swing``, ``batch``) fit the whole log at once; they are run in
+one piece and only their finished output is stored.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .record import FlightRecord
+
+__all__ = ["CheckpointError", "CheckpointInfo", "estimate_checkpointed", "read_checkpoint"]
+
+_FORMAT = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint directory that cannot be used for this run (names the directory and why)."""
+
+
+@dataclass(frozen=True)
+class CheckpointInfo:
+    """What a checkpoint directory holds.
+
+    Attributes
+    ----------
+    directory : Path
+    rows_done : int
+        Finished output rows.
+    rows_total : int
+        Rows of the log.
+    parts : tuple of str
+        Finished part files, in row order.
+    complete : bool
+    """
+
+    directory: Path
+    rows_done: int
+    rows_total: int
+    parts: tuple[str, ...]
+    complete: bool
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _atomic_write_json(path: Path, obj: Any) -> None:
+    _atomic_write_bytes(path, json.dumps(obj, indent=1).encode())
+
+
+def _write_part(path: Path, frame: pd.DataFrame) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **{f"c{i:03d}": frame[c].to_numpy() for i, c in enumerate(frame.columns)},
+                 columns=np.array(list(frame.columns), dtype=str))
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _read_part(path: Path) -> pd.DataFrame:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            cols = [str(c) for c in z["columns"]]
+            return pd.DataFrame({c: z[f"c{i:03d}"] for i, c in enumerate(cols)})
+    except (OSError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"{path}: unreadable checkpoint part ({exc})") from exc
+
+
+def _fingerprint(inputs: Any, options: Any, config: Any) -> str:
+    h = hashlib.sha256()
+    for arr in (inputs.time_s, inputs.mag_nT, inputs.pitch_rad, inputs.roll_rad,
+                inputs.rates_rad_s, inputs.increments, inputs.prior.declination_rad,
+                inputs.prior.inclination_rad, inputs.prior.total_nT):
+        h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
+    if inputs.ins_yaw_rad is not None:
+        h.update(np.ascontiguousarray(inputs.ins_yaw_rad, dtype=float).tobytes())
+    h.update(repr(config).encode())
+    h.update(options.kind.value.encode())
+    return h.hexdigest()
+
+
+def read_checkpoint(checkpoint_dir: str | Path) -> CheckpointInfo:
+    """Summary of a checkpoint directory (:class:`CheckpointError` if it holds none)."""
+    d = Path(checkpoint_dir)
+    state_path = d / "state.json"
+    if not (d / "manifest.json").exists():
+        raise CheckpointError(f"{d}: no checkpoint (manifest.json missing)")
+    manifest = json.loads((d / "manifest.json").read_text())
+    if not state_path.exists():
+        return CheckpointInfo(d, 0, int(manifest["rows"]), (), False)
+    st = json.loads(state_path.read_text())
+    return CheckpointInfo(d, int(st["next_row"]), int(manifest["rows"]), tuple(st["parts"]),
+                          bool(st.get("complete", False)))
+
+
+def _summary(opt: Any, inputs: Any, frame: pd.DataFrame, notes: list[str]) -> dict[str, Any]:
+    last = frame.iloc[-1]
+    out: dict[str, Any] = {
+        "estimator": opt.kind.value,
+        "samples": int(len(frame)),
+        "duration_s": float(inputs.time_s[-1] - inputs.time_s[0]),
+        "gated": int(frame["gated"].sum()),
+        "field_model": inputs.prior.model,
+        "final_heading_mag_deg": float(last["heading_mag_deg"]),
+        "final_heading_mag_sigma_deg": float(last["heading_mag_sigma_deg"]),
+        "final_inclination_deg": float(last["inclination_deg"]),
+        "final_field_nT": float(last["field_nT"]),
+        "notes": notes,
+    }
+    if "nis" in frame and np.isfinite(frame["nis"]).any():
+        out["mean_nis"] = float(np.nanmean(frame["nis"][~frame["gated"]]))
+    return out
+
+
+def estimate_checkpointed(
+    record: FlightRecord,
+    options: Any = None,
+    checkpoint_dir: str | Path = "checkpoint",
+    every_s: float = 60.0,
+    progress: Callable[[int, int], None] | None = None,
+) -> Any:
+    """Estimate like :func:`~magheading.estimation.api.estimate`, checkpointing as it goes.
+
+    Parameters
+    ----------
+    record : FlightRecord
+    options : EstimateOptions, optional
+    checkpoint_dir : str or Path
+        Directory of the checkpoint (created; resumed when it holds one of the same run).
+    every_s : float
+        Log time between checkpoints, s (> 0).
+    progress : callable, optional
+        ``progress(rows_done, rows_total)`` after each checkpoint.  An exception raised by it
+        stops the run; the checkpoint written just before is kept.
+
+    Returns
+    -------
+    EstimateOutput
+        Same table and summary as :func:`~magheading.estimation.api.estimate` (``result`` is
+        ``None``); ``summary["checkpoint"]`` tells from which row the run resumed.
+
+    Raises
+    ------
+    CheckpointError
+        The directory holds a checkpoint of another log or other options, or a damaged one.
+    """
+    from .estimation.api import EstimateOptions, EstimateOutput, EstimatorKind, estimate, \
+        estimate_frame
+    from .estimation.ekf import FilterKind, FilterState, _anchored_restart, initial_state
+    from .estimation.inputs import prepare_inputs
+    from .estimation.kalman import MODE_ANCHORED, MODE_EKF, run_sequence
+    from .robust import _slice_inputs, jacobian_attitude
+
+    if not (np.isfinite(every_s) and every_s > 0):
+        raise ValueError(f"every_s must be a positive number of seconds, got {every_s!r}")
+    opt = options or EstimateOptions()
+    d = Path(checkpoint_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    inputs = prepare_inputs(record, site=opt.site, field_model=opt.field_model,
+                            anomaly=opt.anomaly, axis_map=opt.axis_map)
+    filtered = opt.kind in (EstimatorKind.ANCHORED, EstimatorKind.EKF)
+    kind = FilterKind.ANCHORED if opt.kind is EstimatorKind.ANCHORED else FilterKind.EKF
+    cfg = replace(opt.config, kind=kind)
+    N = len(inputs)
+    fp = _fingerprint(inputs, opt, cfg)
+    man_path, state_path = d / "manifest.json", d / "state.json"
+    if man_path.exists():
+        try:
+            manifest = json.loads(man_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CheckpointError(f"{man_path}: unreadable ({exc})") from exc
+        if manifest.get("fingerprint") != fp or int(manifest.get("rows", -1)) != N:
+            raise CheckpointError(
+                f"{d}: holds a checkpoint of another log or other options "
+                f"(rows {manifest.get('rows')} vs {N}); use an empty directory or delete it")
+    else:
+        _atomic_write_json(man_path, {"format": _FORMAT, "fingerprint": fp, "rows": N,
+                                      "estimator": opt.kind.value})
+    state: dict[str, Any] = {"next_row": 0, "parts": [], "complete": False}
+    if state_path.exists():
+        try:
+            state = json.loads(state_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CheckpointError(f"{state_path}: unreadable ({exc})") from exc
+    for p in d.glob("part-*.npz"):  # written but never listed: the run stopped in between
+        if p.name not in state["parts"]:
+            p.unlink()
+    resumed_from = int(state["next_row"])
+
+    def commit(first: int, end: int, frame: pd.DataFrame, st: dict[str, Any]) -> None:
+        name = f"part-{first:09d}-{end:09d}.npz"
+        _write_part(d / name, frame)
+        state.update(st, next_row=end, parts=[*state["parts"], name], complete=end >= N)
+        _atomic_write_json(state_path, state)
+        if progress is not None:
+            progress(end, N)
+
+    notes = list(inputs.notes)
+    if not filtered:
+        if not state["complete"]:
+            frame = estimate(record, opt).frame
+            commit(0, N, frame, {})
+    else:
+        lay = cfg.layout
+        n = lay.size
+        x0, P0 = initial_state(inputs, cfg)
+        att = np.ascontiguousarray(jacobian_attitude(inputs, cfg))
+        z, pitch, roll = inputs.mag_nT, inputs.pitch_rad, inputs.roll_rad
+        rates, dt, inc = inputs.rates_rad_s, inputs.dt_s, inputs.increments
+        w_end = N - 1
+        if kind is FilterKind.ANCHORED:
+            elapsed = np.cumsum(np.r_[0.0, dt[1:]])
+            w_end = min(int(np.searchsorted(elapsed, cfg.start_window_s, side="left")), N - 1)
+            if w_end >= N - 1:
+                notes.append("log shorter than the start window: plain EKF output only")
+        dt_med = float(np.median(dt[1:])) if N > 1 else 1.0
+        chunk = max(1, int(round(every_s / dt_med))) if dt_med > 0 else N
+        if resumed_from == 0:
+            x, P, x_lin, mode = x0.copy(), P0.copy(), x0.copy(), MODE_EKF
+        else:
+            fs = FilterState.from_dict(state["filter"])
+            x, P, x_lin, mode = fs.x, fs.P, fs.x_lin, fs.mode
+        k = resumed_from
+        while k < N:
+            if kind is FilterKind.ANCHORED and mode == MODE_EKF and k == w_end + 1:
+                sl = slice(0, w_end + 1)
+                dtw = dt[sl].copy()
+                dtw[0] = 0.0
+                fs = _anchored_restart(cfg, x0, P0, z[sl], pitch[sl], roll[sl], att[sl],
+                                       rates[sl], dtw, inc[sl])
+                x, P, x_lin, mode = fs.x, fs.P, fs.x_lin, MODE_ANCHORED
+            # the segment kernel call ends at the start window's end, as in the batch run
+            stop = w_end + 1 if (mode == MODE_EKF and k <= w_end) else N
+            e = min(k + chunk, stop)
+            while True:
+                xs, Ps, xls = x.copy(), P.copy(), x_lin.copy()
+                m = e - k
+                ox, os_ = np.empty((m, n)), np.empty((m, n))
+                onis, og = np.empty(m), np.zeros(m, dtype=np.bool_)
+                sl = slice(k, e)
+                run_sequence(xs, Ps, xls, z[sl], pitch[sl], roll[sl], att[sl], rates[sl],
+                             dt[sl], inc[sl], cfg.q_rate, cfg.mag_noise_nT**2, cfg.att_var,
+                             np.zeros((3, 3)), lay.bias_index, lay.lag_index, cfg.gate, mode,
+                             ox, os_, onis, og, cfg.max_consecutive_gated)
+                taken = np.flatnonzero(~og)
+                if e == stop or (taken.size and taken[-1] == m - 1):
+                    break
+                if taken.size:  # cut after the last taken update and recompute up to there
+                    e = k + int(taken[-1]) + 1
+                    continue
+                e = min(e + chunk, stop)  # no update taken in the whole chunk: extend it
+            x, P, x_lin = xs, Ps, xls
+            seg = _slice_inputs(inputs, k, e)
+            frame = estimate_frame(seg, lay, ox, os_, onis, og,
+                                   np.full(m, kind is FilterKind.ANCHORED and k <= w_end))
+            fs = FilterState(x, P, x_lin, int(mode), e, 0)
+            commit(k, e, frame, {"filter": fs.to_dict()})
+            k = e
+    frame = pd.concat([_read_part(d / p) for p in state["parts"]], ignore_index=True)
+    if len(frame) != N:
+        raise CheckpointError(f"{d}: parts hold {len(frame)} rows for a log of {N}")
+    summary = _summary(opt, inputs, frame, notes)
+    summary["checkpoint"] = {"directory": str(d), "resumed_from_row": resumed_from,
+                             "parts": len(state["parts"])}
+    return EstimateOutput(frame, summary, inputs, None)
