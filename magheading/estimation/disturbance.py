@@ -138,7 +138,19 @@ class DisturbanceMonitor:
         att = np.array([x[HEADING], pitch, roll])
         self._buf.append((r_body, r_nav, att))
         score = np.hypot(d_f / cfg.field_sigma_nT, d_i / np.radians(cfg.inclination_sigma_deg))
-        if score < cfg.n_sigma or len(self._buf) < self._m:
+        if score < cfg.n_sigma:
+            return False
+        return self.world_fixed()
+
+    def world_fixed(self) -> bool:
+        """True when the residuals of the current window are world-fixed, not body-fixed.
+
+        The window must be full and the attitude must have swept ``min_rotation_deg``; then the
+        residual must vary more in body axes than in the navigation frame (by ``ratio``).  Used
+        by the change filters to veto a declaration that an external source explains better.
+        """
+        cfg = self.config
+        if len(self._buf) < self._m:
             return False
         rb = np.array([b[0] for b in self._buf])
         rn = np.array([b[1] for b in self._buf])

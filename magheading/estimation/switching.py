@@ -105,7 +105,11 @@ class SwitchingConfig:
     rearm_s : float
         Minimum time between two declared changes, s.
     disturbance : bool
-        Run the external-disturbance check (:mod:`.disturbance`) on declared changes.
+        Run the external-disturbance monitor (:mod:`.disturbance`): flagged samples are not
+        used, and a declaration is vetoed (the filter re-armed without a change, the sample
+        flagged) when the residuals of the window are world-fixed rather than body-fixed.
+    disturbance_config : DisturbanceConfig | None
+        Tuning of the monitor (None: its defaults, set for aircraft fluxgates).
     """
 
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -121,6 +125,7 @@ class SwitchingConfig:
     glr_threshold: float = 80.0
     rearm_s: float = 5.0
     disturbance: bool = True
+    disturbance_config: Any = None
 
     def __post_init__(self) -> None:
         if not self.hazard_per_s > 0:
@@ -525,7 +530,8 @@ def run_switching(
     ch1 = ch0.copy()
     log_mu0, log_mu1 = 0.0, -np.inf
     detections: list[tuple[int, float]] = []
-    monitor = DisturbanceMonitor(inputs, lay) if cfg.disturbance else None
+    monitor = (DisturbanceMonitor(inputs, lay, cfg.disturbance_config) if cfg.disturbance
+               else None)
     t = inputs.time_s
     last_det = -np.inf
     known = _known_indices(inputs, sf.start, tuple(event_times_s))
@@ -570,7 +576,13 @@ def run_switching(
         log_mu0, log_mu1 = a0 - norm, a1 - norm
         mu1 = math.exp(log_mu1)
         out["prob"][k] = mu1
-        if mu1 > cfg.threshold and t[k] - last_det >= cfg.rearm_s:
+        if mu1 > cfg.threshold and monitor is not None and monitor.world_fixed():
+            # an external source explains the disagreement: no change of the own field
+            ch1.assign(ch0)
+            log_mu0, log_mu1 = 0.0, -np.inf
+            out["disturbed"][k] = True
+            _store(out, k, ch0.x, ch0.P)
+        elif mu1 > cfg.threshold and t[k] - last_det >= cfg.rearm_s:
             # collapse on the changed structure and re-arm
             detections.append((k, mu1))
             last_det = t[k]
