@@ -1,0 +1,165 @@
+"""RTS smoother: exact against the batch information form, better than the filter, consistent."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from magheading.analysis.bounds import truth_states
+from magheading.estimation.ekf import FilterConfig, initial_state
+from magheading.estimation.inputs import prepare_inputs
+from magheading.estimation.layout import HEADING, INDUCED, PERMANENT
+from magheading.estimation.models import measurement_model
+from magheading.estimation.smoother import (
+    Linearization,
+    SmootherOptions,
+    prior_path,
+    smooth,
+)
+from magheading.frames import wrap_angle
+from magheading.scenario import simulate
+
+_SCENARIO_DIR = Path(__file__).resolve().parents[1] / "magheading" / "scenarios"
+
+
+@pytest.fixture(scope="module")
+def short_inputs():
+    rec = simulate("seed-paper", seed=5, minutes=0.5)
+    return rec, prepare_inputs(rec)
+
+
+def _batch_information(inputs, cfg, x0, P0, path):
+    """Smoothed means/covariances of the linearized model by one dense information solve."""
+    lay = cfg.layout
+    n = lay.size
+    N = len(inputs)
+    q = cfg.q_rate
+    big = np.zeros((N * n, N * n))
+    rhs = np.zeros(N * n)
+    # prior on x_0
+    W0 = np.linalg.inv(P0)
+    big[:n, :n] += W0
+    rhs[:n] += W0 @ x0
+    h = np.zeros(3)
+    H = np.zeros((3, n))
+    J = np.zeros((3, 2))
+    for k in range(N):
+        sk = slice(k * n, (k + 1) * n)
+        if k > 0:
+            dt = inputs.dt_s[k]
+            phi = np.eye(n)
+            if lay.yaw_rate_bias:
+                phi[HEADING, lay.bias_index] = -dt
+            u = np.zeros(n)
+            u[0] = inputs.rates_rad_s[k, 0] * dt + inputs.increments[k, 0]
+            u[1:3] = inputs.increments[k, 1:3]
+            Qi = np.diag(1.0 / (q * dt))
+            # residual x_k − Φ x_{k−1} − u with design [−Φ, I]
+            G = np.hstack([-phi, np.eye(n)])
+            sl = slice((k - 1) * n, (k + 1) * n)
+            big[sl, sl] += G.T @ Qi @ G
+            rhs[sl] += G.T @ Qi @ u
+        xb = path[k]
+        measurement_model(xb, inputs.pitch_rad[k], inputs.roll_rad[k], *inputs.rates_rad_s[k],
+                          lay.bias_index, lay.lag_index, h, H, J)
+        R = cfg.mag_noise_nT**2 * np.eye(3) + (J * cfg.att_var) @ J.T
+        Ri = np.linalg.inv(R)
+        y = inputs.mag_nT[k] - h + H @ xb
+        big[sk, sk] += H.T @ Ri @ H
+        rhs[sk] += H.T @ Ri @ y
+    # scale by the prior σ before inverting (entries span 1e-8 … 1e8)
+    d = np.tile(np.sqrt(np.diag(P0)), N)
+    cov = d[:, None] * np.linalg.inv(d[:, None] * big * d[None, :]) * d[None, :]
+    mean = cov @ rhs
+    covs = np.array([cov[k * n:(k + 1) * n, k * n:(k + 1) * n] for k in range(N)])
+    return mean.reshape(N, n), covs
+
+
+@pytest.mark.parametrize("bias", [False, True])
+def test_fixed_linearization_equals_batch_information_form(short_inputs, bias):
+    """Linear-Gaussian case: RTS means and covariances equal the dense MAP solution."""
+    _, inp = short_inputs
+    N = 40
+    sub = replace(inp, **{f: getattr(inp, f)[:N] for f in
+                          ("time_s", "dt_s", "mag_nT", "pitch_rad", "roll_rad", "rates_rad_s",
+                           "increments")})
+    cfg = FilterConfig(gate_probability=1.0, jacobian_attitude_window_s=0.0, yaw_rate_bias=bias,
+                       heading_rw_deg_rts=0.5, induced_rw_rts=1e-3, permanent_rw_nT_rts=5.0)
+    x0, P0 = initial_state(sub, cfg)
+    res = smooth(sub, cfg, SmootherOptions(linearization=Linearization.FIXED,
+                                           keep_covariance=True), x0=x0, P0=P0)
+    path = prior_path(sub, x0, cfg.layout.bias_index)
+    mean, covs = _batch_information(sub, cfg, x0, P0, path)
+    assert res.P is not None
+    for k in (0, N // 2, N - 1):
+        scale = np.sqrt(np.outer(np.diag(covs[k]), np.diag(covs[k])))
+        np.testing.assert_allclose(res.P[k] / scale, covs[k] / scale, atol=1e-6)
+    err = res.x - mean
+    err[:, HEADING] = wrap_angle(err[:, HEADING])
+    assert np.max(np.abs(err / res.sigma)) < 1e-5
+    # the filter at the last sample is the smoother there; earlier the smoother knows more
+    np.testing.assert_allclose(res.sigma[-1], res.sigma_filtered[-1], rtol=1e-9)
+    assert np.all(res.sigma[0] <= res.sigma_filtered[0] * (1 + 1e-9))
+    assert res.sigma[0, INDUCED].sum() < 0.9 * res.sigma_filtered[0, INDUCED].sum()
+
+
+@pytest.mark.parametrize("lin", [Linearization.EKF, Linearization.RELINEARIZED])
+def test_checkpointed_storage_gives_the_same_result(short_inputs, lin):
+    _, inp = short_inputs
+    cfg = FilterConfig(start_window_s=10.0)
+    full = smooth(inp, cfg, SmootherOptions(linearization=lin))
+    ck = smooth(inp, cfg, SmootherOptions(linearization=lin, checkpoint_every=37))
+    np.testing.assert_allclose(ck.x, full.x, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(ck.sigma, full.sigma, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(ck.P_first, full.P_first, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(ck.gated, full.gated)
+
+
+def _clean_scenario(tmp_path: Path) -> Path:
+    """seed-paper's manoeuvres without anomaly and daily variation (4 minutes are used): the filter's
+    model (constant coefficients, model field) is then exactly right."""
+    text = (_SCENARIO_DIR / "seed-paper.toml").read_text(encoding="utf-8")
+    a, b = text.index("[anomaly]"), text.index("[carrier]")
+    out = tmp_path / "clean.toml"
+    out.write_text(text[:a] + text[b:], encoding="utf-8")
+    return out
+
+
+def test_smoothed_coefficients_beat_filter_at_start_and_are_consistent(tmp_path):
+    """Over 6 seeds: smoothed coefficient errors at 10 s are much smaller than the filter's, and
+    the smoothed NEES of (heading, a…k, P, Q, R) at the first sample lies in the χ²(13·6) band."""
+    scn = _clean_scenario(tmp_path)
+    cfg = FilterConfig(inclination_rw_deg_rts=1e-4, field_rw_nT_rts=0.01, start_window_s=60.0)
+    seeds = range(1, 7)
+    nees = 0.0
+    sq_s = sq_f = 0.0
+    idx = np.r_[HEADING, np.arange(INDUCED.start, PERMANENT.stop)]
+    prior = np.r_[[0.1] * 9, [5000.0] * 3]
+    k10 = 100
+    for seed in seeds:
+        rec = simulate(scn, seed=seed, minutes=4.0)
+        inp = prepare_inputs(rec)
+        xt = truth_states(rec)
+        r = smooth(inp, cfg)
+        e = r.x[0, idx] - xt[0, idx]
+        e[0] = wrap_angle(e[0])
+        nees += float(e @ np.linalg.solve(r.P_first[np.ix_(idx, idx)], e))
+        es = (r.x[k10, 3:15] - xt[k10, 3:15]) / prior
+        ef = (r.x_filtered[k10, 3:15] - xt[k10, 3:15]) / prior
+        sq_s += float(es @ es)
+        sq_f += float(ef @ ef)
+    dof = idx.size * len(seeds)
+    lo, hi = chi2.ppf([0.001, 0.999], dof)
+    assert lo < nees < hi, f"smoothed NEES {nees:.1f} outside [{lo:.1f}, {hi:.1f}] (dof {dof})"
+    assert sq_s < 0.1 * sq_f, (sq_s, sq_f)
+
+
+def test_options_validated():
+    with pytest.raises(ValueError, match="passes"):
+        SmootherOptions(passes=0)
+    with pytest.raises(ValueError, match="checkpoint"):
+        SmootherOptions(checkpoint_every=-1)
