@@ -5,7 +5,12 @@ extrapolates to the acceptance campaign of issue 5 (1000 runs × 30 min ≤ 10 m
 line.  Example::
 
     .venv/bin/python benchmarks/bench_montecarlo.py --runs 20 --filter ekf --engine local
+    .venv/bin/python benchmarks/bench_montecarlo.py --runs 20 --engine local --workers 1
     .venv/bin/python benchmarks/bench_montecarlo.py --runs 20 --engine dask --workers 2
+
+The local engine uses ``--workers`` (default 2: a LocalCluster on both cores; 1: serial).  The
+campaign flies one anomaly map (the default); ``--redraw-anomaly`` draws one per run.  The
+wall time includes starting the cluster and each worker's one-off preparation of the scenario.
 """
 
 from __future__ import annotations
@@ -28,22 +33,23 @@ def main() -> None:
     ap.add_argument("--engine", default="local", choices=["local", "dask"])
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--target-runs", type=int, default=1000)
+    ap.add_argument("--redraw-anomaly", action="store_true")
     args = ap.parse_args()
 
     spec = CampaignSpec(args.scenario, runs=args.runs, minutes=args.minutes, filter=args.filter,
-                        seed=12345).resolved()
+                        seed=12345, redraw_anomaly=args.redraw_anomaly).resolved()
     t0 = time.perf_counter()
     run_one(spec, 0)  # warm-up: numba compilation / cache load and scenario parsing
     warm = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as tmp:
         t1 = time.perf_counter()
         run_campaign(spec, os.path.join(tmp, "bench.nc"), engine=args.engine,
-                     workers=args.workers if args.engine == "dask" else None)
+                     workers=args.workers)
         wall = time.perf_counter() - t1
     rate = args.runs / wall
     print(json.dumps({
         "scenario": args.scenario, "filter": args.filter, "engine": args.engine,
-        "workers": args.workers if args.engine == "dask" else 1, "runs": args.runs,
+        "workers": args.workers, "runs": args.runs, "redraw_anomaly": args.redraw_anomaly,
         "minutes": args.minutes, "warmup_s": round(warm, 2), "wall_s": round(wall, 2),
         "runs_per_s": round(rate, 4),
         f"extrapolated_{args.target_runs}_runs_min": round(args.target_runs / rate / 60.0, 1),
