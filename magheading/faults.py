@@ -433,26 +433,39 @@ def score_faults(log: FaultyLog, frame: pd.DataFrame, hold_s: float = 5.0) -> li
     return out
 
 
-#: Faults of the suite (issue 7) with the heading-error bound stated for each (degrees, over
-#: the rest of the flight after the fault) and the time allowed to get back within 2σ (s).
+#: Faults of the suite (issue 7) with, for each, the stated bound on the heading error over the
+#: rest of the flight after the fault (degrees) and the time allowed, after the fault's end, to
+#: get back within 2σ of the truth and stay there for 5 s (s).  Stated for the default
+#: (anchored) estimator on the bundled S-turn flights of 4 minutes, faults after the 120-s start
+#: window.  Measured on seeds 11–14 (``magheading faults --seed N``): after an interruption the
+#: filter keeps its coefficients, re-derives the heading from the magnetometer and is within
+#: 0.1–0.4° (and within 2σ) at once; a carrier-field step costs 4–6° until the NIS run test
+#: restarts the filter and 10–12 s to get back within 2σ; the combined case 0.2–0.4°.
+INTERRUPTION_BOUND_DEG = 1.0
+INTERRUPTION_RECOVERY_S = 10.0
 SUITE: tuple[tuple[str, list[tuple[str, dict[str, Any]]], float, float], ...] = (
-    ("dropout 10 s", [("dropout", {"start_s": 160.0, "duration_s": 10.0})], 3.0, 60.0),
-    ("missing 10 s", [("missing", {"start_s": 160.0, "duration_s": 10.0})], 3.0, 60.0),
-    ("spikes 10 µT", [("spikes", {"count": 10, "start_s": 150.0})], 3.0, 60.0),
-    ("saturation", [("saturation", {"limit_nT": 56500.0, "start_s": 150.0})], 3.0, 60.0),
+    ("dropout 10 s", [("dropout", {"start_s": 160.0, "duration_s": 10.0})],
+     INTERRUPTION_BOUND_DEG, INTERRUPTION_RECOVERY_S),
+    ("missing 10 s", [("missing", {"start_s": 160.0, "duration_s": 10.0})],
+     INTERRUPTION_BOUND_DEG, INTERRUPTION_RECOVERY_S),
+    ("spikes 10 µT", [("spikes", {"count": 10, "start_s": 150.0})], 0.5, 10.0),
+    ("saturation", [("saturation", {"limit_nT": 56500.0, "start_s": 150.0})],
+     INTERRUPTION_BOUND_DEG, 15.0),
     ("stuck axis 30 s", [("stuck_axis", {"start_s": 160.0, "duration_s": 30.0, "axis": 1})],
-     3.0, 60.0),
+     INTERRUPTION_BOUND_DEG, INTERRUPTION_RECOVERY_S),
     ("frozen attitude 20 s", [("frozen_attitude", {"start_s": 160.0, "duration_s": 20.0})],
-     3.0, 60.0),
-    ("time jump +30 s", [("time_jump", {"at_s": 170.0, "offset_s": 30.0})], 3.0, 60.0),
-    ("time jump -50 s", [("time_jump", {"at_s": 170.0, "offset_s": -50.0})], 3.0, 60.0),
-    ("duplicate times", [("duplicate_time", {"count": 5})], 3.0, 60.0),
+     INTERRUPTION_BOUND_DEG, INTERRUPTION_RECOVERY_S),
+    ("time jump +30 s", [("time_jump", {"at_s": 170.0, "offset_s": 30.0})],
+     INTERRUPTION_BOUND_DEG, INTERRUPTION_RECOVERY_S),
+    ("time jump -50 s", [("time_jump", {"at_s": 170.0, "offset_s": -50.0})],
+     INTERRUPTION_BOUND_DEG, INTERRUPTION_RECOVERY_S),
+    ("duplicate times", [("duplicate_time", {"count": 5})], 0.5, 10.0),
     ("carrier step 3 µT", [("carrier_step", {"at_s": 170.0, "step_nT": [3000.0, -2000.0, 1000.0]})],
-     10.0, 60.0),
+     10.0, 30.0),
     ("combined", [("dropout", {"start_s": 150.0, "duration_s": 10.0}),
                   ("stuck_axis", {"start_s": 175.0, "duration_s": 15.0, "axis": 2}),
                   ("spikes", {"count": 5, "start_s": 150.0}),
-                  ("time_jump", {"at_s": 200.0, "offset_s": -20.0})], 5.0, 60.0),
+                  ("time_jump", {"at_s": 200.0, "offset_s": -20.0})], 2.0, 15.0),
 )
 
 

@@ -682,6 +682,42 @@ def _continue_filter(inputs: Any, att_jac: np.ndarray, state: Any, config: Any,
                         ("continued from the previous segment",))
 
 
+def _dead_reckon_gaps(frame: pd.DataFrame, data: pd.DataFrame, rw_deg_rts: float) -> pd.DataFrame:
+    """Fill rows without a heading (fixed-coefficient baselines have no memory: a NaN
+    magnetometer sample gives no heading) by propagating the last heading with the heading-rate
+    input; σ grows as a random walk of ``rw_deg_rts`` °/√s plus 0.01°/s of rate integration."""
+    h = frame["heading_mag_deg"].to_numpy(float).copy()
+    bad = ~np.isfinite(h)
+    if not bad.any() or bad.all():
+        return frame
+    t = data["time_s"].to_numpy(float)
+    if "yaw_rate_dps" in data:
+        step = np.r_[0.0, data["yaw_rate_dps"].to_numpy(float)[1:] * np.diff(t)]
+    else:
+        step = np.r_[0.0, np.degrees(np.diff(np.unwrap(np.radians(
+            data["ins_yaw_deg"].to_numpy(float)))))]
+    step = np.where(np.isfinite(step), step, 0.0)
+    sig = frame["heading_mag_sigma_deg"].to_numpy(float).copy()
+    out = frame.copy()
+    for a, b in _runs(bad):
+        src = a - 1 if a > 0 else b + 1  # before the first good row: propagate backwards
+        if src >= len(h) or not np.isfinite(h[src]):
+            continue
+        if a > 0:
+            cum = np.cumsum(step[a: b + 1])
+            el = t[a: b + 1] - t[src]
+        else:
+            cum = -np.cumsum(step[a + 1: b + 2][::-1])[::-1]
+            el = t[src] - t[a: b + 1]
+        h[a: b + 1] = (h[src] + cum) % 360.0
+        sig[a: b + 1] = np.hypot(sig[src], rw_deg_rts * np.sqrt(el)) + 0.1 * np.abs(el) / 10.0
+    out["heading_mag_deg"] = h
+    out["heading_mag_sigma_deg"] = sig
+    if "heading_deg" in out and "declination_deg" in out:
+        out["heading_deg"] = (h + out["declination_deg"].to_numpy(float)) % 360.0
+    return out
+
+
 def _nan_frame(columns: list[str], n: int) -> pd.DataFrame:
     return pd.DataFrame({c: np.full(n, np.nan) for c in columns})
 
@@ -847,6 +883,9 @@ def estimate_robust(
                 rep.events.append(FaultEvent(DataFault.GATED, a, b, b - a + 1,
                                              float(t_in[a]), "innovation gated"))
         last_result = out.result if (out is not None and not truncated) else None
+        if not filtered and out is not None:
+            frame = _dead_reckon_gaps(frame, data.iloc[s:e].reset_index(drop=True),
+                                      base_cfg.heading_rw_deg_rts)
         pieces.append((s, frame))
         seg_id[s:e] = len(pieces) - 1
         k += 1

@@ -24,6 +24,7 @@ from magheading.robust import (
 from magheading.scenario import load_scenario, simulate
 
 EKF = EstimateOptions(kind=EstimatorKind.EKF)
+DEFAULT = EstimateOptions()  # the anchored filter
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +141,7 @@ def test_covariance_health():
 def test_one_row_per_input_sample_and_fault_column(flight):
     log = F.inject(flight, [("dropout", {"start_s": 100.0, "duration_s": 10.0}),
                             ("duplicate_time", {"count": 3})], np.random.default_rng(5))
-    frame, rep = estimate_robust(log.table(), EKF)
+    frame, rep = estimate_robust(log.table(), DEFAULT)
     assert len(frame) == len(log.data)
     np.testing.assert_array_equal(frame["input_time_s"], log.data["time_s"])
     dups = list(log.faults[-1].rows)
@@ -151,22 +152,21 @@ def test_one_row_per_input_sample_and_fault_column(flight):
 
 @pytest.mark.faults
 def test_fault_suite(flight):
-    rows = F.run_suite(flight, np.random.default_rng(6), EKF)
+    rows = F.run_suite(flight, np.random.default_rng(6), DEFAULT)
     assert len(rows) == len(F.SUITE)
     for r in rows:
         assert r.survived, (r.name, r.message)
         assert r.one_row_per_sample, r.name
         assert r.reported, r.name
         assert r.max_error_after_deg <= r.bound_deg, (r.name, r.max_error_after_deg)
-        if r.name.startswith(("spikes", "duplicate", "combined")):
-            continue  # no restart: the time back inside 2σ is the plain EKF's own consistency
         assert r.recovery_s <= r.recovery_limit_s, (r.name, r.recovery_s)
+        assert r.passed, r.name
 
 
 @pytest.mark.faults
 def test_carrier_step_triggers_divergence_restart(flight):
     log = F.inject_carrier_step(flight, 150.0, [3000.0, -2000.0, 1000.0])
-    frame, rep = estimate_robust(log.table(), EKF)
+    frame, rep = estimate_robust(log.table(), DEFAULT)
     div = [r for r in rep.restarts if r.reason is DataFault.DIVERGENCE]
     assert any(150.0 <= r.time_s <= 175.0 for r in div), rep.lines()
     err = np.abs(F.heading_error_deg(log, frame))
