@@ -209,6 +209,7 @@ def estimate_command(
     lag: bool = typer.Option(False, "--lag", help="Estimate the fluxgate time constant."),
     mag_noise_nT: float = typer.Option(10.0, "--mag-noise-nT", help="Fluxgate white noise, nT."),
     attitude_noise_deg: float = typer.Option(0.05, "--attitude-noise-deg", help="Attitude reference noise, deg."),
+    checkpoint: str = typer.Option(None, "--checkpoint", help="Checkpoint directory: save progress every 60 s of log, resume an interrupted run."),
 ) -> None:
     """Estimate magnetic and true heading, the 12 Poisson coefficients, I and T over a log."""
     import datetime as _dt
@@ -251,7 +252,12 @@ def estimate_command(
                                site=SiteOverride(lat, lon, alt, when), field_model=field_model,
                                anomaly=anomaly, axis_map=axis_map,
                                swing=pd.read_csv(swing) if swing else None)
-        out = estimate(record, opts)
+        if checkpoint:
+            from .checkpoint import estimate_checkpointed
+
+            out = estimate_checkpointed(record, opts, checkpoint, every_s=60.0)
+        else:
+            out = estimate(record, opts)
     except (ValueError, KeyError, OSError) as exc:
         _fail(str(exc))
     path = Path(output)
@@ -409,7 +415,7 @@ def faults_command(
     scenario: str = typer.Option("seed-paper", "--scenario", help="Bundled scenario or .toml."),
     minutes: float = typer.Option(4.0, "--minutes", help="Flight length simulated, minutes."),
     seed: int = typer.Option(11, "--seed", help="Simulation and injection seed."),
-    filter_kind: str = typer.Option("ekf", "--filter", help="Estimator: ekf | anchored | ..."),
+    filter_kind: str = typer.Option("anchored", "--filter", help="Estimator: anchored (default) | ekf | swing | batch."),
 ) -> None:
     """Inject each fault of the suite, run the robust estimator and print the table."""
     import numpy as np
