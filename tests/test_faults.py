@@ -168,10 +168,13 @@ def test_carrier_step_triggers_divergence_restart(flight):
     log = F.inject_carrier_step(flight, 150.0, [3000.0, -2000.0, 1000.0])
     frame, rep = estimate_robust(log.table(), DEFAULT)
     div = [r for r in rep.restarts if r.reason is DataFault.DIVERGENCE]
-    assert any(150.0 <= r.time_s <= 175.0 for r in div), rep.lines()
+    # the anchored filter takes 20 gated samples, then re-anchors and partly absorbs the step,
+    # so the NIS run test (two 10-s windows) fires later than with the plain EKF: within 35 s
+    hit = [r.time_s for r in div if 150.0 <= r.time_s <= 185.0]
+    assert hit, rep.lines()
     err = np.abs(F.heading_error_deg(log, frame))
     t = log.original_time_s
-    assert np.nanmax(err[t > 190.0]) < 3.0
+    assert np.nanmax(err[t > hit[0] + 20.0]) < 3.0
 
 
 @pytest.mark.faults
