@@ -182,8 +182,13 @@ def estimate_checkpointed(
     CheckpointError
         The directory holds a checkpoint of another log or other options, or a damaged one.
     """
-    from .estimation.api import EstimateOptions, EstimateOutput, EstimatorKind, estimate, \
-        estimate_frame
+    from .estimation.api import (
+        EstimateOptions,
+        EstimateOutput,
+        EstimatorKind,
+        estimate,
+        estimate_frame,
+    )
     from .estimation.ekf import FilterKind, FilterState, _anchored_restart, initial_state
     from .estimation.inputs import prepare_inputs
     from .estimation.kalman import MODE_ANCHORED, MODE_EKF, run_sequence
