@@ -656,3 +656,80 @@ def advise_command(
     con.print(table)
     con.print(summary)
     con.print(advice.recommendation.sentence(target_deg))
+
+
+# ---------------------------------------------------------------- calibrate (issue 6: post-flight)
+@app.command("calibrate")
+def calibrate_command(
+    log: str = typer.Argument(..., help="Flight log in any supported format (raw magnetometer)."),
+    export: str = typer.Option(..., "--export", help="ardupilot | px4 | json."),
+    output: str = typer.Option(..., "-o", "--output", help="File to write."),
+    method: str = typer.Option("smoother", "--method", help="smoother (RTS) | batch."),
+    date: str = typer.Option(None, "--date", help="Date YYYY-MM-DD when the log has none."),
+    lat: float = typer.Option(None, "--lat", help="Latitude, deg, when the log has none."),
+    lon: float = typer.Option(None, "--lon", help="Longitude, deg, when the log has none."),
+    alt: float = typer.Option(None, "--alt", help="Height above the ellipsoid, m."),
+    axis_map: str = typer.Option(None, "--axis-map", help="Sensor-to-body axis map."),
+    column_map: str = typer.Option(None, "--column-map", help="TOML column map for a CSV."),
+    compass_index: int = typer.Option(1, "--compass-index", help="ArduPilot compass 1-3."),
+    mag_index: int = typer.Option(0, "--mag-index", help="PX4 CAL_MAGn index 0-3."),
+    min_information: float = typer.Option(100.0, "--min-information", help="Smallest information (x prior) accepted in every direction."),
+    force: bool = typer.Option(False, "--force", help="Export even when the flight is not informative enough."),
+) -> None:
+    """Compass calibration (A, p) from a flight, exported for ArduPilot, PX4 or as JSON."""
+    import datetime as _dt
+
+    from magheading.calibrate import (
+        CalibrationMethod,
+        CalibrationOptions,
+        CalibrationRefused,
+        ExportFormat,
+        calibrate,
+        export_calibration,
+    )
+    from magheading.estimation.inputs import SiteOverride
+    from magheading.io import read_log
+    from magheading.record import RecordError
+
+    try:
+        fmt = ExportFormat(export)
+    except ValueError:
+        _fail(f"--export {export!r}: choose one of {[f.value for f in ExportFormat]}")
+        return
+    try:
+        meth = CalibrationMethod(method)
+    except ValueError:
+        _fail(f"--method {method!r}: choose one of {[m.value for m in CalibrationMethod]}")
+        return
+    try:
+        when = _dt.date.fromisoformat(date) if date else None
+    except ValueError:
+        _fail(f"--date {date!r} is not YYYY-MM-DD")
+        return
+    try:
+        record = read_log(log, column_map=column_map)
+        opts = CalibrationOptions(method=meth, site=SiteOverride(lat, lon, alt, when),
+                                  axis_map=axis_map, min_information=min_information,
+                                  refuse=not force)
+        cal = calibrate(record, opts)
+    except CalibrationRefused as exc:
+        _fail(f"calibration refused: {exc}", code=3)
+        return
+    except (RecordError, ValueError, KeyError, OSError) as exc:
+        _fail(str(exc))
+        return
+    try:
+        path = export_calibration(cal, fmt, output, compass_index=compass_index,
+                                  mag_index=mag_index)
+    except (ValueError, OSError) as exc:
+        _fail(str(exc))
+        return
+    typer.echo(f"{log} -> {path} ({fmt.value}, method {meth.value}, {cal.n_samples} samples)")
+    typer.echo(f"  residual rms of |compensated field| vs model: {cal.residual_rms_nT:.1f} nT")
+    typer.echo(f"  predicted level-flight heading sigma: {cal.heading_sigma_deg:.3f} deg")
+    typer.echo(f"  smallest information (x prior): {cal.eigenvalues[0]:.3g}"
+               + ("" if cal.observable else "  NOT OBSERVABLE (exported with --force)"))
+    for w in cal.weak:
+        typer.echo(f"  weak: {w}")
+    typer.echo(f"  symmetric autopilot matrix drops a {cal.rotation_angle_deg:.3f} deg rotation "
+               f"(level heading offset {cal.heading_offset_deg:+.3f} deg)")
