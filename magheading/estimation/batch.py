@@ -247,7 +247,7 @@ def fit_window(
     walk_rates: np.ndarray | None = None,
     accept_cost_factor: float = 1.5,
 ) -> BatchFit:
-    """Regularized nonlinear least-squares MAP fit (scipy's trust-region solver), multi-start.
+    """Regularized nonlinear least-squares MAP fit (scipy's Levenberg–Marquardt), multi-start.
 
     Parameters
     ----------
@@ -351,7 +351,7 @@ def fit_window(
         v0 = np.concatenate([theta0[free], np.zeros(nk)])
         if hcol >= 0:
             v0[hcol] = wrap_angle(v0[hcol] + off)
-        sol = least_squares(fun, v0, jac=jacf, method="trf", x_scale=scale,
+        sol = least_squares(fun, v0, jac=jacf, method="lm", x_scale=scale,
                             max_nfev=max_iterations * 5, xtol=1e-10, ftol=1e-12, gtol=1e-10)
         th = full(sol.x)
         th[HEADING] = wrap_angle(th[HEADING])

@@ -46,6 +46,9 @@ __all__ = [
     "HeadingFilter",
     "initial_state",
     "run_filter",
+    "anchored_restart",
+    "jacobian_attitude",
+    "smoothed_attitude",
 ]
 
 
@@ -97,6 +100,8 @@ class FilterConfig:
     init_samples: int = 10
     jacobian_attitude_window_s: float = 40.0
     window_knot_spacing_s: float = 5.0
+    steady_tilt_deg: float = 2.0
+    steady_reference_s: float = 30.0
 
     def __post_init__(self) -> None:
         for name in ("heading_sigma0_deg", "inclination_sigma0_deg", "field_sigma0_nT",
@@ -243,6 +248,35 @@ def smoothed_attitude(
     return out
 
 
+def jacobian_attitude(
+    pitch_rad: np.ndarray, roll_rad: np.ndarray, config: FilterConfig, dt_s: float
+) -> np.ndarray:
+    """Attitude inputs of the anchored Jacobian, shape (N, 5).
+
+    Columns: ICI-smoothed pitch and roll (:func:`smoothed_attitude`), a slow reference of them
+    (exponential average with time constant ``steady_reference_s``) and a steady-flight flag (1
+    when both smoothed angles stay within ``steady_tilt_deg`` of the reference).  In steady
+    flight the heading offset is unobservable and the filter is kept from learning it.
+    """
+    sm = smoothed_attitude(pitch_rad, roll_rad, config.jacobian_attitude_samples(dt_s),
+                           np.radians(config.attitude_noise_deg))
+    n = sm.shape[0]
+    out = np.zeros((n, 5))
+    out[:, :2] = sm
+    if n == 0:
+        return out
+    alpha = 1.0 - np.exp(-dt_s / config.steady_reference_s) if dt_s > 0 else 1.0
+    from scipy.signal import lfilter
+
+    for c in range(2):
+        y, _ = lfilter([alpha], [1.0, alpha - 1.0], sm[:, c], zi=[(1.0 - alpha) * sm[0, c]])
+        out[:, 2 + c] = y
+    thr = np.radians(config.steady_tilt_deg)
+    if config.steady_tilt_deg > 0:
+        out[:, 4] = (np.abs(sm[:, 0] - out[:, 2]) < thr) & (np.abs(sm[:, 1] - out[:, 3]) < thr)
+    return out
+
+
 def initial_state(inputs: FilterInputs, config: FilterConfig) -> tuple[np.ndarray, np.ndarray]:
     """Prior mean and covariance at the first sample.
 
@@ -348,6 +382,8 @@ class HeadingFilter:
         self._elapsed = 0.0
         self._att_hist: list[tuple[float, float]] = []
         self._m_att: int | None = None
+        self._ref: np.ndarray | None = None
+        self._dt_ref: float | None = None
         self._gated_run = 0
 
     def step(
@@ -370,12 +406,24 @@ class HeadingFilter:
         self._att_hist.append((float(pitch_rad), float(roll_rad)))
         del self._att_hist[:-m]
         hist = np.array(self._att_hist)
-        att_jac = smoothed_attitude(hist[:, 0], hist[:, 1], m,
-                                    np.radians(self.config.attitude_noise_deg))[-1]
+        sm = smoothed_attitude(hist[:, 0], hist[:, 1], m,
+                               np.radians(self.config.attitude_noise_deg))[-1]
+        if self._ref is None:
+            self._ref = sm.copy()
+        else:
+            dt_ref = self._dt_ref if self._dt_ref else float(dt_s)
+            self._dt_ref = dt_ref
+            alpha = 1.0 - np.exp(-dt_ref / self.config.steady_reference_s) if dt_ref > 0 else 1.0
+            self._ref = alpha * sm + (1.0 - alpha) * self._ref
+        thr = np.radians(self.config.steady_tilt_deg)
+        steady = float(self.config.steady_tilt_deg > 0 and bool(np.all(np.abs(sm - self._ref) < thr)))
+        att_jac = np.array([sm[0], sm[1], self._ref[0], self._ref[1], steady])
         gate = self._gate
         if self._gated_run >= self.config.max_consecutive_gated:
             gate = np.inf
             if st.mode == MODE_ANCHORED:
+                for i in range(3):
+                    st.P[i, i] += self._q[i] * 60.0
                 st.x_lin[:] = st.x
         nis, gated = ekf_step(st.x, st.P, st.x_lin, z, float(pitch_rad), float(roll_rad), att_jac,
                               rates, float(dt_s), inc, self._q, self.config.mag_noise_nT**2,
@@ -405,14 +453,14 @@ class HeadingFilter:
         dt[0] = 0.0
         inc = np.array([b[5] for b in self._buffer])
         att_jac = np.array([b[6] for b in self._buffer])
-        new = _anchored_restart(self.config, self._x0, self._P0, z, pitch, roll, att_jac, rates,
+        new = anchored_restart(self.config, self._x0, self._P0, z, pitch, roll, att_jac, rates,
                                 dt, inc)
         new.n_steps, new.n_gated = st.n_steps, st.n_gated
         self._buffer.clear()
         return new
 
 
-def _anchored_restart(
+def anchored_restart(
     config: FilterConfig,
     x0: np.ndarray,
     P0: np.ndarray,
@@ -489,8 +537,7 @@ def run_filter(inputs: FilterInputs, config: FilterConfig | None = None) -> Filt
     z, pitch, roll = inputs.mag_nT, inputs.pitch_rad, inputs.roll_rad
     rates, dt, inc = inputs.rates_rad_s, inputs.dt_s, inputs.increments
     dt_med = float(np.median(dt[1:])) if N > 1 else 0.0
-    att_jac = smoothed_attitude(pitch, roll, config.jacobian_attitude_samples(dt_med),
-                                np.radians(config.attitude_noise_deg))
+    att_jac = jacobian_attitude(pitch, roll, config, dt_med)
     notes = list(inputs.notes)
     x, P, x_lin = x0.copy(), P0.copy(), x0.copy()
     if config.kind is FilterKind.EKF:
@@ -511,7 +558,7 @@ def run_filter(inputs: FilterInputs, config: FilterConfig | None = None) -> Filt
     if w_end < N - 1:
         dtw = dt[sl].copy()
         dtw[0] = 0.0
-        st = _anchored_restart(config, x0, P0, z[sl], pitch[sl], roll[sl], att_jac[sl],
+        st = anchored_restart(config, x0, P0, z[sl], pitch[sl], roll[sl], att_jac[sl],
                                rates[sl], dtw, inc[sl])
         x, P, x_lin = st.x, st.P, st.x_lin
         rest = slice(w_end + 1, N)
@@ -529,3 +576,7 @@ def run_filter(inputs: FilterInputs, config: FilterConfig | None = None) -> Filt
 def with_kind(config: FilterConfig, kind: FilterKind) -> FilterConfig:
     """Copy of ``config`` with another filter kind."""
     return replace(config, kind=kind)
+
+
+# backwards-compatible private name
+_anchored_restart = anchored_restart

@@ -169,6 +169,46 @@ def _joseph_ws(
 
 
 @jit
+def _project_out_heading_rotation(H: np.ndarray, x: np.ndarray, pitch: float, roll: float) -> None:
+    """Remove from ``H`` the direction that steady flight cannot observe (observability constraint).
+
+    With a constant attitude ``B = R_x(γ) R_y(ϑ)`` a rotation ``δ`` of the heading is absorbed
+    exactly by ``(I + A) → (I + A) B R_z(−δ) Bᵀ``, i.e. the state direction
+    ``N = [δψ = 1, δA = −(I + A) B G Bᵀ]`` with ``G = dR_z/dψ`` at 0.  While the attitude is
+    steady, ``H ← H − (H N)(NᵀN)⁻¹Nᵀ`` so the filter takes no information along ``N``: noise on
+    the attitude reference would otherwise create it (false observability).
+    """
+    n = H.shape[1]
+    ct, st = np.cos(pitch), np.sin(pitch)
+    cg, sg = np.cos(roll), np.sin(roll)
+    # B = R_x(γ) R_y(ϑ)
+    B = np.empty((3, 3))
+    B[0, 0], B[0, 1], B[0, 2] = ct, 0.0, -st
+    B[1, 0], B[1, 1], B[1, 2] = sg * st, cg, sg * ct
+    B[2, 0], B[2, 1], B[2, 2] = cg * st, -sg, cg * ct
+    # Gb = B G Bᵀ with G = [[0, 1, 0], [-1, 0, 0], [0, 0, 0]]:  Gb_ij = B_i0 B_j1 − B_i1 B_j0
+    N = np.zeros(n)
+    N[HEADING] = 1.0
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                soft_ik = (1.0 if i == k else 0.0) + x[3 + 3 * i + k]
+                gkj = B[k, 0] * B[j, 1] - B[k, 1] * B[j, 0]
+                acc += soft_ik * gkj
+            N[3 + 3 * i + j] = -acc
+    nn = 0.0
+    for j in range(n):
+        nn += N[j] * N[j]
+    for i in range(H.shape[0]):
+        hn = 0.0
+        for j in range(n):
+            hn += H[i, j] * N[j]
+        for j in range(n):
+            H[i, j] -= hn * N[j] / nn
+
+
+@jit
 def ekf_step(
     x: np.ndarray,
     P: np.ndarray,
@@ -236,9 +276,11 @@ def _ekf_step_ws(
         Magnetometer, body axes, nT.  Any NaN skips the update (prediction only).
     pitch, roll : float
         Attitude reference, rad (used in the predicted measurement).
-    att_jac : ndarray (2,)
+    att_jac : ndarray (2,) or (5,)
         Pitch and roll at which the anchored Jacobian is evaluated (a smoothed attitude, so the
-        reference's white noise does not create information in unobservable directions).
+        reference's white noise does not create information in unobservable directions);
+        optionally followed by a slow reference pitch, roll and a steady-flight flag (> 0.5:
+        project out the heading-rotation direction, see :func:`_project_out_heading_rotation`).
     rates : ndarray (3,)
         Heading-rate input and pitch, roll rates, rad/s (interval means).
     dt : float
@@ -290,6 +332,9 @@ def _ekf_step_ws(
     elif mode == MODE_COVARIANCE:
         measurement_model(x, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
                           lag_idx, h_lin, H, J)
+    if mode != MODE_EKF and att_jac.shape[0] >= 5 and att_jac[4] > 0.5:
+        _project_out_heading_rotation(H, x_lin if mode == MODE_ANCHORED else x,
+                                      att_jac[2], att_jac[3])
     for i in range(3):
         for j in range(3):
             R[i, j] = extra_R[i, j]
@@ -336,8 +381,9 @@ def run_sequence(
     (N, 3); outputs
     ``out_x``/``out_sigma`` (N, n), ``out_nis`` (N,), ``out_gated`` (N,) bool.
     ``x``, ``P`` and ``x_lin`` end as the final values.  After ``max_consecutive_gated`` gated
-    samples in a row the next update is taken whatever its NIS (and, anchored, the anchor is
-    moved to the current estimate first).
+    samples in a row the next update is taken whatever its NIS (anchored: after adding a minute
+    of random-walk variance to heading, inclination and field and moving the anchor to the
+    current estimate).
     """
     N = z.shape[0]
     n = x.shape[0]
@@ -347,7 +393,12 @@ def run_sequence(
         g = gate
         if run >= max_consecutive_gated:
             g = np.inf
-            if mode == MODE_ANCHORED:  # a persistent disagreement: re-linearize at the estimate
+            if mode == MODE_ANCHORED:
+                # a persistent disagreement: the field changed faster than its random walks
+                # allow (an unmapped anomaly); loosen heading, inclination and field instead of
+                # re-linearizing (which would create false information)
+                for i in range(3):
+                    P[i, i] += q_rate[i] * 60.0
                 for i in range(n):
                     x_lin[i] = x[i]
         nis, gated = _ekf_step_ws(x, P, x_lin, z[k], pitch[k], roll[k], att_jac[k], rates[k],
