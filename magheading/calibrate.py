@@ -83,10 +83,11 @@ class CalibrationOptions:
     ----------
     method : CalibrationMethod
     config : FilterConfig
-        Priors and noise levels (shared with the heading filters).  Default: the filter's
-        defaults with the field modulus held at the model (``fix_field``): the data cannot
-        separate ``T`` from the common scale of ``I + A``, and an exported calibration must
-        restore the model's field magnitude rather than a ``T`` that wandered in the flight.
+        Priors and noise levels (shared with the heading filters).  The field-modulus random
+        walk of the default matters: holding ``T`` at the model (``fix_field``) lowers the
+        magnitude residual but lets an unmapped crustal anomaly bias ``c…h, P, Q, R`` by tens
+        of their σ (measured on simulated compensation boxes); with the walk the errors are
+        consistent with σ and the common scale is limited by the ``T`` prior (300 nT ≈ 0.6 %).
     site, field_model, axis_map
         As for :func:`~.estimation.inputs.prepare_inputs`.
     min_information : float
@@ -99,7 +100,7 @@ class CalibrationOptions:
     """
 
     method: CalibrationMethod = CalibrationMethod.SMOOTHER
-    config: FilterConfig = field(default_factory=lambda: FilterConfig(fix_field=True))
+    config: FilterConfig = field(default_factory=FilterConfig)
     site: SiteOverride = field(default_factory=SiteOverride)
     field_model: str = "auto"
     axis_map: str | None = None
@@ -221,11 +222,17 @@ def _core_path_batch(inputs: FilterInputs, cfg: FilterConfig
     att_jac = smoothed_attitude(inputs.pitch_rad, inputs.roll_rad,
                                 cfg.jacobian_attitude_samples(dt_med),
                                 np.radians(cfg.attitude_noise_deg))
-    # decimation: each kept sample stands for `step` samples (variances scaled accordingly);
-    # constant coefficients, heading = start + integrated rate (the classical batch fit)
+    # decimation: each kept sample stands for `step` samples (variances scaled accordingly).
+    # Heading, inclination and field may wander as random walks on coarse knots (as in the
+    # anchored filter's window fit), so an unmapped anomaly does not bias the coefficients.
+    span = float(tk[-1]) if n > 1 else 0.0
+    spacing = max(cfg.window_knot_spacing_s, span / 15.0)
+    q = cfg.q_rate
+    walk = np.array([q[HEADING], q[INCLINATION], q[FIELD]])
     fit = fit_window(x0, P0, inputs.mag_nT[idx], inputs.pitch_rad[idx], inputs.roll_rad[idx],
                      np.ascontiguousarray(att_jac[idx]), inputs.rates_rad_s[idx], cum[idx],
-                     tk[idx], cfg.mag_noise_nT**2 / step, cfg.att_var / step)
+                     tk[idx], cfg.mag_noise_nT**2 / step, cfg.att_var / step,
+                     knot_spacing_s=spacing, walk_rates=walk)
     off = np.zeros((n, 3))
     for c in range(3):
         off[:, c] = np.interp(np.arange(n), idx, fit.offsets[:, c])
@@ -233,7 +240,7 @@ def _core_path_batch(inputs: FilterInputs, cfg: FilterConfig
     path[:, HEADING] = wrap_angle(fit.theta[HEADING] + cum[:, 0] + off[:, 0])
     path[:, INCLINATION] += cum[:, 1] + off[:, 1]
     path[:, FIELD] += cum[:, 2] + off[:, 2]
-    notes = [f"batch fit over {idx.size} samples (every {step}-th)"]
+    notes = [f"batch fit over {idx.size} samples (every {step}-th), knots every {spacing:.0f} s"]
     return (path, fit.theta[INDUCED].reshape(3, 3), fit.theta[PERMANENT],
             fit.covariance[3:15, 3:15], notes)
 
