@@ -27,6 +27,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..frames import tilt_compensated_heading
+from ._jit import jit
 from .batch import cumulative_offsets, fit_window
 from .inputs import FilterInputs
 from .kalman import (
@@ -176,37 +177,49 @@ class FilterState:
                    int(d["n_gated"]))
 
 
-def _endpoint_weights(m: int) -> np.ndarray:
-    """Weights (newest first) of the end point of a least-squares line through ``m`` samples."""
-    if m == 1:
-        return np.ones(1)
-    j = np.arange(m)
-    return (4.0 * m - 2.0 - 6.0 * j) / (m * (m + 1.0))
+@jit
+def _line_end(y: np.ndarray, end: int, m: int) -> float:
+    """End point of the least-squares line through ``y[end-m+1 : end+1]``."""
+    if m <= 1:
+        return y[end]
+    s1 = m * (m - 1) / 2.0
+    s2 = (m - 1) * m * (2 * m - 1) / 6.0
+    sy = 0.0
+    sxy = 0.0
+    for j in range(m):
+        v = y[end - m + 1 + j]
+        sy += v
+        sxy += j * v
+    slope = (m * sxy - s1 * sy) / (m * s2 - s1 * s1)
+    return (sy - slope * s1) / m + slope * (m - 1)
 
 
-def _endpoint_fits(y: np.ndarray, m: int) -> np.ndarray:
-    """End points of least-squares lines through the last ``m`` samples, for every sample.
+@jit
+def _ici_end(y: np.ndarray, end: int, max_m: int, noise: float) -> float:
+    """Adaptive end-point estimate at ``end`` (intersection of confidence intervals, Γ = 2)."""
+    if noise <= 0.0 or max_m <= 2:
+        return _line_end(y, end, min(max(max_m, 1), end + 1))
+    lo = -np.inf
+    hi = np.inf
+    chosen = y[end]
+    m = 2
+    while m <= max_m:
+        mm = min(m, end + 1)
+        est = _line_end(y, end, mm)
+        sig = noise * np.sqrt((4.0 * mm - 2.0) / (mm * (mm + 1.0)))
+        lo = max(lo, est - 2.0 * sig)
+        hi = min(hi, est + 2.0 * sig)
+        if lo > hi:
+            break
+        chosen = est
+        m *= 2
+    return chosen
 
-    Samples with fewer than ``m`` predecessors use all they have.  Prefix sums make it O(N).
-    """
-    n = y.size
-    out = np.empty(n)
-    k0 = min(m - 1, n)
-    for k in range(k0):
-        out[k] = _endpoint_weights(k + 1) @ y[k::-1]
-    if n >= m:
-        j = np.arange(n, dtype=float)
-        c0 = np.concatenate([[0.0], np.cumsum(y)])
-        c1 = np.concatenate([[0.0], np.cumsum(j * y)])
-        k = np.arange(m - 1, n)
-        sy = c0[k + 1] - c0[k + 1 - m]
-        sjy = c1[k + 1] - c1[k + 1 - m]
-        sxy = sjy - (k - m + 1) * sy
-        s1 = m * (m - 1) / 2.0
-        s2 = (m - 1) * m * (2 * m - 1) / 6.0
-        slope = (m * sxy - s1 * sy) / (m * s2 - s1 * s1) if m > 1 else np.zeros_like(sy)
-        out[m - 1 :] = (sy - slope * s1) / m + slope * (m - 1)
-    return out
+
+@jit
+def _smooth_series(y: np.ndarray, max_m: int, noise: float, out: np.ndarray) -> None:
+    for k in range(y.shape[0]):
+        out[k] = _ici_end(y, k, max_m, noise)
 
 
 def smoothed_attitude(
@@ -220,31 +233,17 @@ def smoothed_attitude(
     long windows while the attitude is steady, short ones in manoeuvres.  Why: the Jacobian
     evaluated at a noisy attitude creates spurious information in the directions that only real
     tilts make observable (level flight) — the errors-in-variables bias of a plug-in Fisher
-    information — and steady flight is exactly where that matters.
+    information — and steady flight is exactly where that matters.  Without ``noise_rad`` the
+    window is fixed at ``samples``.
     """
-    att = np.column_stack([pitch_rad, roll_rad]).astype(float)
-    n = att.shape[0]
-    if noise_rad is None or noise_rad <= 0 or samples <= 2:
-        return np.column_stack([_endpoint_fits(att[:, c], max(samples, 1)) for c in range(2)])
-    ladder = [2]
-    while ladder[-1] * 2 <= samples:
-        ladder.append(ladder[-1] * 2)
-    gamma = 2.0
+    att = np.ascontiguousarray(np.column_stack([pitch_rad, roll_rad]), dtype=float)
     out = np.empty_like(att)
+    noise = -1.0 if noise_rad is None else float(noise_rad)
     for c in range(2):
-        lo = np.full(n, -np.inf)
-        hi = np.full(n, np.inf)
-        alive = np.ones(n, dtype=bool)
-        chosen = att[:, c].copy()
-        for m in ladder:
-            est = _endpoint_fits(att[:, c], m)
-            mm = np.minimum(m, np.arange(1, n + 1))
-            sig = noise_rad * np.sqrt((4.0 * mm - 2.0) / (mm * (mm + 1.0)))
-            lo = np.maximum(lo, est - gamma * sig)
-            hi = np.minimum(hi, est + gamma * sig)
-            alive &= lo <= hi
-            chosen = np.where(alive, est, chosen)
-        out[:, c] = chosen
+        col = np.ascontiguousarray(att[:, c])
+        res = np.empty(col.size)
+        _smooth_series(col, int(samples), noise, res)
+        out[:, c] = res
     return out
 
 
@@ -406,8 +405,9 @@ class HeadingFilter:
         self._att_hist.append((float(pitch_rad), float(roll_rad)))
         del self._att_hist[:-m]
         hist = np.array(self._att_hist)
-        sm = smoothed_attitude(hist[:, 0], hist[:, 1], m,
-                               np.radians(self.config.attitude_noise_deg))[-1]
+        noise = float(np.radians(self.config.attitude_noise_deg))
+        sm = np.array([_ici_end(np.ascontiguousarray(hist[:, c]), hist.shape[0] - 1, m, noise)
+                       for c in range(2)])
         if self._ref is None:
             self._ref = sm.copy()
         else:
