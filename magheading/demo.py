@@ -82,7 +82,9 @@ def main(argv: list[str] | None = None) -> int:
         ax.fill_between(t, -2 * s, 2 * s, alpha=0.3, label="±2σ (filter)")
         ax.plot(t, 2 * np.degrees(bound[:, 0]), "k--", lw=0.8, label="±2·PCRB")
         ax.plot(t, -2 * np.degrees(bound[:, 0]), "k--", lw=0.8)
-        ax.set_ylim(-0.5, 0.5)
+        late = record.time_s >= 300.0
+        lim = max(4 * float(np.median(s[late])), 1.2 * float(np.percentile(np.abs(e[late]), 99)))
+        ax.set_ylim(-lim, lim)
         ax.set_ylabel("heading error, °")
         ax.set_title(f"{kind.value}: magnetic heading error")
         ax.legend(loc="upper right", fontsize=8)
