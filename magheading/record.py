@@ -201,10 +201,14 @@ def validate_frame(df: pd.DataFrame, source: str = "record") -> ValidationReport
         errors.append(
             f"{source}: median field magnitude {med_norm:.4g} nT is implausibly large (units?)"
         )
-    for c in ("pitch_deg", "roll_deg"):
-        v = df[c].to_numpy(float)
-        if np.nanmax(np.abs(v)) <= 2 * np.pi and np.nanstd(v) > 0 and np.nanmax(np.abs(v)) < 1.8:
-            warnings.append(f"{source}: '{c}' never exceeds {np.nanmax(np.abs(v)):.3g}: radians?")
+    # radians written as degrees: a heading that turns by more than 30° yet never leaves ±π
+    if "ins_yaw_deg" in df:
+        yaw = df["ins_yaw_deg"].to_numpy(float)
+        if np.isfinite(yaw).any():
+            span = np.nanmax(yaw) - np.nanmin(yaw)
+            if np.nanmax(np.abs(yaw)) <= np.pi + 1e-9 and span > 0.5:
+                warnings.append(f"{source}: 'ins_yaw_deg' stays within ±π while varying by "
+                                f"{span:.3g}: radians?")
     if "pitch_deg" in df and np.nanmax(np.abs(df["pitch_deg"].to_numpy(float))) > 90.0:
         errors.append(f"{source}: pitch_deg outside [-90, 90]")
     return ValidationReport(n, tuple(errors), tuple(warnings), counts)

@@ -165,6 +165,7 @@ def _run_batch(inputs: FilterInputs, config: FilterConfig) -> pd.DataFrame:
 
     x0, P0 = initial_state(inputs, replace(config, yaw_rate_bias=False, lag=False))
     n = len(inputs)
+    # decimated samples each stand for `step` samples: their noise variance is divided by it
     step = max(1, n // 3000)
     idx = np.arange(0, n, step)
     cum_all, tk_all = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
@@ -174,7 +175,7 @@ def _run_batch(inputs: FilterInputs, config: FilterConfig) -> pd.DataFrame:
                                 np.radians(config.attitude_noise_deg))
     fit = fit_window(x0, P0, inputs.mag_nT[idx], inputs.pitch_rad[idx], inputs.roll_rad[idx],
                      np.ascontiguousarray(att_jac[idx]), inputs.rates_rad_s[idx], cum_all[idx],
-                     tk_all[idx], config.mag_noise_nT**2 * step, config.att_var * step)
+                     tk_all[idx], config.mag_noise_nT**2 / step, config.att_var / step)
     A = fit.theta[INDUCED].reshape(3, 3)
     p = fit.theta[PERMANENT]
     heading = _compensated_heading(inputs, A, p)
