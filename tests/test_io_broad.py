@@ -95,3 +95,128 @@ def test_full_rate_and_bad_options(shared_data, tmp_path):
     junk.write_bytes(b"not hdf5")
     with pytest.raises(RecordError, match="junk.hdf5"):
         read_broad(junk)
+
+
+# ---------------------------------------------------------------- strapdown heading-rate input
+
+
+def test_strapdown_exact_for_constant_rate():
+    from scipy.spatial.transform import Rotation
+
+    from magheading.io.broad import strapdown_attitude
+
+    fs = 200.0
+    t = np.arange(2000) / fs
+    w = np.array([0.7, -1.1, 2.3])  # rad/s, body axes
+    c0 = Rotation.from_euler("ZYX", [0.4, 1.2, -0.5])
+    truth = c0 * Rotation.from_rotvec(t[:, None] * w)
+    valid = np.zeros(len(t), bool)
+    valid[100:] = True  # starts from the reference at sample 100, backwards before it
+    for aiding in (False, True):
+        est = strapdown_attitude(t, np.tile(w, (len(t), 1)), truth, valid, tilt_aiding=aiding)
+        assert np.degrees((truth.inv() * est).magnitude()).max() < 1e-6
+
+
+def _heading_vs_reference(rec):
+    d = rec.data
+    t = rec.time_s
+    psi = np.r_[0.0, np.cumsum(np.radians(d["yaw_rate_dps"].to_numpy()[1:]) * np.diff(t))]
+    ref = np.radians(d["ref_heading_deg"].to_numpy())
+    # Euler heading increments are ill-conditioned at high pitch: compare at |pitch| < 60°
+    ok = np.isfinite(ref) & (np.abs(d["pitch_deg"].to_numpy()) < 60.0)
+    return t, psi, ref, ok
+
+
+def _wrap_deg(x):
+    return (np.degrees(x) + 180.0) % 360.0 - 180.0
+
+
+@pytest.mark.parametrize("key", ["07", "30"])
+def test_integrated_yaw_rate_tracks_reference_over_10_s(shared_data, key):
+    rec = _read(shared_data, key, downsample_hz=50.0)
+    t, psi, ref, ok = _heading_vs_reference(rec)
+    w = int(round(10.0 / np.median(np.diff(t))))
+    s = np.arange(0, len(t) - w, 5)
+    e = s + w
+    g = ok[s] & ok[e]
+    assert g.sum() > 500
+    err = _wrap_deg((psi[e] - psi[s]) - (ref[e] - ref[s]))[g]
+    # measured: max 2.8° (07) and 3.5° (30); p95 1.3° / 2.7°
+    assert np.max(np.abs(err)) < 5.0
+    assert np.percentile(np.abs(err), 95) < 3.5
+
+
+def test_trial_30_heading_no_longer_drifts_by_tens_of_degrees(shared_data):
+    rec = _read(shared_data, "30", downsample_hz=50.0)
+    t, psi, ref, ok = _heading_vs_reference(rec)
+    i0 = int(np.argmax(ok))
+    drift = _wrap_deg(psi - ref - (psi[i0] - ref[i0]))[ok]
+    # measured: 17.5° at most over 175 s (≈ 0.1°/s of MEMS gyro drift), 16.7° at the end;
+    # the Euler-rate input drifted ~150° (next test)
+    assert np.max(np.abs(drift)) < 25.0
+    assert rec.meta["gimbal_lock_rows"] > 0  # trial 30 passes 85° of pitch
+    assert rec.meta["gimbal_lock_spans_s"]
+    assert rec.meta["yaw_rate"].startswith("gyro strapdown")
+
+
+def test_euler_rate_formula_drifts_near_gimbal_lock(shared_data):
+    """The old input (Euler rate at full rate) on trial 30: the failure the reader avoids."""
+    from scipy.spatial.transform import Rotation
+
+    from magheading.io.broad import M_NED_ENU
+    from magheading.io.generic import euler_yaw_rate
+
+    path = shared_data / "broad" / TRIALS["30"]
+    if not path.exists():
+        pytest.skip(f"{path.name} missing")
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        gyr, quat = f["imu_gyr"][()], f["opt_quat"][()]
+        fs = float(f.attrs["sampling_rate"])
+    m_bs = np.diag([1.0, -1.0, -1.0])
+    ok = np.isfinite(quat).all(axis=1)
+    t = np.arange(len(gyr)) / fs
+    c = Rotation.from_matrix(
+        M_NED_ENU @ Rotation.from_quat(quat[ok][:, [1, 2, 3, 0]]).as_matrix() @ m_bs.T
+    )
+    eul = c.as_euler("ZYX")
+    pitch = np.interp(t, t[ok], eul[:, 1])
+    roll = np.interp(t, t[ok], np.unwrap(eul[:, 2]))
+    rate = euler_yaw_rate(gyr @ m_bs.T, pitch, roll)
+    psi = np.cumsum(rate) / fs
+    low = np.abs(eul[:, 1]) < np.radians(60.0)
+    drift = _wrap_deg(psi[ok] - eul[:, 0] - (psi[ok][0] - eul[0, 0]))[low]
+    assert np.max(np.abs(drift)) > 60.0
+
+
+def test_mag_delay_option(shared_data):
+    from scipy.spatial.transform import Rotation
+
+    from magheading.io.broad import MEASURED_MAG_DELAY_S
+
+    def residual(delay):
+        rec = _read(shared_data, "07", mag_delay_s=delay)
+        d = rec.data
+        e = np.radians(d[["ref_heading_deg", "pitch_deg", "roll_deg"]].to_numpy())
+        ok = np.isfinite(e).all(axis=1) & (d["movement"].to_numpy() > 0.5)
+        # field = K · vec(C_bn) + p contains every (I + A) C_bn h + p model
+        x = np.c_[Rotation.from_euler("ZYX", e[ok]).inv().as_matrix().reshape(-1, 9),
+                  np.ones(ok.sum())]
+        y = rec.mag_nT[ok]
+        coef = np.linalg.lstsq(x, y, rcond=None)[0]
+        return float(np.sqrt(np.mean((y - x @ coef) ** 2))), rec
+
+    r0, rec0 = residual(0.0)
+    r1, rec1 = residual(MEASURED_MAG_DELAY_S)
+    r2, _ = residual(2.0 * MEASURED_MAG_DELAY_S)
+    # measured: 2.87 µT, 0.89 µT, 2.9 µT; the minimum of a 2-ms scan is at 15.4 ms
+    assert r1 < 0.5 * r0 and r1 < 0.5 * r2
+    assert rec0.meta["dropped_mag_rows"] == 0 and rec0.meta["mag_delay_s"] == 0.0
+    fs = rec1.meta["sampling_rate_hz"]
+    assert rec1.meta["dropped_mag_rows"] == int(np.ceil(MEASURED_MAG_DELAY_S * fs - 1e-9))
+    assert len(rec1) == len(rec0) - rec1.meta["dropped_mag_rows"]
+    with pytest.raises(RecordError, match="mag_delay_s"):
+        read_broad(shared_data / "broad" / TRIALS["07"], mag_delay_s=float("nan"))
+    with pytest.raises(RecordError, match="gyro_bias"):
+        read_broad(shared_data / "broad" / TRIALS["07"], gyro_bias="mean")
