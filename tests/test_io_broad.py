@@ -141,7 +141,7 @@ def test_integrated_yaw_rate_tracks_reference_over_10_s(shared_data, key):
     g = ok[s] & ok[e]
     assert g.sum() > 500
     err = _wrap_deg((psi[e] - psi[s]) - (ref[e] - ref[s]))[g]
-    # measured: max 2.8° (07) and 3.5° (30); p95 1.3° / 2.7°
+    # measured: max 2.7° (07) and 3.2° (30); p95 1.1° / 2.7°
     assert np.max(np.abs(err)) < 5.0
     assert np.percentile(np.abs(err), 95) < 3.5
 
