@@ -4,15 +4,16 @@ BROAD (Laidig et al., *Data* 6(7), 2021, CC BY 4.0) is a MEMS IMU moved by hand 
 optical motion-capture reference.  It is far from the aircraft fluxgate the default tuning
 describes, so the change filters need their own preparation and noise model:
 
-* **Heading-rate input from the optical yaw.**  The reader's Euler heading rate from the gyro
-  (:mod:`magheading.io.broad`) is exact away from gimbal lock, but trial 30 reaches 88° of pitch
-  and the integrated Euler rate then drifts by ~150° over the trial, while a strapdown
-  integration of the same gyro drifts only ~0.1°/s.  Here the increments of the optical yaw
-  (``ref_heading_deg``, unwrapped and interpolated over marker dropouts) are the heading input,
-  i.e. the optical system plays a navigation-grade INS; the magnetometer still has to find the
-  offset of magnetic north from the optical frame's axis.
+* **Heading-rate input from the optical yaw.**  The reader's ``yaw_rate_dps``
+  (:mod:`magheading.io.broad`) is now a tilt-aided strapdown gyro heading (10-s increments within
+  ~3° of the optical ones, ~0.1°/s drift; the old Euler-rate input drifted ~150° on trial 30,
+  which reaches 88° of pitch).  Here the increments of the optical yaw (``ref_heading_deg``,
+  unwrapped and interpolated over marker dropouts) are still the heading input, i.e. the optical
+  system plays a navigation-grade INS; the magnetometer still has to find the offset of magnetic
+  north from the optical frame's axis.  (With the gyro input instead, trial 36 gives the same
+  declarations and 2.8° heading RMSE, trial 30 two more declarations and 1.1°.)
 * **Magnetometer delay.**  A batch calibration fit on trial 07 at the full 285.7 Hz is best with
-  the magnetometer ~4–5 samples (≈16 ms) behind the optical attitude (residual ~0.9 µT vs
+  the magnetometer ~4–5 samples (≈16 ms; 15.4 ms by the reader's scan) behind the optical attitude (residual ~0.9 µT vs
   ~2.2 µT without shift); the filter's lag state starts at 16 ms.
 * **Noise.**  Static magnetometer noise is ~0.35 µT per axis at 20 Hz, but the calibration
   residual in motion is ~1–2 µT (timing, field gradients of the room): ``mag_noise_nT`` 800 and
