@@ -5,6 +5,8 @@ Each command parses options, calls one library function and prints or writes its
 
 from __future__ import annotations
 
+from typing import Any, NoReturn
+
 import typer
 
 app = typer.Typer(
@@ -14,7 +16,7 @@ app = typer.Typer(
 )
 
 
-def _fail(message: str, code: int = 2) -> None:
+def _fail(message: str, code: int = 2) -> NoReturn:
     """Print an error message to stderr and exit with ``code``."""
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(code)
@@ -148,7 +150,7 @@ def convert_command(
     from magheading.io import read_log
     from magheading.record import RecordError, write_record
 
-    opts = {}
+    opts: dict[str, Any] = {}
     if fluxgate is not None:
         opts["fluxgate"] = fluxgate
     if axis_map is not None:
@@ -248,6 +250,8 @@ def estimate_command(
                                    SiteOverride(lat, lon, alt, when), field_model, anomaly,
                                    axis_map, Path(output))
             return
+        if kind is None:  # only the change filters have no EstimatorKind; they returned above
+            raise RuntimeError(f"--filter {filter_kind!r}: no estimator kind")
         opts = EstimateOptions(kind=kind, config=cfg,
                                site=SiteOverride(lat, lon, alt, when), field_model=field_model,
                                anomaly=anomaly, axis_map=axis_map,
@@ -337,6 +341,8 @@ def observability_command(
             if "true_pitch_deg" in record.data:
                 att = np.radians(record.data[["true_pitch_deg", "true_roll_deg"]].to_numpy(float))
         else:
+            if out.result is None:
+                raise ValueError("the estimate returned no filter states to linearize along")
             states = out.result.x[:, :15]
             source = "estimate"
         _, P0 = initial_state(inp, cfg)

@@ -57,6 +57,8 @@ def main(argv: list[str] | None = None) -> int:
         ev = evaluate(est.frame, record, pcrb_heading_rad=bound[:, 0])
         results[kind.value] = {**ev.as_dict(), "run_time_s": time.perf_counter() - t1}
         est.frame.to_csv(out / f"estimate_{kind.value}.csv", index=False, float_format="%.9g")
+    if bound is None:
+        raise RuntimeError("no estimator ran, so the PCRB was not computed")
 
     header = (f"{'estimator':10s} {'RMSE °':>8s} {'max °':>7s} {'σ °':>7s} {'in 2σ':>6s} "
               f"{'NEES':>7s} {'RMSE/PCRB':>9s} {'true-hdg RMSE °':>15s}")

@@ -28,7 +28,7 @@ Faults
 from __future__ import annotations
 
 import enum
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -326,7 +326,7 @@ def inject(log: Any, specs: Sequence[tuple[FaultKind | str, dict[str, Any]]],
     Span-based faults are placed in the *original* time, so their order does not matter except
     for faults that remove or insert rows (their row lists are kept consistent).
     """
-    funcs = {
+    funcs: dict[FaultKind, Callable[..., FaultyLog]] = {
         FaultKind.DROPOUT: inject_dropout,
         FaultKind.MISSING: inject_missing,
         FaultKind.SATURATION: inject_saturation,

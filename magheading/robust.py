@@ -916,7 +916,7 @@ def estimate_robust(
     used = np.zeros(rep.n_input, bool)
     used[rep.kept_rows] = good
     out_frame["used"] = used
-    labels = [[] for _ in range(rep.n_input)]
+    labels: list[list[str]] = [[] for _ in range(rep.n_input)]
     for ev in rep.events:
         if ev.kind in (DataFault.DIVERGENCE,):
             labels[ev.first_row].append(ev.kind.value)

@@ -736,9 +736,12 @@ class Simulator:
     def _anomaly_samples(self, rng: np.random.Generator) -> np.ndarray:
         scn, traj = self.scenario, self._traj
         assert self._main_dir0 is not None
+        anomaly = scn.spec.anomaly
+        if isinstance(anomaly, NoAnomaly):
+            raise RuntimeError("scenario has no anomaly section: there is no grid to sample")
         grid = _anomaly_grid(scn, self._traj_full, self._main_dir0, rng)
         return np.asarray(grid.sample_ned(traj.lat_deg, traj.lon_deg, traj.alt_m,
-                                          outside=scn.spec.anomaly.outside), dtype=float)
+                                          outside=anomaly.outside), dtype=float)
 
     def _temporal(self, rng: np.random.Generator | None) -> np.ndarray:
         from magheading.field.temporal import temporal_variation_ned

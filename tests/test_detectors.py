@@ -101,7 +101,7 @@ def _stream(world_fixed: bool):
     if world_fixed:  # magnet in the room: fixed in the navigation frame
         from magheading.estimation.disturbance import _c_nb
 
-        extra = np.array([_c_nb(p, a, b).T @ extra_nav for p, a, b in zip(psi, pitch, roll)])
+        extra = np.array([_c_nb(p, a, b).T @ extra_nav for p, a, b in zip(psi, pitch, roll, strict=True)])
     else:  # own-field change: fixed in body axes
         extra = np.tile(extra_nav, (n, 1))
     return _Inputs(H + extra, psi, pitch, roll), inc, tot

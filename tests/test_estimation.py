@@ -6,14 +6,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.stats import chi2
+from synth import synth_flight
 
-from magheading.estimation.ekf import FilterConfig, FilterKind, HeadingFilter, initial_state, run_filter
+from magheading.estimation.ekf import (
+    FilterConfig,
+    FilterKind,
+    HeadingFilter,
+    initial_state,
+    run_filter,
+)
 from magheading.estimation.kalman import joseph_update
 from magheading.estimation.layout import StateLayout
 from magheading.estimation.models import measurement_model
 from magheading.frames import body_field, wrap_angle
-
-from synth import synth_flight
 
 
 def _state(rng: np.random.Generator, layout: StateLayout) -> np.ndarray:

@@ -96,7 +96,7 @@ def test_estimated_jump_matches_truth(change_runs):
     k = events[0].index
     true_jump = np.r_[(A[-1] - A[k - 30]).ravel(), p[-1] - p[k - 30]]
     names = ("a", "b", "c", "d", "e", "f", "g", "h", "k", "P_nT", "Q_nT", "R_nT")
-    z = [(events[0].jump[c] - tj) / events[0].jump_sigma[c] for c, tj in zip(names, true_jump)]
+    z = [(events[0].jump[c] - tj) / events[0].jump_sigma[c] for c, tj in zip(names, true_jump, strict=True)]
     # most coefficient jumps within 3σ (level flight leaves cZ+P-type mixtures weak)
     assert sum(abs(v) < 3.0 for v in z) >= 9, np.round(z, 2)
     doc = json.loads(json.dumps(events_to_json(events, ChangeMethod.SWITCHING)))

@@ -29,7 +29,7 @@ Whiteness
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import xarray as xr
@@ -128,7 +128,8 @@ def average_nis(ds: xr.Dataset, probability: float = 0.95) -> xr.Dataset:
     Returns variables ``nis``, ``lo``, ``hi`` and ``count`` (dims time).
     """
     _check(ds, "nis", "gated")
-    used = np.isfinite(ds["nis"]) & (ds["gated"] == 0)
+    # numpy stubs type ufuncs on DataArrays as ndarray; xarray dispatches and returns a DataArray
+    used = cast(xr.DataArray, np.isfinite(ds["nis"])) & (ds["gated"] == 0)
     count = used.sum("run")
     avg = ds["nis"].where(used).sum("run") / count.where(count > 0)
     lo, hi = chi2_band(3, count.values, probability)
@@ -138,12 +139,12 @@ def average_nis(ds: xr.Dataset, probability: float = 0.95) -> xr.Dataset:
 def share_inside(ds: xr.Dataset, k: float = 2.0) -> xr.DataArray:
     """Share of runs with ``|error| ≤ k·σ`` per time and state (0.9545 expected for k=2)."""
     _check(ds, "error", "sigma")
-    return (np.abs(ds["error"]) <= k * ds["sigma"]).mean("run").rename("share_inside")
+    return (abs(ds["error"]) <= k * ds["sigma"]).mean("run").rename("share_inside")
 
 
 def rmse(ds: xr.Dataset) -> xr.DataArray:
     """Root-mean-square error over runs, dims (time, state)."""
-    return np.sqrt((ds["error"] ** 2).mean("run")).rename("rmse")
+    return cast(xr.DataArray, np.sqrt((ds["error"] ** 2).mean("run"))).rename("rmse")
 
 
 def bias(ds: xr.Dataset) -> xr.DataArray:
@@ -199,10 +200,10 @@ def window_summary(ds: xr.Dataset, after_s: float | None = None,
     e = w["error"]
     s = w["sigma"]
     ne = ((e / s) ** 2).mean(("run", "time"))
-    rm = np.sqrt((e**2).mean(("run", "time")))
+    rm = cast(xr.DataArray, np.sqrt((e**2).mean(("run", "time"))))
     bi = e.mean(("run", "time"))
     ms = s.mean(("run", "time"))
-    sh = (np.abs(e) <= 2 * s).mean(("run", "time"))
+    sh = (abs(e) <= 2 * s).mean(("run", "time"))
     states = {}
     for st in ds["state"].values:
         n_val = float(ne.sel(state=st))
@@ -211,7 +212,7 @@ def window_summary(ds: xr.Dataset, after_s: float | None = None,
                            "nees_inside_band": bool(lo <= n_val <= hi),
                            "share_inside_2sigma": float(sh.sel(state=st))}
     nis = w["nis"].where(np.isfinite(w["nis"]) & (w["gated"] == 0))
-    n_nis = int((np.isfinite(nis).sum("time") > 0).sum())  # runs with at least one NIS
+    n_nis = int((cast(xr.DataArray, np.isfinite(nis)).sum("time") > 0).sum())  # runs with at least one NIS
     nis_lo, nis_hi = chi2_band(3, n_nis, probability)
     out: dict[str, Any] = {
         "after_s": t0,

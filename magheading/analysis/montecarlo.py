@@ -79,7 +79,7 @@ import os
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 import xarray as xr
@@ -99,7 +99,7 @@ __all__ = [
 ]
 
 #: netCDF engine used for every file written here.
-NETCDF_ENGINE = "h5netcdf"
+NETCDF_ENGINE: Final = "h5netcdf"
 #: Lags of the NIS autocorrelation (samples at the full rate).
 WHITENESS_LAGS: tuple[int, ...] = (1, 2, 5, 10, 20, 50)
 

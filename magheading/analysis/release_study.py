@@ -162,9 +162,11 @@ def _one_run(cfg: ReleaseStudyConfig, index: int, keep_figure: bool) -> dict[str
         hours = float(t[-1] - t_start) / 3600.0
         for name in cfg.methods:
             method = ChangeMethod(name)
-            if method is ChangeMethod.KNOWN_TIME and t_change is None:
-                continue
-            known = (t_change,) if method is ChangeMethod.KNOWN_TIME else ()
+            known: tuple[float, ...] = ()
+            if method is ChangeMethod.KNOWN_TIME:
+                if t_change is None:
+                    continue
+                known = (t_change,)
             frame, events = estimate_switching(rec, method, scfg, event_times_s=known,
                                                inputs=inputs, started=started)
             err = _heading_error_rad(frame, rec)

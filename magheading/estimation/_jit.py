@@ -9,14 +9,17 @@ both agree).
 
 from __future__ import annotations
 
+import importlib
 import os
 from collections.abc import Callable
+from types import ModuleType
 from typing import Any
 
+numba: ModuleType | None
 try:  # pragma: no cover - depends on the environment
     if os.environ.get("MAGHEADING_NO_JIT"):
         raise ImportError
-    import numba
+    numba = importlib.import_module("numba")
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
@@ -26,19 +29,20 @@ except ImportError:  # pragma: no cover
 
 def jit(func: Callable[..., Any]) -> Callable[..., Any]:
     """``numba.njit(cache=True, fastmath=False)`` when numba is available, else identity."""
-    if HAVE_NUMBA:
+    if numba is not None:
         return numba.njit(cache=True)(func)
     return func
 
 
 def jit_parallel(func: Callable[..., Any]) -> Callable[..., Any]:
     """Parallel (``prange``) compilation when numba is available, else identity."""
-    if HAVE_NUMBA:
+    if numba is not None:
         return numba.njit(cache=True, parallel=True)(func)
     return func
 
 
-if HAVE_NUMBA:
+prange: Callable[..., Any]
+if numba is not None:
     prange = numba.prange
 else:  # pragma: no cover
     prange = range

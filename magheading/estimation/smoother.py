@@ -495,10 +495,11 @@ def smooth(
         lin = np.asarray(path, float)
         if lin.shape != (N, n):
             raise ValueError(f"path must have shape {(N, n)}, got {lin.shape}")
-    res = None
+    last: SmootherResult | None = None
     for i in range(opt.passes):
-        res = _one_pass(inputs, config, x0, P0, np.ascontiguousarray(lin), *args,
-                        opt.keep_covariance and i == opt.passes - 1)
-        lin = res.x
-    assert res is not None
-    return replace(res, notes=tuple(notes))
+        last = _one_pass(inputs, config, x0, P0, np.ascontiguousarray(lin), *args,
+                         opt.keep_covariance and i == opt.passes - 1)
+        lin = last.x
+    if last is None:  # SmootherOptions already rejects passes < 1
+        raise ValueError(f"SmootherOptions.passes must be >= 1, got {opt.passes}")
+    return replace(last, notes=tuple(notes))

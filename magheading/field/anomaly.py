@@ -173,7 +173,8 @@ def _padded_dataarray(values: NDArray, north: NDArray, east: NDArray, pad: bool)
     xr, xrft, _ = _map_stack()
     da = xr.DataArray(values, dims=("northing", "easting"),
                       coords={"northing": north, "easting": east})
-    pn, pe = _pad_widths(*values.shape, pad)
+    ny, nx = values.shape
+    pn, pe = _pad_widths(ny, nx, pad)
     if pn or pe:
         # constant_values=None: xrft's default 0 makes xarray's edge padding fail.
         da = xrft.pad(da, {"northing": pn, "easting": pe}, mode="edge", constant_values=None)
@@ -191,7 +192,8 @@ def _upward_2d(values: NDArray, north: NDArray, east: NDArray, dz_m: float, pad:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)
         out = hm.upward_continuation(da, dz_m)
-    return _crop(np.asarray(out.values, float), *values.shape, pad)
+    ny, nx = values.shape
+    return _crop(np.asarray(out.values, float), ny, nx, pad)
 
 
 def _vector_from_total(
@@ -219,7 +221,8 @@ def _vector_from_total(
             comps.append(np.asarray(xrft.ifft(hat, true_phase=True, true_amplitude=True).real))
     mean_t = float(np.mean(np.asarray(da.values, float)))
     dc = np.array([float(np.mean(c)) for c in comps])
-    out = np.stack([_crop(c, *total.shape, pad) for c in comps], axis=-1)
+    ny, nx = total.shape
+    out = np.stack([_crop(c, ny, nx, pad) for c in comps], axis=-1)
     # The k = 0 term is not determined by the physics (a dipole's components average to zero
     # over an infinite plane); put the grid's mean ΔT along f, which keeps f·B = ΔT and changes
     # neither declination nor inclination.
@@ -357,7 +360,7 @@ class AnomalyGrid:
         return latlon_from_local(east_m, north_m, self.origin_lat_deg, self.origin_lon_deg)
 
     def _replace(self, **changes: Any) -> AnomalyGrid:
-        kw = dict(
+        kw: dict[str, Any] = dict(
             east_m=self.east_m, north_m=self.north_m, total_nT=self.total_nT, alt_m=self.alt_m,
             origin_lat_deg=self.origin_lat_deg, origin_lon_deg=self.origin_lon_deg,
             vector_ned_nT=self.vector_ned_nT, name=self.name,

@@ -286,6 +286,10 @@ def _read_netcdf(p: Path, kw: dict) -> AnomalyGrid:
         vec = ds["vector_ned_nT"].transpose("north_m", "east_m", "component").values \
             if "vector_ned_nT" in ds else None
         tot = ds["total_nT"].transpose("north_m", "east_m")
+        if alt is None:
+            raise AnomalyMapError(f"{p}: no altitude in the file; pass alt_m=")
+        if lat0 is None or lon0 is None:
+            raise AnomalyMapError(f"{p}: origin attributes missing")
         try:
             return AnomalyGrid(
                 east_m=tot["east_m"].values, north_m=tot["north_m"].values, total_nT=tot.values,
@@ -365,18 +369,21 @@ def _write_geotiff(grid: AnomalyGrid, p: Path) -> None:
 def _read_raster(p: Path, kw: dict) -> AnomalyGrid:
     try:
         import rioxarray
+        import xarray as xr
     except ImportError as exc:  # pragma: no cover
         raise AnomalyMapError(f"{p}: reading rasters needs rioxarray (extra 'maps')") from exc
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             da = rioxarray.open_rasterio(p)
-            da = da.load()
+            if not isinstance(da, list):
+                da = da.load()
     except Exception as exc:  # rasterio raises its own error types
         raise AnomalyMapError(
             f"{p}: cannot read as a raster ({type(exc).__name__}: {exc})"
         ) from exc
-    if isinstance(da, list) or "band" not in da.dims:
+    # several subdatasets come back as a list or a Dataset: only single rasters are supported
+    if not isinstance(da, xr.DataArray) or "band" not in da.dims:
         raise AnomalyMapError(f"{p}: unsupported raster layout")
     attrs = dict(da.attrs)
     alt, lat0, lon0, name = _meta(p, kw, attrs)
@@ -387,6 +394,8 @@ def _read_raster(p: Path, kw: dict) -> AnomalyGrid:
         vec = np.moveaxis(da.values[1:4], 0, -1) if nb >= 4 else None
         if lat0 is None or lon0 is None:
             raise AnomalyMapError(f"{p}: origin tags missing")
+        if alt is None:
+            raise AnomalyMapError(f"{p}: no altitude in the file; pass alt_m=")
         vals = da.values[0]
         stack = vals[..., None] if vec is None else np.concatenate([vals[..., None], vec], -1)
         stack, x = _increasing(stack, x, 1, "x", p)
