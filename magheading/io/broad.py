@@ -135,7 +135,7 @@ def _load(path: Path) -> dict[str, Any]:
             import scipy.io as sio
 
             m = sio.loadmat(path)
-            data = {k: np.asarray(m[k]) for k in m if not k.startswith("__")}
+            data: dict[str, Any] = {k: np.asarray(m[k]) for k in m if not k.startswith("__")}
             if "sampling_rate" in data:
                 data["sampling_rate"] = float(np.asarray(data["sampling_rate"]).ravel()[0])
             if "movement" in data:
