@@ -1,81 +1,20 @@
 """ArduPilot DataFlash reader on small logs written here.
 
-pymavlink has a DataFlash *reader* only, so :class:`DataFlashWriter` below builds a minimal valid
-binary log: every message is ``0xA3 0x95 <type>`` followed by the fields packed little-endian
-with :mod:`struct`; message type 128 (``FMT``, fixed 89 bytes, format ``BBnNZ``) defines the
-others.  Format characters follow the DataFlash convention (``c`` = int16 × 0.01, ``C`` =
-uint16 × 0.01, ``e`` = int32 × 0.01, ``L`` = int32 × 1e-7, ``N`` = char[16], ``n`` = char[4]).
+pymavlink has a DataFlash *reader* only; the logs are built with the small struct-based
+writer in ``tests/dataflash_writer.py`` (message layout and format characters described there).
 """
 
 from __future__ import annotations
 
-import struct
 from pathlib import Path
 
 import numpy as np
 import pytest
+from dataflash_writer import DataFlashWriter
 
 from magheading.frames import body_field
 from magheading.io.ardupilot import read_ardupilot
 from magheading.record import RecordError
-
-_STRUCT = {
-    "B": "B",
-    "b": "b",
-    "h": "h",
-    "H": "H",
-    "i": "i",
-    "I": "I",
-    "f": "f",
-    "d": "d",
-    "Q": "Q",
-    "q": "q",
-    "c": "h",
-    "C": "H",
-    "e": "i",
-    "E": "I",
-    "L": "i",
-    "n": "4s",
-    "N": "16s",
-    "Z": "64s",
-}
-_SCALE = {"c": 100.0, "C": 100.0, "e": 100.0, "E": 100.0, "L": 1e7}
-
-
-class DataFlashWriter:
-    """Append DataFlash messages to a byte buffer (test helper)."""
-
-    def __init__(self) -> None:
-        self.buf = bytearray()
-        self.formats: dict[str, tuple[int, str, list[str]]] = {}
-        self._next_type = 129
-
-    def define(self, name: str, fmt: str, columns: str) -> None:
-        typ = self._next_type
-        self._next_type += 1
-        length = 3 + struct.calcsize("<" + "".join(_STRUCT[c] for c in fmt))
-        self.formats[name] = (typ, fmt, columns.split(","))
-        body = struct.pack(
-            "<BB4s16s64s", typ, length, name.encode(), fmt.encode(), columns.encode()
-        )
-        self.buf += bytes([0xA3, 0x95, 0x80]) + body
-
-    def write(self, name: str, **values: float) -> None:
-        typ, fmt, cols = self.formats[name]
-        packed = []
-        for c, col in zip(fmt, cols, strict=True):
-            v = values.get(col, 0)
-            if c in "nNZ":
-                packed.append(str(v).encode() if v else b"")
-            elif c in _SCALE:
-                packed.append(int(round(float(v) * _SCALE[c])))
-            elif c in "fd":
-                packed.append(float(v))
-            else:
-                packed.append(int(round(float(v))))
-        self.buf += bytes([0xA3, 0x95, typ]) + struct.pack(
-            "<" + "".join(_STRUCT[c] for c in fmt), *packed
-        )
 
 
 def _truth(t: np.ndarray):
