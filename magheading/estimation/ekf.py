@@ -424,7 +424,7 @@ class HeadingFilter:
             if st.mode == MODE_ANCHORED:
                 for i in range(3):
                     st.P[i, i] += self._q[i] * 60.0
-                st.x_lin[:] = st.x
+                st.x_lin[:3] = st.x[:3]
         nis, gated = ekf_step(st.x, st.P, st.x_lin, z, float(pitch_rad), float(roll_rad), att_jac,
                               rates, float(dt_s), inc, self._q, self.config.mag_noise_nT**2,
                               self._att, self._extra, self.layout.bias_index,

@@ -382,8 +382,8 @@ def run_sequence(
     ``out_x``/``out_sigma`` (N, n), ``out_nis`` (N,), ``out_gated`` (N,) bool.
     ``x``, ``P`` and ``x_lin`` end as the final values.  After ``max_consecutive_gated`` gated
     samples in a row the next update is taken whatever its NIS (anchored: after adding a minute
-    of random-walk variance to heading, inclination and field and moving the anchor to the
-    current estimate).
+    of random-walk variance to heading, inclination and field and moving their anchor — not the
+    coefficients' — to the current estimate).
     """
     N = z.shape[0]
     n = x.shape[0]
@@ -399,7 +399,9 @@ def run_sequence(
                 # re-linearizing (which would create false information)
                 for i in range(3):
                     P[i, i] += q_rate[i] * 60.0
-                for i in range(n):
+                # move the anchor of the walk states only: the unobservable directions depend
+                # on the coefficients, whose anchor must stay put
+                for i in range(3):
                     x_lin[i] = x[i]
         nis, gated = _ekf_step_ws(x, P, x_lin, z[k], pitch[k], roll[k], att_jac[k], rates[k],
                                   dt[k], increments[k], q_rate, mag_var, att_var, extra_R,
