@@ -280,6 +280,27 @@ def campaign_simulator(spec: CampaignSpec) -> Any:
     return sim
 
 
+_PRIORS: dict[tuple[Any, ...], tuple[np.ndarray, Any]] = {}
+
+
+def _cached_prior(spec: CampaignSpec, record: Any) -> Any:
+    """Field-model prior along the campaign's track, computed once per process.
+
+    Reused only when the run's track equals the cached one exactly (positions and time stamps).
+    """
+    from magheading.estimation.inputs import prepare_inputs
+
+    key = (str(spec.scenario), spec.minutes)
+    track = record.data[["lat_deg", "lon_deg", "alt_m", "time_s"]].to_numpy(float)
+    hit = _PRIORS.get(key)
+    if hit is not None and hit[0].shape == track.shape and np.array_equal(hit[0], track):
+        return hit[1]
+    prior = prepare_inputs(record).prior
+    _PRIORS.clear()
+    _PRIORS[key] = (track, prior)
+    return prior
+
+
 def run_one(spec: CampaignSpec, index: int) -> xr.Dataset:
     """Simulate and filter run ``index`` of a campaign.
 
@@ -305,7 +326,7 @@ def run_one(spec: CampaignSpec, index: int) -> xr.Dataset:
     seed = run_seed(spec.master_seed(), index)
     record, sim = campaign_simulator(spec).simulate_with_truth(seed)
     cfg = spec.filter_config()
-    inputs = prepare_inputs(record)
+    inputs = prepare_inputs(record, prior=_cached_prior(spec, record))
     res = run_filter(inputs, cfg)
     truth = _truth_matrix(record)
     est = res.x[:, :N_CORE]

@@ -155,6 +155,7 @@ def prepare_inputs(
     field_model: str = "auto",
     anomaly: object | None = None,
     axis_map: str | None = None,
+    prior: FieldPrior | None = None,
 ) -> FilterInputs:
     """Turn a canonical record into filter inputs.
 
@@ -169,6 +170,8 @@ def prepare_inputs(
     """
     site = site or SiteOverride()
     df = record.data
+    if prior is not None and len(prior.total_nT) != len(record):
+        raise ValueError(f"prior has {len(prior.total_nT)} samples, the record {len(record)}")
     t = record.time_s
     n = len(t)
     dt = np.zeros(n)
@@ -227,7 +230,8 @@ def prepare_inputs(
     if alt is None:
         alt = np.zeros(n)
         notes.append("no altitude: 0 m above the ellipsoid assumed")
-    prior = field_prior(lat, lon, alt, _record_date(record, site), field_model, anomaly)
+    if prior is None:
+        prior = field_prior(lat, lon, alt, _record_date(record, site), field_model, anomaly)
     inc = np.zeros((n, 3))
     inc[1:, 0] = -wrap_angle(np.diff(prior.declination_rad))
     inc[1:, 1] = np.diff(prior.inclination_rad)
