@@ -50,8 +50,6 @@ def test_attach_detected_within_3_s(trial36):
     assert not np.any(times < T_ATTACH_S - 3.0), times  # nothing in the static start
 
 
-@pytest.mark.xfail(strict=True, reason="issue 4 open: first rotation after the static start and "
-                   "the magnet's removal phase (90-100 s) trigger extra declarations")
 def test_detach_detected_and_no_extra_declarations(trial36):
     times = np.array(trial36.event_times_s)
     assert np.any(np.abs(times - T_DETACH_S) <= 3.0), times
@@ -59,7 +57,6 @@ def test_detach_detected_and_no_extra_declarations(trial36):
     assert near.all(), times
 
 
-@pytest.mark.xfail(strict=True, reason="issue 4 open: trial 30 still gets own-field declarations")
 def test_room_magnet_declares_no_own_field_change(shared_data):
     res = run_broad_trial(_path(shared_data, TRIAL_30))
     assert res.events == [], res.event_times_s

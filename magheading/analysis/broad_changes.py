@@ -56,8 +56,10 @@ def broad_switching_config(kind: FilterKind = FilterKind.EKF) -> SwitchingConfig
         lag=True, lag_prior_s=0.016, lag_sigma0_s=0.01)
     dist = DisturbanceConfig(window_s=3.0, n_sigma=3.0, field_sigma_nT=1500.0,
                              inclination_sigma_deg=2.0, min_rotation_deg=30.0, ratio=1.5)
-    return SwitchingConfig(filter=fc, jump_permanent_sigma_nT=5000.0, rearm_s=10.0,
-                           disturbance_config=dist)
+    return SwitchingConfig(filter=fc, jump_permanent_sigma_nT=5000.0, rearm_s=3.0,
+                           disturbance_config=dist, rate_noise_s=0.004, confirm_s=1.5,
+                           body_spread_max=0.6, body_nav_ratio=0.6, confirm_rotation_deg=45.0,
+                           rearm_sigma_fraction=0.1)
 
 
 def prepare_broad(record: Any) -> Any:

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ..frames import wrap_angle
 from ._jit import jit
 from .ekf import FilterConfig, FilterResult, run_filter, smoothed_attitude
 from .inputs import FilterInputs, SiteOverride, prepare_inputs
@@ -52,6 +53,8 @@ __all__ = [
     "StartedFilter",
     "start_filter",
     "jump_covariance",
+    "body_rate",
+    "motion_noise_var",
     "run_switching",
     "estimate_switching",
     "events_path",
@@ -110,6 +113,36 @@ class SwitchingConfig:
         flagged) when the residuals of the window are world-fixed rather than body-fixed.
     disturbance_config : DisturbanceConfig | None
         Tuning of the monitor (None: its defaults, set for aircraft fluxgates).
+    rate_noise_s : float
+        Timing jitter between magnetometer and attitude, s: the motion-dependent variance
+        ``(rate_noise_s · |ω| · |z|)²`` is added to every axis of R in both channels
+        (:func:`motion_noise_var`).  0 (default): R as the filter configuration gives it.
+    confirm_s : float
+        Persistence test, s.  When > 0, a crossing of ``threshold`` only opens a confirmation
+        window: for ``confirm_s`` the nominal channel predicts without updates (its innovation
+        is then the residual of the pre-change coefficients) while the changed channel keeps
+        filtering.  At the end the change is declared if the probability is still above the
+        threshold and the window's residuals are a body-fixed offset (see ``body_*``);
+        otherwise the samples are flagged as disturbed and the filter goes on with the nominal
+        channel.  The declaration time is the end of the window (the jump is measured from the
+        onset).  0 (default): declare at the crossing.
+    body_spread_max : float
+        Confirmation: the spread (norm of the per-axis std) of the body-axes residuals must not
+        exceed this multiple of the norm of their mean.
+    body_drift_max : float
+        Confirmation: the difference of the mean residual of the window's second and first
+        halves must not exceed this multiple of the norm of the mean (a step, not a ramp).
+    body_nav_ratio : float
+        Confirmation, when the attitude swept at least ``confirm_rotation_deg`` in the window:
+        the body-axes spread must not exceed this multiple of the navigation-frame spread (an
+        own-field offset is fixed in body axes and swings in the navigation frame).
+    confirm_rotation_deg : float
+        Sweep needed for the ``body_nav_ratio`` test.
+    rearm_sigma_fraction : float
+        Excitation-based re-arm: after a declaration the filter is armed again only when every
+        permanent coefficient's σ has fallen below this fraction of its jump σ (the new
+        coefficients are identified); until then no change probability accumulates.
+        ``inf`` (default): re-arm after ``rearm_s`` only.
     """
 
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -126,6 +159,13 @@ class SwitchingConfig:
     rearm_s: float = 5.0
     disturbance: bool = True
     disturbance_config: Any = None
+    rate_noise_s: float = 0.0
+    confirm_s: float = 0.0
+    body_spread_max: float = math.inf
+    body_drift_max: float = math.inf
+    body_nav_ratio: float = math.inf
+    confirm_rotation_deg: float = 45.0
+    rearm_sigma_fraction: float = math.inf
 
     def __post_init__(self) -> None:
         if not self.hazard_per_s > 0:
@@ -138,6 +178,57 @@ class SwitchingConfig:
                 raise ValueError(f"SwitchingConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.settle_s < 0 or self.rearm_s < 0:
             raise ValueError("SwitchingConfig.settle_s and rearm_s must be >= 0")
+        for name in ("rate_noise_s", "confirm_s", "confirm_rotation_deg"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"SwitchingConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("body_spread_max", "body_drift_max", "body_nav_ratio",
+                     "rearm_sigma_fraction"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SwitchingConfig.{name} must be > 0, got {getattr(self, name)}")
+
+
+def body_rate(inputs: FilterInputs) -> np.ndarray:
+    """Magnitude of the body angular rate over each interval, rad/s (N,).
+
+    The attitude ``(ψ, ϑ, γ)`` is rebuilt from pitch, roll and the integrated heading
+    increments (the unknown heading offset does not change relative rotations) and the rate is
+    the angle of ``C_k C_{k−1}ᵀ`` over ``Δt`` — well defined through gimbal lock, where the
+    Euler rates are not.  Sample 0 and intervals with ``Δt ≤ 0`` or missing attitude give 0.
+    """
+    from scipy.spatial.transform import Rotation
+
+    dt = inputs.dt_s
+    psi = np.cumsum(np.where(np.isfinite(inputs.rates_rad_s[:, 0]), inputs.rates_rad_s[:, 0],
+                             0.0) * dt)
+    ang = np.column_stack([psi, inputs.pitch_rad, inputs.roll_rad])
+    ok = np.all(np.isfinite(ang), axis=1)
+    out = np.zeros(len(dt))
+    if ok.sum() < 2:
+        return out
+    rot = Rotation.from_euler("ZYX", np.where(ok[:, None], ang, 0.0))
+    rel = rot[1:] * rot[:-1].inv()
+    w = np.zeros(len(dt))
+    valid = ok[1:] & ok[:-1] & (dt[1:] > 0)
+    w[1:] = np.where(valid, rel.magnitude() / np.where(dt[1:] > 0, dt[1:], 1.0), 0.0)
+    out[:] = w
+    return out
+
+
+def motion_noise_var(inputs: FilterInputs, rate_noise_s: float) -> np.ndarray:
+    """Per-sample extra measurement variance ``(k |ω| |z|)²``, nT² (N,).
+
+    A timing error ``δt`` between magnetometer and attitude leaves a residual
+    ``δt (ω × B)`` of size up to ``δt |ω| |B|``; with ``k = rate_noise_s`` the jitter's σ this
+    is added to every axis of R.  ``|ω|`` is the larger of the two intervals around the sample
+    (:func:`body_rate`), so a sample at the edge of a fast turn is covered too.
+    """
+    N = len(inputs)
+    if rate_noise_s <= 0 or N == 0:
+        return np.zeros(N)
+    w = body_rate(inputs)
+    w = np.maximum(w, np.r_[w[1:], 0.0])
+    b = np.linalg.norm(np.nan_to_num(inputs.mag_nT), axis=1)
+    return (rate_noise_s * w * b) ** 2
 
 
 def jump_covariance(layout: StateLayout, config: SwitchingConfig) -> np.ndarray:
@@ -344,15 +435,21 @@ class Channel:
         self.x_lin[:] = self.x
 
     def step(self, inputs: FilterInputs, att_jac: np.ndarray, k: int,
-             skip_update: bool = False, gate: float | None = None) -> tuple[float, bool, float]:
-        """Advance over sample ``k``; returns ``(nis, gated, loglik)``."""
+             skip_update: bool = False, gate: float | None = None,
+             extra_var: float = 0.0) -> tuple[float, bool, float]:
+        """Advance over sample ``k``; returns ``(nis, gated, loglik)``.
+
+        ``extra_var`` (nT²) is added to every axis of the measurement noise of this sample.
+        """
         g = self._gate if gate is None else gate
         if self._run >= self.config.max_consecutive_gated:
             g = np.inf
         nis, gated, ll = channel_step(
             self.x, self.P, self.x_lin, inputs.mag_nT[k], inputs.pitch_rad[k],
             inputs.roll_rad[k], att_jac[k], inputs.rates_rad_s[k], inputs.dt_s[k],
-            inputs.increments[k], *self._args, g, self.mode, skip_update, self.nu, self.H,
+            inputs.increments[k], self._args[0], self._args[1], self._args[2],
+            self._args[3] + extra_var * np.eye(3) if extra_var > 0 else self._args[3],
+            self._args[4], self._args[5], g, self.mode, skip_update, self.nu, self.H,
             self.S, self.PHt)
         if gated and np.isfinite(nis):
             self._run += 1
@@ -460,6 +557,7 @@ def build_events(
     detections: list[tuple[int, float]],
     settle_s: float,
     method: ChangeMethod,
+    onsets: list[int] | None = None,
 ) -> list[ChangeEvent]:
     """Events from detection indices: jump = estimate ``settle_s`` later − estimate before.
 
@@ -470,7 +568,7 @@ def build_events(
     N = len(t)
     events = []
     for j, (k, prob) in enumerate(detections):
-        before = max(k - 1, 0)
+        before = max((k if onsets is None else min(onsets[j], k)) - 1, 0)
         nxt = detections[j + 1][0] - 1 if j + 1 < len(detections) else N - 1
         after = int(min(np.searchsorted(t, t[k] + settle_s, side="left"), nxt, N - 1))
         after = max(after, k)
@@ -535,6 +633,12 @@ def run_switching(
     t = inputs.time_s
     last_det = -np.inf
     known = _known_indices(inputs, sf.start, tuple(event_times_s))
+    xvar = motion_noise_var(inputs, cfg.rate_noise_s)
+    qj_diag = np.diag(Qj)
+    converged = True
+    pending: int | None = None  # onset index of a change awaiting confirmation
+    buf: list[tuple[np.ndarray, np.ndarray]] = []
+    onsets: list[int] = []
     for k in range(sf.start, N):
         if k in known:
             ch0.P += Qj
@@ -542,9 +646,17 @@ def run_switching(
             ch1.assign(ch0)
             log_mu0, log_mu1 = 0.0, -np.inf
             detections.append((k, 1.0))
+            onsets.append(k)
             last_det = t[k]
+            pending = None
             if monitor is not None:
                 monitor.rearm(k)
+        if not converged:
+            converged = _coefficients_converged(ch0.P, qj_diag, cfg.rearm_sigma_fraction)
+            if not converged:
+                ch1.assign(ch0)
+                log_mu0, log_mu1 = 0.0, -np.inf
+        armed = converged and t[k] - last_det >= cfg.rearm_s
         dt = inputs.dt_s[k]
         pi = -math.expm1(-cfg.hazard_per_s * dt) if dt > 0 else 0.0
         # prediction of the structure probabilities (absorbing change structure)
@@ -563,8 +675,18 @@ def run_switching(
             ch1.P[:] = P1
             ch1.x_lin[:] = ch0.x_lin
         skip = monitor.check(k, ch0.x) if monitor is not None else False
-        nis0, g0, l0 = ch0.step(inputs, sf.att_jac, k, skip)
-        _, _, l1 = ch1.step(inputs, sf.att_jac, k, skip)
+        if pending is None:
+            nis0, g0, l0 = ch0.step(inputs, sf.att_jac, k, skip, extra_var=xvar[k])
+        else:
+            # confirmation window: the nominal channel only predicts (its innovation is the
+            # residual of the pre-change coefficients); its likelihood comes from a copy
+            probe = ch0.copy()
+            nis0, g0, l0 = probe.step(inputs, sf.att_jac, k, skip, extra_var=xvar[k])
+            if np.isfinite(l0):
+                buf.append((probe.nu.copy(), np.array([ch0.x[HEADING], inputs.pitch_rad[k],
+                                                       inputs.roll_rad[k]])))
+            ch0.step(inputs, sf.att_jac, k, True)
+        _, _, l1 = ch1.step(inputs, sf.att_jac, k, skip, extra_var=xvar[k])
         out["nis"][k] = nis0
         out["gated"][k] = g0
         out["disturbed"][k] = skip
@@ -576,24 +698,51 @@ def run_switching(
         log_mu0, log_mu1 = a0 - norm, a1 - norm
         mu1 = math.exp(log_mu1)
         out["prob"][k] = mu1
-        if mu1 > cfg.threshold and monitor is not None and monitor.world_fixed():
+        declare = False
+        if pending is not None:
+            if t[k] - t[pending] >= cfg.confirm_s:
+                body_fixed = _body_fixed(buf, cfg.body_spread_max, cfg.body_drift_max,
+                                         cfg.body_nav_ratio, cfg.confirm_rotation_deg)
+                if mu1 > cfg.threshold and body_fixed:
+                    declare = True
+                else:
+                    # the disagreement did not persist as a body-fixed jump: no own-field change
+                    if not body_fixed:
+                        out["disturbed"][pending:k + 1] = True
+                    ch1.assign(ch0)
+                    log_mu0, log_mu1 = 0.0, -np.inf
+                    pending = None
+                    buf = []
+                    if monitor is not None:
+                        monitor.rearm(k)
+        elif mu1 > cfg.threshold and armed and cfg.confirm_s > 0:
+            pending = k
+            buf = []
+        elif mu1 > cfg.threshold and monitor is not None and monitor.world_fixed():
             # an external source explains the disagreement: no change of the own field
             ch1.assign(ch0)
             log_mu0, log_mu1 = 0.0, -np.inf
             out["disturbed"][k] = True
-            _store(out, k, ch0.x, ch0.P)
-        elif mu1 > cfg.threshold and t[k] - last_det >= cfg.rearm_s:
+        elif mu1 > cfg.threshold and armed:
+            declare = True
+        if declare:
             # collapse on the changed structure and re-arm
             detections.append((k, mu1))
+            onsets.append(k if pending is None else pending)
+            pending = None
+            buf = []
             last_det = t[k]
             ch0.assign(ch1)
             ch0.reanchor()
             ch1.assign(ch0)
             log_mu0, log_mu1 = 0.0, -np.inf
+            converged = not math.isfinite(cfg.rearm_sigma_fraction)
             if monitor is not None:
                 monitor.rearm(k)
             _store(out, k, ch0.x, ch0.P)
             out["structure"][k] = 1
+        elif log_mu1 == -np.inf:
+            _store(out, k, ch0.x, ch0.P)
         else:
             xm, Pm = mix_pair(ch0.x, ch0.P, 1.0 - mu1, ch1.x, ch1.P, mu1)
             _store(out, k, xm, Pm)
@@ -602,11 +751,43 @@ def run_switching(
             progress(k / N)
     _mark_settling(out["structure"], t, [d[0] for d in detections], cfg.settle_s)
     events = build_events(inputs, out["x"], out["sigma"], detections, cfg.settle_s,
-                          ChangeMethod.SWITCHING)
+                          ChangeMethod.SWITCHING, onsets)
     if progress is not None:
         progress(1.0)
     return ChangeRun(lay, out["x"], out["sigma"], out["nis"], out["gated"], out["warmup"],
                      out["prob"], out["structure"], out["disturbed"], events)
+
+
+def _coefficients_converged(P: np.ndarray, qj_diag: np.ndarray, fraction: float) -> bool:
+    """True when every permanent coefficient has ``σ_i / σ_jump,i < fraction``."""
+    if not math.isfinite(fraction):
+        return True
+    r = np.diag(P)[PERMANENT] / qj_diag[PERMANENT]
+    return bool(math.sqrt(float(np.max(r))) < fraction)
+
+
+def _body_fixed(buf: list[tuple[np.ndarray, np.ndarray]], spread_max: float,
+                drift_max: float, nav_ratio: float, min_rotation_deg: float) -> bool:
+    """Is the window of pre-change residuals a constant offset in body axes?"""
+    from .disturbance import _c_nb
+
+    if not math.isfinite(spread_max):
+        return True
+    if len(buf) < 3:
+        return False
+    rb = np.array([b[0] for b in buf])
+    at = np.array([b[1] for b in buf])
+    rn = np.array([_c_nb(a[0], a[1], a[2]) @ r for r, a in zip(rb, at, strict=True)])
+    mb = np.linalg.norm(rb.mean(axis=0))
+    h = len(rb) // 2
+    drift = float(np.linalg.norm(rb[h:].mean(axis=0) - rb[:h].mean(axis=0)))
+    sb = float(np.linalg.norm(rb.std(axis=0)))
+    sn = float(np.linalg.norm(rn.std(axis=0)))
+    sweep = float(np.degrees(np.max(np.abs(wrap_angle(at - at[-1])), axis=0)).max())
+    ok = bool(sb <= spread_max * mb and drift <= drift_max * mb)
+    if sweep >= min_rotation_deg:
+        ok = ok and bool(sb <= nav_ratio * sn)
+    return ok
 
 
 def _mark_settling(structure: np.ndarray, t: np.ndarray, idx: list[int], settle_s: float) -> None:
