@@ -11,10 +11,10 @@ pitch/roll as attitude, optical yaw increments as heading input, 16 ms magnetome
 initial lag state, lab-sized noise and priors).  The heading is compared with the optical yaw up
 to one constant offset fitted on the first 20 s.
 
-Status (issue 4): the attach on 36 is detected within 0.3 s; the detach phase and the first
-rotation after the static start still produce extra declarations, and trial 30 (and the
-undisturbed trial 07) get declarations too: the filter's Gaussian likelihood is not yet robust
-to the lab's motion-dependent model error.  See tests/test_broad_changes.py (xfail markers).
+Status (issue 4): with the motion-dependent noise, the body-fixed confirmation window and the
+excitation-based re-arm of the BROAD tuning, trial 36 declares the attach (38.4 s) and the
+detach (100.1 s) and nothing else, and trial 30 declares no own-field change (the room magnet's
+samples are flagged as disturbed).  See tests/test_broad_changes.py.
 
 Run:  .venv/bin/python examples/broad_magnet.py [../shared/data/broad]
 """

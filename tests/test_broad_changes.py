@@ -17,6 +17,7 @@ T_ATTACH_S = 36.6
 T_DETACH_S = 98.5
 TRIAL_36 = "36_disturbed_attached_magnet_5cm.hdf5"
 TRIAL_30 = "30_disturbed_stationary_magnet_C.hdf5"
+TRIAL_07 = "07_undisturbed_fast_rotation_B.hdf5"
 
 
 def _path(shared_data, name):
@@ -59,4 +60,9 @@ def test_detach_detected_and_no_extra_declarations(trial36):
 
 def test_room_magnet_declares_no_own_field_change(shared_data):
     res = run_broad_trial(_path(shared_data, TRIAL_30))
+    assert res.events == [], res.event_times_s
+
+
+def test_undisturbed_fast_trial_declares_nothing(shared_data):
+    res = run_broad_trial(_path(shared_data, TRIAL_07))
     assert res.events == [], res.event_times_s

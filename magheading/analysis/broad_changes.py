@@ -21,9 +21,18 @@ describes, so the change filters need their own preparation and noise model:
 * **Priors.**  The lab field (≈44 µT, inclination ≈69°, from the first static seconds) is not
   the main-field model's (≈50 µT at Berlin): wide T and I priors.
 
-Known limitation (measured, see the issue 4 report): the first rotation after a static start
-re-converges the coefficients that the static start could not see, and with a Gaussian
-likelihood that transient, and the room magnet of trial 30, still trigger declarations.
+* **Change logic.**  Three additions of :class:`SwitchingConfig` (all off by default, on here):
+  motion-dependent noise ``rate_noise_s`` = 4 ms (R += (k|ω||z|)², the residual of timing
+  jitter grows with the angular rate: 1–2 µT in fast motion vs 0.35 µT at rest); a 1.5-s
+  confirmation window in which the pre-change residual must be a body-fixed offset (spread ≤
+  0.6 of its mean; when the attitude swept ≥ 45°, body spread ≤ 0.6 of the navigation-frame
+  spread), else the samples are flagged as an external disturbance; and re-arming after a
+  declaration only once the permanent coefficients are identified (σ < 0.1 of the jump σ).
+
+Measured (20 Hz): trial 36 declares at 38.4 s (attach ~36.6 s) and 100.1 s (detach ~98.5 s)
+and nothing else; trials 30 (room magnet, 96 samples flagged as disturbed) and 07 declare
+nothing.  The gyro heading input gives the same declarations.  Trial 01 (slow, undisturbed)
+still declares twice (≈50 and ≈159 s).
 """
 
 from __future__ import annotations
