@@ -11,7 +11,7 @@ import numpy as np
 
 from ._jit import jit, jit_parallel, prange
 from .layout import HEADING
-from .models import measurement_model, predict_state
+from .models import measurement_model, predict_state, wrap_pi
 
 __all__ = ["joseph_update", "ekf_step", "run_sequence", "run_many"]
 
@@ -154,15 +154,15 @@ def _joseph_ws(
             for l in range(m):
                 acc -= Kt[l, i] * (S[l, k] - 0.5 * (R[l, k] + R[k, l]))
                 acc2 += Kt[l, i] * R[l, k]
-            A1Ht_t[k, i] = acc
+            # store A1Hᵀ − K R: the two terms of P' that multiply Kᵀ
+            A1Ht_t[k, i] = acc - acc2
             KR_t[k, i] = acc2
     # lower triangle, mirrored (the Joseph product is symmetric; this also symmetrizes)
     for i in range(n):
         for j in range(i + 1):
             acc = P[i, j]
             for k in range(m):
-                acc += (-Kt[k, i] * HP[k, j] - A1Ht_t[k, i] * Kt[k, j]
-                        + KR_t[k, i] * Kt[k, j])
+                acc -= Kt[k, i] * HP[k, j] + A1Ht_t[k, i] * Kt[k, j]
             P[i, j] = acc
             P[j, i] = acc
     return nis, False
@@ -345,7 +345,7 @@ def _ekf_step_ws(
     for i in range(3):
         nu[i] = z[i] - h[i]
     nis, gated = _joseph_ws(x, P, nu, H, R, gate, mode != MODE_COVARIANCE, wj)
-    x[HEADING] = np.arctan2(np.sin(x[HEADING]), np.cos(x[HEADING]))
+    x[HEADING] = wrap_pi(x[HEADING])
     return nis, gated
 
 

@@ -185,6 +185,19 @@ def measurement_model(
 
 
 @jit
+def wrap_pi(a: float) -> float:
+    """Wrap an angle to (−π, π] (scalar, cheap for angles within a few turns)."""
+    two_pi = 2.0 * np.pi
+    if not np.isfinite(a):
+        return a
+    while a > np.pi:
+        a -= two_pi
+    while a <= -np.pi:
+        a += two_pi
+    return a
+
+
+@jit
 def predict_state(
     x: np.ndarray,
     P: np.ndarray,
@@ -215,4 +228,4 @@ def predict_state(
     for i in range(n):
         P[i, i] += q_rate[i] * dt
     # keep the heading wrapped to (-pi, pi]
-    x[HEADING] = np.arctan2(np.sin(x[HEADING]), np.cos(x[HEADING]))
+    x[HEADING] = wrap_pi(x[HEADING])
