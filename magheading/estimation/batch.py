@@ -23,72 +23,6 @@ __all__ = ["BatchFit", "fit_window", "cumulative_offsets"]
 
 
 @jit
-def normal_equations(
-    theta: np.ndarray,
-    z: np.ndarray,
-    pitch: np.ndarray,
-    roll: np.ndarray,
-    att_jac: np.ndarray,
-    rates: np.ndarray,
-    cum: np.ndarray,
-    tk: np.ndarray,
-    mag_var: float,
-    att_var: np.ndarray,
-    bias_idx: int,
-    lag_idx: int,
-) -> tuple[np.ndarray, np.ndarray, float, int]:
-    """Information matrix, gradient and cost of the window residuals at ``theta``.
-
-    ``cum`` (N, 3): cumulative known heading/inclination/field offsets from the window start;
-    ``tk`` (N,): time since the window start (for the rate-bias column); ``att_jac`` (N, 2):
-    smoothed attitude for the Jacobian (the residuals use ``pitch``, ``roll``).  Samples with a NaN
-    measurement are skipped.  Returns ``(Λ, g, cost, n_used)`` with ``Λ = Σ HᵀR⁻¹H``,
-    ``g = Σ HᵀR⁻¹(z − h)``, ``cost = Σ (z − h)ᵀR⁻¹(z − h)``.
-    """
-    n = theta.shape[0]
-    lam = np.zeros((n, n))
-    g = np.zeros(n)
-    cost = 0.0
-    used = 0
-    h = np.zeros(3)
-    H = np.zeros((3, n))
-    J = np.zeros((3, 2))
-    H2 = np.zeros((3, n))
-    J2 = np.zeros((3, 2))
-    xk = theta.copy()
-    for k in range(z.shape[0]):
-        if not (np.isfinite(z[k, 0]) and np.isfinite(z[k, 1]) and np.isfinite(z[k, 2])):
-            continue
-        for i in range(n):
-            xk[i] = theta[i]
-        xk[HEADING] += cum[k, 0]
-        if bias_idx >= 0:
-            xk[HEADING] -= theta[bias_idx] * tk[k]
-        xk[INCLINATION] += cum[k, 1]
-        xk[FIELD] += cum[k, 2]
-        measurement_model(xk, att_jac[k, 0], att_jac[k, 1], rates[k, 0], rates[k, 1],
-                          rates[k, 2], bias_idx, lag_idx, h, H, J)
-        measurement_model(xk, pitch[k], roll[k], rates[k, 0], rates[k, 1], rates[k, 2],
-                          bias_idx, lag_idx, h, H2, J2)
-        if bias_idx >= 0:
-            for i in range(3):
-                H[i, bias_idx] -= tk[k] * H[i, HEADING]
-        R = np.zeros((3, 3))
-        for i in range(3):
-            R[i, i] += mag_var
-            for j in range(3):
-                R[i, j] += J[i, 0] * J[j, 0] * att_var[0] + J[i, 1] * J[j, 1] * att_var[1]
-        W = np.linalg.inv(R)
-        e = z[k] - h
-        WH = W @ H
-        lam += H.T @ WH
-        g += WH.T @ e
-        cost += e @ (W @ e)
-        used += 1
-    return lam, g, cost, used
-
-
-@jit
 def whitened_residuals(
     theta: np.ndarray,
     z: np.ndarray,
@@ -107,7 +41,10 @@ def whitened_residuals(
 ) -> None:
     """Whitened residuals ``L⁻¹(z − h)`` (3N,) and their Jacobian ``−L⁻¹H`` (3N, n), in place.
 
-    Same model as :func:`normal_equations` (``R = L Lᵀ``); rows of NaN samples are zero.
+    ``cum`` (N, 3): known heading/inclination/field offsets from the window start; ``tk`` (N,):
+    time since the window start (for the rate-bias column); the residual uses the attitude
+    ``pitch``, ``roll``, the Jacobian and ``R = L Lᵀ`` the smoothed ``att_jac`` (N, 2).  Rows of
+    samples with a NaN measurement are zero.
     """
     n = theta.shape[0]
     h = np.zeros(3)
@@ -256,7 +193,7 @@ def fit_window(
     P0 : ndarray (n, n)
         Prior covariance; states with zero prior variance are held fixed.
     z, pitch, roll, att_jac, rates, cum, tk
-        Window data (see :func:`normal_equations`).
+        Window data (see :func:`whitened_residuals`).
     heading_offsets_rad : ndarray | None
         Start points of the heading relative to ``theta0`` (default: 0, ±15°, ±30°, ±45°, ±60°),
         a guard against the local minima of the heading.
