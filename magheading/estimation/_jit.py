@@ -34,6 +34,13 @@ def jit(func: Callable[..., Any]) -> Callable[..., Any]:
     return func
 
 
+def jit_inline(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Like :func:`jit`, inlined into compiled callers (small helpers of the inner loop)."""
+    if numba is not None:
+        return numba.njit(cache=True, inline="always")(func)
+    return func
+
+
 def jit_parallel(func: Callable[..., Any]) -> Callable[..., Any]:
     """Parallel (``prange``) compilation when numba is available, else identity."""
     if numba is not None:

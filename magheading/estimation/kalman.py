@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import jit, jit_parallel, prange
+from ._jit import jit, jit_inline, jit_parallel, prange
 from .layout import HEADING
 from .models import measurement_model, predict_state, wrap_pi
 
@@ -208,6 +208,55 @@ def _project_out_heading_rotation(H: np.ndarray, x: np.ndarray, pitch: float, ro
             H[i, j] -= hn * N[j] / nn
 
 
+@jit_inline
+def linearize(
+    x: np.ndarray,
+    x_lin: np.ndarray,
+    pitch: float,
+    roll: float,
+    att_jac: np.ndarray,
+    rates: np.ndarray,
+    mag_var: float,
+    att_var: np.ndarray,
+    extra_R: np.ndarray,
+    bias_idx: int,
+    lag_idx: int,
+    mode: int,
+    h: np.ndarray,
+    H: np.ndarray,
+    J: np.ndarray,
+    R: np.ndarray,
+    h_lin: np.ndarray,
+) -> None:
+    """Predicted measurement ``h`` (at ``x``), Jacobian ``H`` and noise ``R`` of one update.
+
+    ``H`` is taken at ``x`` (``MODE_EKF``), at the anchor ``x_lin`` with the current heading
+    and the smoothed attitude ``att_jac`` (``MODE_ANCHORED``; sets ``x_lin``'s heading), or at
+    ``x`` with the smoothed attitude (``MODE_COVARIANCE``); in steady flight the unobservable
+    heading-rotation direction is projected out (``att_jac`` of 5 entries).  ``R`` is
+    ``extra_R`` + fluxgate variance + attitude noise mapped through ``∂h/∂(ϑ, γ)``.
+    ``h_lin`` (3,) is scratch.
+    """
+    measurement_model(x, pitch, roll, rates[0], rates[1], rates[2], bias_idx, lag_idx, h, H, J)
+    if mode == MODE_ANCHORED:
+        x_lin[HEADING] = x[HEADING]
+        measurement_model(x_lin, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
+                          lag_idx, h_lin, H, J)
+    elif mode == MODE_COVARIANCE:
+        measurement_model(x, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
+                          lag_idx, h_lin, H, J)
+    if mode != MODE_EKF and att_jac.shape[0] >= 5 and att_jac[4] > 0.5:
+        _project_out_heading_rotation(H, x_lin if mode == MODE_ANCHORED else x,
+                                      att_jac[2], att_jac[3])
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = extra_R[i, j]
+    for i in range(3):
+        R[i, i] += mag_var
+        for j in range(3):
+            R[i, j] += J[i, 0] * J[j, 0] * att_var[0] + J[i, 1] * J[j, 1] * att_var[1]
+
+
 @jit
 def ekf_step(
     x: np.ndarray,
@@ -324,24 +373,8 @@ def _ekf_step_ws(
     h = ws[:, n + 5]
     nu = ws[:, n + 6]
     h_lin = ws[:, n + 7]
-    measurement_model(x, pitch, roll, rates[0], rates[1], rates[2], bias_idx, lag_idx, h, H, J)
-    if mode == MODE_ANCHORED:
-        x_lin[HEADING] = x[HEADING]
-        measurement_model(x_lin, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
-                          lag_idx, h_lin, H, J)
-    elif mode == MODE_COVARIANCE:
-        measurement_model(x, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
-                          lag_idx, h_lin, H, J)
-    if mode != MODE_EKF and att_jac.shape[0] >= 5 and att_jac[4] > 0.5:
-        _project_out_heading_rotation(H, x_lin if mode == MODE_ANCHORED else x,
-                                      att_jac[2], att_jac[3])
-    for i in range(3):
-        for j in range(3):
-            R[i, j] = extra_R[i, j]
-    for i in range(3):
-        R[i, i] += mag_var
-        for j in range(3):
-            R[i, j] += J[i, 0] * J[j, 0] * att_var[0] + J[i, 1] * J[j, 1] * att_var[1]
+    linearize(x, x_lin, pitch, roll, att_jac, rates, mag_var, att_var, extra_R, bias_idx,
+              lag_idx, mode, h, H, J, R, h_lin)
     for i in range(3):
         nu[i] = z[i] - h[i]
     nis, gated = _joseph_ws(x, P, nu, H, R, gate, mode != MODE_COVARIANCE, wj)

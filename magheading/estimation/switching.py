@@ -40,9 +40,9 @@ from ..frames import wrap_angle
 from ._jit import jit
 from .ekf import FilterConfig, FilterResult, run_filter, smoothed_attitude
 from .inputs import FilterInputs, SiteOverride, prepare_inputs
-from .kalman import MODE_ANCHORED, MODE_COVARIANCE, ekf_step, joseph_update
+from .kalman import MODE_COVARIANCE, ekf_step, joseph_update, linearize
 from .layout import HEADING, INDUCED, PERMANENT, StateLayout
-from .models import measurement_model
+from .models import wrap_pi
 
 __all__ = [
     "ChangeMethod",
@@ -335,8 +335,7 @@ def channel_step(
     """Predict + update of one channel, returning also the log-likelihood of the measurement.
 
     The prediction is :func:`~.kalman.ekf_step` with no measurement; the update builds
-    ``h, H, R`` with :func:`~.models.measurement_model` the way ``ekf_step`` does (Jacobian at
-    the estimate or at the anchor, attitude noise mapped into R) and calls
+    ``h, H, R`` with :func:`~.kalman.linearize` (the same routine as ``ekf_step``) and calls
     :func:`~.kalman.joseph_update`.  ``nu_out`` (3,), ``H_out`` (3, n), ``S_out`` (3, 3) and
     ``PHt_out`` (n, 3) receive the innovation, Jacobian, innovation covariance and ``P⁻Hᵀ``
     (prior to the update; the gain of the update is ``P⁻Hᵀ S⁻¹``).
@@ -358,17 +357,9 @@ def channel_step(
     h = np.zeros(3)
     H = np.zeros((3, n))
     J = np.zeros((3, 2))
-    measurement_model(x, pitch, roll, rates[0], rates[1], rates[2], bias_idx, lag_idx, h, H, J)
-    if mode == MODE_ANCHORED:
-        x_lin[HEADING] = x[HEADING]
-        h_lin = np.zeros(3)
-        measurement_model(x_lin, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
-                          lag_idx, h_lin, H, J)
-    R = extra_R.copy()
-    for i in range(3):
-        R[i, i] += mag_var
-        for j in range(3):
-            R[i, j] += J[i, 0] * J[j, 0] * att_var[0] + J[i, 1] * J[j, 1] * att_var[1]
+    R = np.zeros((3, 3))
+    linearize(x, x_lin, pitch, roll, att_jac, rates, mag_var, att_var, extra_R, bias_idx,
+              lag_idx, mode, h, H, J, R, np.zeros(3))
     nu = z - h
     PHt = P @ H.T
     S = H @ PHt + R
@@ -384,7 +375,7 @@ def channel_step(
         nis_ll = nu @ np.linalg.solve(S_out, nu)
         loglik = -0.5 * (nis_ll + logdet + 3.0 * 1.8378770664093453)
     nis, gated = joseph_update(x, P, nu, H, R, gate, mode != MODE_COVARIANCE)
-    x[HEADING] = np.arctan2(np.sin(x[HEADING]), np.cos(x[HEADING]))
+    x[HEADING] = wrap_pi(x[HEADING])
     return nis, gated, loglik
 
 
