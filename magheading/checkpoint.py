@@ -131,25 +131,6 @@ def read_checkpoint(checkpoint_dir: str | Path) -> CheckpointInfo:
                           bool(st.get("complete", False)))
 
 
-def _summary(opt: Any, inputs: Any, frame: pd.DataFrame, notes: list[str]) -> dict[str, Any]:
-    last = frame.iloc[-1]
-    out: dict[str, Any] = {
-        "estimator": opt.kind.value,
-        "samples": int(len(frame)),
-        "duration_s": float(inputs.time_s[-1] - inputs.time_s[0]),
-        "gated": int(frame["gated"].sum()),
-        "field_model": inputs.prior.model,
-        "final_heading_mag_deg": float(last["heading_mag_deg"]),
-        "final_heading_mag_sigma_deg": float(last["heading_mag_sigma_deg"]),
-        "final_inclination_deg": float(last["inclination_deg"]),
-        "final_field_nT": float(last["field_nT"]),
-        "notes": notes,
-    }
-    if "nis" in frame and np.isfinite(frame["nis"]).any():
-        out["mean_nis"] = float(np.nanmean(frame["nis"][~frame["gated"]]))
-    return out
-
-
 def estimate_checkpointed(
     record: FlightRecord,
     options: Any = None,
@@ -188,8 +169,9 @@ def estimate_checkpointed(
         EstimatorKind,
         estimate,
         estimate_frame,
+        estimate_summary,
     )
-    from .estimation.ekf import FilterKind, FilterState, _anchored_restart, initial_state
+    from .estimation.ekf import FilterKind, FilterState, anchored_restart, initial_state
     from .estimation.inputs import prepare_inputs
     from .estimation.kalman import MODE_ANCHORED, MODE_EKF, run_sequence
     from .robust import _slice_inputs, jacobian_attitude
@@ -269,8 +251,8 @@ def estimate_checkpointed(
                 sl = slice(0, w_end + 1)
                 dtw = dt[sl].copy()
                 dtw[0] = 0.0
-                fs = _anchored_restart(cfg, x0, P0, z[sl], pitch[sl], roll[sl], att[sl],
-                                       rates[sl], dtw, inc[sl])
+                fs = anchored_restart(cfg, x0, P0, z[sl], pitch[sl], roll[sl], att[sl],
+                                      rates[sl], dtw, inc[sl])
                 x, P, x_lin, mode = fs.x, fs.P, fs.x_lin, MODE_ANCHORED
             # the segment kernel call ends at the start window's end, as in the batch run
             stop = w_end + 1 if (mode == MODE_EKF and k <= w_end) else N
@@ -302,7 +284,7 @@ def estimate_checkpointed(
     frame = pd.concat([_read_part(d / p) for p in state["parts"]], ignore_index=True)
     if len(frame) != N:
         raise CheckpointError(f"{d}: parts hold {len(frame)} rows for a log of {N}")
-    summary = _summary(opt, inputs, frame, notes)
+    summary = estimate_summary(opt, inputs, frame, notes)
     summary["checkpoint"] = {"directory": str(d), "resumed_from_row": resumed_from,
                              "parts": len(state["parts"])}
     return EstimateOutput(frame, summary, inputs, None)

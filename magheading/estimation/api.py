@@ -29,6 +29,7 @@ __all__ = [
     "EstimateOutput",
     "estimate",
     "estimate_frame",
+    "estimate_summary",
     "OUTPUT_COLUMNS",
 ]
 
@@ -269,9 +270,17 @@ def estimate(record: FlightRecord, options: EstimateOptions | None = None) -> Es
         frame = _run_swing(inputs, opt.config, swing)
     else:  # pragma: no cover
         raise ValueError(f"unknown estimator {opt.kind}")
+    notes = list(inputs.notes) + (list(result.notes) if result else [])
+    return EstimateOutput(frame, estimate_summary(opt, inputs, frame, notes), inputs, result)
+
+
+def estimate_summary(
+    options: EstimateOptions, inputs: FilterInputs, frame: pd.DataFrame, notes: list[str]
+) -> dict[str, Any]:
+    """Summary of an estimate table: counts, final values, mean NIS of the accepted updates."""
     last = frame.iloc[-1]
     summary: dict[str, Any] = {
-        "estimator": opt.kind.value,
+        "estimator": options.kind.value,
         "samples": int(len(frame)),
         "duration_s": float(inputs.time_s[-1] - inputs.time_s[0]),
         "gated": int(frame["gated"].sum()),
@@ -280,8 +289,8 @@ def estimate(record: FlightRecord, options: EstimateOptions | None = None) -> Es
         "final_heading_mag_sigma_deg": float(last["heading_mag_sigma_deg"]),
         "final_inclination_deg": float(last["inclination_deg"]),
         "final_field_nT": float(last["field_nT"]),
-        "notes": list(inputs.notes) + (list(result.notes) if result else []),
+        "notes": notes,
     }
     if "nis" in frame and np.isfinite(frame["nis"]).any():
         summary["mean_nis"] = float(np.nanmean(frame["nis"][~frame["gated"]]))
-    return EstimateOutput(frame, summary, inputs, result)
+    return summary

@@ -576,7 +576,3 @@ def run_filter(inputs: FilterInputs, config: FilterConfig | None = None) -> Filt
 def with_kind(config: FilterConfig, kind: FilterKind) -> FilterConfig:
     """Copy of ``config`` with another filter kind."""
     return replace(config, kind=kind)
-
-
-# backwards-compatible private name
-_anchored_restart = anchored_restart
