@@ -209,30 +209,15 @@ def _core_path_smoother(inputs: FilterInputs, cfg: FilterConfig
 
 def _core_path_batch(inputs: FilterInputs, cfg: FilterConfig
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str]]:
-    from .estimation.batch import cumulative_offsets, fit_window
-    from .estimation.ekf import initial_state, smoothed_attitude
+    from .estimation.api import fit_whole_flight
 
-    cfg = replace(cfg, yaw_rate_bias=False, lag=False)
-    x0, P0 = initial_state(inputs, cfg)
     n = len(inputs)
-    step = max(1, n // 2000)
-    idx = np.arange(0, n, step)
-    cum, tk = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
-    dt_med = float(np.median(inputs.dt_s[1:])) if n > 1 else 0.0
-    att_jac = smoothed_attitude(inputs.pitch_rad, inputs.roll_rad,
-                                cfg.jacobian_attitude_samples(dt_med),
-                                np.radians(cfg.attitude_noise_deg))
-    # decimation: each kept sample stands for `step` samples (variances scaled accordingly).
-    # Heading, inclination and field may wander as random walks on coarse knots (as in the
-    # anchored filter's window fit), so an unmapped anomaly does not bias the coefficients.
-    span = float(tk[-1]) if n > 1 else 0.0
+    span = float(np.cumsum(np.r_[0.0, inputs.dt_s[1:]])[-1]) if n > 1 else 0.0  # = tk[-1]
+    # heading, inclination and field wander as random walks on coarse knots (as in the anchored
+    # filter's window fit), so an unmapped anomaly does not bias the coefficients
     spacing = max(cfg.window_knot_spacing_s, span / 15.0)
-    q = cfg.q_rate
-    walk = np.array([q[HEADING], q[INCLINATION], q[FIELD]])
-    fit = fit_window(x0, P0, inputs.mag_nT[idx], inputs.pitch_rad[idx], inputs.roll_rad[idx],
-                     np.ascontiguousarray(att_jac[idx]), inputs.rates_rad_s[idx], cum[idx],
-                     tk[idx], cfg.mag_noise_nT**2 / step, cfg.att_var / step,
-                     knot_spacing_s=spacing, walk_rates=walk)
+    ff = fit_whole_flight(inputs, cfg, max_samples=2000, knot_spacing_s=spacing)
+    fit, idx, cum, step = ff.fit, ff.index, ff.cum, ff.step
     off = np.zeros((n, 3))
     for c in range(3):
         off[:, c] = np.interp(np.arange(n), idx, fit.offsets[:, c])

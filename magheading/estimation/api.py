@@ -159,24 +159,61 @@ def _compensated_heading(inputs: FilterInputs, A: np.ndarray, p: np.ndarray) -> 
     return tilt_compensated_heading(corrected, inputs.pitch_rad, inputs.roll_rad)
 
 
-def _run_batch(inputs: FilterInputs, config: FilterConfig) -> pd.DataFrame:
-    """Batch full 3×3 + hard-iron fit over the whole log, applied as fixed coefficients."""
+@dataclass(frozen=True)
+class FlightFit:
+    """A batch fit over a whole flight (:func:`fit_whole_flight`).
+
+    ``fit`` is the :class:`~.batch.BatchFit` over the samples ``index`` (every ``step``-th);
+    ``cum`` (N, 3) and ``tk`` (N,) are the known offsets and times of all samples.
+    """
+
+    fit: Any
+    index: np.ndarray
+    cum: np.ndarray
+    tk: np.ndarray
+    step: int
+
+
+def fit_whole_flight(
+    inputs: FilterInputs,
+    config: FilterConfig,
+    max_samples: int,
+    knot_spacing_s: float | None = None,
+) -> FlightFit:
+    """Regularized batch fit of the static problem over a whole flight (full 3×3 + hard iron).
+
+    At most ``max_samples`` evenly decimated samples are used; each stands for ``step``
+    samples, so its noise variances are divided by ``step``.  With ``knot_spacing_s`` heading,
+    inclination and field may wander as random walks on knots that far apart (intensities from
+    ``config``), as in the anchored filter's window fit.
+    """
     from .batch import cumulative_offsets, fit_window
     from .ekf import initial_state, smoothed_attitude
 
-    x0, P0 = initial_state(inputs, replace(config, yaw_rate_bias=False, lag=False))
+    cfg = replace(config, yaw_rate_bias=False, lag=False)
+    x0, P0 = initial_state(inputs, cfg)
     n = len(inputs)
-    # decimated samples each stand for `step` samples: their noise variance is divided by it
-    step = max(1, n // 3000)
+    step = max(1, n // max_samples)
     idx = np.arange(0, n, step)
-    cum_all, tk_all = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
+    cum, tk = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
     dt_med = float(np.median(inputs.dt_s[1:])) if n > 1 else 0.0
     att_jac = smoothed_attitude(inputs.pitch_rad, inputs.roll_rad,
-                                config.jacobian_attitude_samples(dt_med),
-                                np.radians(config.attitude_noise_deg))
+                                cfg.jacobian_attitude_samples(dt_med),
+                                np.radians(cfg.attitude_noise_deg))
+    walk = None
+    if knot_spacing_s is not None:
+        q = cfg.q_rate
+        walk = np.array([q[HEADING], q[INCLINATION], q[FIELD]])
     fit = fit_window(x0, P0, inputs.mag_nT[idx], inputs.pitch_rad[idx], inputs.roll_rad[idx],
-                     np.ascontiguousarray(att_jac[idx]), inputs.rates_rad_s[idx], cum_all[idx],
-                     tk_all[idx], config.mag_noise_nT**2 / step, config.att_var / step)
+                     np.ascontiguousarray(att_jac[idx]), inputs.rates_rad_s[idx], cum[idx],
+                     tk[idx], cfg.mag_noise_nT**2 / step, cfg.att_var / step,
+                     knot_spacing_s=knot_spacing_s, walk_rates=walk)
+    return FlightFit(fit, idx, cum, tk, step)
+
+
+def _run_batch(inputs: FilterInputs, config: FilterConfig) -> pd.DataFrame:
+    """Batch full 3×3 + hard-iron fit over the whole log, applied as fixed coefficients."""
+    fit = fit_whole_flight(inputs, config, max_samples=3000).fit
     A = fit.theta[INDUCED].reshape(3, 3)
     p = fit.theta[PERMANENT]
     heading = _compensated_heading(inputs, A, p)
