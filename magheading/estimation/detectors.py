@@ -24,6 +24,7 @@ All start like the switching filter (:func:`~.switching.start_filter`) and retur
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -65,6 +66,15 @@ def _restore(ch, Qj: np.ndarray) -> None:  # type: ignore[no-untyped-def]
     ch.reanchor()
 
 
+def _finish(inputs: FilterInputs, lay: Any, out: dict[str, np.ndarray], det: list[Any],
+            cfg: SwitchingConfig, method: ChangeMethod) -> ChangeRun:
+    """Mark the settling samples after each declared change and package the run."""
+    _mark_settling(out["structure"], inputs.time_s, [d[0] for d in det], cfg.settle_s)
+    events = build_events(inputs, out["x"], out["sigma"], det, cfg.settle_s, method)
+    return ChangeRun(lay, out["x"], out["sigma"], out["nis"], out["gated"], out["warmup"],
+                     out["prob"], out["structure"], out["disturbed"], events)
+
+
 def run_known_time(
     inputs: FilterInputs,
     config: SwitchingConfig | None = None,
@@ -93,11 +103,7 @@ def run_known_time(
         _store(out, k, ch.x, ch.P)
         if progress is not None and k % 5000 == 0:
             progress(k / N)
-    _mark_settling(out["structure"], inputs.time_s, [d[0] for d in det], cfg.settle_s)
-    events = build_events(inputs, out["x"], out["sigma"], det, cfg.settle_s,
-                          ChangeMethod.KNOWN_TIME)
-    return ChangeRun(lay, out["x"], out["sigma"], out["nis"], out["gated"], out["warmup"],
-                     out["prob"], out["structure"], out["disturbed"], events)
+    return _finish(inputs, lay, out, det, cfg, ChangeMethod.KNOWN_TIME)
 
 
 def run_cusum(
@@ -143,11 +149,7 @@ def run_cusum(
         _store(out, k, ch.x, ch.P)
         if progress is not None and k % 5000 == 0:
             progress(k / N)
-    _mark_settling(out["structure"], t, [d[0] for d in det], cfg.settle_s)
-    events = build_events(inputs, out["x"], out["sigma"], det, cfg.settle_s,
-                          ChangeMethod.EKF_CUSUM)
-    return ChangeRun(lay, out["x"], out["sigma"], out["nis"], out["gated"], out["warmup"],
-                     out["prob"], out["structure"], out["disturbed"], events)
+    return _finish(inputs, lay, out, det, cfg, ChangeMethod.EKF_CUSUM)
 
 
 def run_glr(
@@ -227,8 +229,5 @@ def run_glr(
         _store(out, k, ch.x, ch.P)
         if progress is not None and k % 5000 == 0:
             progress(k / N)
-    _mark_settling(out["structure"], t, [dd[0] for dd in det], cfg.settle_s)
-    events = build_events(inputs, out["x"], out["sigma"], det, cfg.settle_s, ChangeMethod.GLR)
-    return ChangeRun(lay, out["x"], out["sigma"], out["nis"], out["gated"], out["warmup"],
-                     out["prob"], out["structure"], out["disturbed"], events)
+    return _finish(inputs, lay, out, det, cfg, ChangeMethod.GLR)
 
