@@ -1,7 +1,12 @@
 """EKF speed: one predict+update of the 15-state filter vs filterpy's ExtendedKalmanFilter on the
 same model in the same process, and a batch of independent filters (Monte Carlo).
 
-The last line printed is JSON: ekf_step_us, filterpy_step_us, speedup, batch_filter_steps_per_s.
+filterpy runs the best plain-numpy model of the same equations (benchmarks/fair_filterpy.py:
+analytic Jacobian, rotations built once per step); filterpy_core_us is filterpy's predict() +
+update() alone, with the model's outputs computed before timing.
+
+The last line printed is JSON: ekf_step_us, filterpy_step_us, filterpy_core_us, speedup
+(filterpy_step_us / ekf_step_us), batch_filter_steps_per_s.
 """
 
 from __future__ import annotations
@@ -14,12 +19,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from fair_filterpy import measurement_fair  # noqa: E402
 from synth import synth_flight  # noqa: E402
 
 from magheading.estimation.ekf import FilterConfig, FilterKind, initial_state  # noqa: E402
 from magheading.estimation.kalman import MODE_EKF, run_many, run_sequence  # noqa: E402
-from magheading.estimation.reference import measurement_reference  # noqa: E402
 
 
 def main() -> None:
@@ -45,27 +51,61 @@ def main() -> None:
 
     from filterpy.kalman import ExtendedKalmanFilter
 
+    # filterpy drives the model as a competent filterpy user writes it: plain numpy with an
+    # analytic Jacobian and each rotation evaluated once (benchmarks/fair_filterpy.py, tested equal
+    # to the reference implementation), one evaluation per step shared by Hx, HJacobian and R.
+    # Constants are read once before the loop (cfg.q_rate and cfg.att_var are properties that
+    # build a new array on every access, ~10 µs a step if read inside it).
+    q_rate, att_var, R_mag = cfg.q_rate, cfg.att_var, cfg.mag_noise_nT**2 * np.eye(3)
+    dts, rates, pitch_k, roll_k, mag = (inp.dt_s, inp.rates_rad_s[:, 0], inp.pitch_rad,
+                                        inp.roll_rad, inp.mag_nT)
     ekf = ExtendedKalmanFilter(dim_x=n, dim_z=3)
-    ekf.x = x0.copy()
-    ekf.P = P0.copy()
-    # filterpy drives the model as a filterpy user writes it: plain numpy (the reference
-    # implementation of the same equations, tested equal to the compiled one)
+
     def run_filterpy(steps: int) -> float:
+        ekf.x, ekf.P = x0.copy(), P0.copy()
         t = time.perf_counter()
         for k in range(1, steps + 1):
-            dt = inp.dt_s[k]
-            ekf.x[0] += inp.rates_rad_s[k, 0] * dt
-            ekf.Q = np.diag(cfg.q_rate * dt)
+            dt = dts[k]
+            ekf.x[0] += rates[k] * dt
+            ekf.Q = np.diag(q_rate * dt)
             ekf.predict()
-            pitch, roll = inp.pitch_rad[k], inp.roll_rad[k]
-            # one model evaluation per step, shared by Hx, HJacobian and R (kindest to filterpy)
-            h, H, J = measurement_reference(ekf.x, pitch, roll)
-            R = cfg.mag_noise_nT**2 * np.eye(3) + (J * cfg.att_var) @ J.T
-            ekf.update(inp.mag_nT[k], lambda x, H=H: H, lambda x, h=h: h, R=R)
+            h, H, J = measurement_fair(ekf.x, pitch_k[k], roll_k[k])
+            R = R_mag + (J * att_var) @ J.T
+            ekf.update(mag[k], lambda x, H=H: H, lambda x, h=h: h, R=R)
         return (time.perf_counter() - t) / steps
 
     run_filterpy(50)
     fp_us = min(run_filterpy(2000) for _ in range(3)) * 1e6
+
+    # filterpy's own linear algebra: predict() + update() with Q, R, h and H of every step computed
+    # before the clock starts (recorded from a run of the fair model, so the numbers are realistic)
+    core_steps = 2000
+    rec_Q, rec_R, rec_h, rec_H = [], [], [], []
+    ekf.x, ekf.P = x0.copy(), P0.copy()
+    for k in range(1, core_steps + 1):
+        dt = dts[k]
+        ekf.x[0] += rates[k] * dt
+        ekf.Q = np.diag(q_rate * dt)
+        ekf.predict()
+        h, H, J = measurement_fair(ekf.x, pitch_k[k], roll_k[k])
+        R = R_mag + (J * att_var) @ J.T
+        ekf.update(mag[k], lambda x, H=H: H, lambda x, h=h: h, R=R)
+        rec_Q.append(ekf.Q)
+        rec_R.append(R)
+        rec_h.append(lambda x, h=h: h)
+        rec_H.append(lambda x, H=H: H)
+    z = list(mag[1:core_steps + 1])
+
+    def run_filterpy_core() -> float:
+        ekf.x, ekf.P = x0.copy(), P0.copy()
+        t = time.perf_counter()
+        for k in range(core_steps):
+            ekf.Q = rec_Q[k]
+            ekf.predict()
+            ekf.update(z[k], rec_H[k], rec_h[k], R=rec_R[k])
+        return (time.perf_counter() - t) / core_steps
+
+    fp_core_us = min(run_filterpy_core() for _ in range(3)) * 1e6
 
     B, M = 2000, 1000
     X = np.repeat(x0[None], B, axis=0)
@@ -87,9 +127,11 @@ def main() -> None:
         best = min(best, time.perf_counter() - t)
     batch_rate = B * M / best
     print(f"compiled EKF step (predict + Joseph update, 15 states, 3 measurements): {ekf_us:.2f} µs")
-    print(f"filterpy ExtendedKalmanFilter, same model in numpy:               {fp_us:.1f} µs")
+    print(f"filterpy ExtendedKalmanFilter, same model in numpy (analytic):    {fp_us:.1f} µs")
+    print(f"  of which filterpy's predict() + update() alone:                 {fp_core_us:.1f} µs")
     print(f"batch of {B} independent filters × {M} steps: {batch_rate:.3g} filter-steps/s")
     print(json.dumps({"ekf_step_us": round(ekf_us, 3), "filterpy_step_us": round(fp_us, 2),
+                      "filterpy_core_us": round(fp_core_us, 2),
                       "speedup": round(fp_us / ekf_us, 1),
                       "batch_filter_steps_per_s": round(batch_rate)}))
 
