@@ -24,8 +24,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fair_filterpy import measurement_fair  # noqa: E402
 from synth import synth_flight  # noqa: E402
 
+from magheading.estimation.engine import Engine  # noqa: E402
 from magheading.estimation.ekf import FilterConfig, FilterKind, initial_state  # noqa: E402
-from magheading.estimation.kalman import MODE_EKF, run_many, run_sequence  # noqa: E402
+from magheading.estimation.stepper import run_batch  # noqa: E402
 
 
 def main() -> None:
@@ -34,16 +35,13 @@ def main() -> None:
     cfg = FilterConfig(kind=FilterKind.EKF, gate_probability=1.0)
     x0, P0 = initial_state(inp, cfg)
     n, N = x0.size, len(inp)
-    att = np.column_stack([inp.pitch_rad, inp.roll_rad])
-    outs = (np.empty((N, n)), np.empty((N, n)), np.empty(N), np.zeros(N, np.bool_))
+    engine = Engine(cfg)
+    state0 = engine.state_from_prior(x0, P0)
 
     def ours() -> float:
-        x, P = x0.copy(), P0.copy()
+        # the engine's batch path (its one compiled policy loop over the whole log)
         t = time.perf_counter()
-        run_sequence(x, P, x.copy(), inp.mag_nT, inp.pitch_rad, inp.roll_rad, att,
-                     inp.rates_rad_s, inp.dt_s, inp.increments, cfg.q_rate,
-                     cfg.mag_noise_nT**2, cfg.att_var, np.zeros((3, 3)), -1, -1, np.inf,
-                     MODE_EKF, *outs)
+        engine.run(state0, inp)
         return (time.perf_counter() - t) / N
 
     ours()  # compile
@@ -116,14 +114,15 @@ def main() -> None:
     rates = np.repeat(inp.rates_rad_s[None, :M], B, axis=0)
     dt = np.repeat(inp.dt_s[None, :M], B, axis=0)
     oh, os_ = np.empty((B, M)), np.empty((B, M))
-    run_many(X[:2].copy(), Ps[:2].copy(), Z[:2], pitch[:2], roll[:2], rates[:2], dt[:2],
-             cfg.q_rate, cfg.mag_noise_nT**2, cfg.att_var, np.inf, oh[:2], os_[:2])
+    run_batch(X[:2].copy(), Ps[:2].copy(), Z[:2], pitch[:2], roll[:2], rates[:2], dt[:2],
+              cfg.q_rate, cfg.mag_noise_nT**2, cfg.att_var, np.inf, cfg.max_consecutive_gated,
+              oh[:2], os_[:2])
     best = np.inf
     for _ in range(3):
         Xc, Pc = X.copy(), Ps.copy()
         t = time.perf_counter()
-        run_many(Xc, Pc, Z, pitch, roll, rates, dt, cfg.q_rate, cfg.mag_noise_nT**2,
-                 cfg.att_var, np.inf, oh, os_)
+        run_batch(Xc, Pc, Z, pitch, roll, rates, dt, cfg.q_rate, cfg.mag_noise_nT**2,
+                  cfg.att_var, np.inf, cfg.max_consecutive_gated, oh, os_)
         best = min(best, time.perf_counter() - t)
     batch_rate = B * M / best
     print(f"compiled EKF step (predict + Joseph update, 15 states, 3 measurements): {ekf_us:.2f} µs")

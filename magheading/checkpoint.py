@@ -9,17 +9,16 @@ in chunks and, after every chunk, stores in ``checkpoint_dir``
 ``part-<first>-<end>.npz``
     The finished output rows ``first … end−1`` (every output column, NumPy arrays, no pickles).
 ``state.json``
-    The filter state after row ``end−1`` (mean, covariance, linearization anchor, mode) and the
-    list of finished parts.
+    The engine's whole :class:`~magheading.estimation.engine.FilterState` after row ``end−1``
+    (mean, covariance, anchor, mode, counters, attitude smoother, start window) and the list of
+    finished parts.
 
 Every file is written to a temporary name and renamed into place (atomic on POSIX), the part
 before the state that lists it, so a run killed at any instant leaves a consistent checkpoint:
 at worst one unlisted part, which the next run deletes and recomputes.  Calling the function
 again with the same arguments resumes after the last listed part, and the final table is the
-same, bit for bit, as that of an uninterrupted run (the chunks use the compiled sequence kernel
-with the Jacobian attitude computed once over the whole log, exactly like the batch run, and a
-chunk always ends on a sample whose update was taken, so the gating run counter — which the
-kernel restarts at zero on each call — is zero at every chunk boundary of the batch run too).
+same, bit for bit, as that of an uninterrupted run: the chunks are runs of the same engine over
+a state that holds everything that evolves, and the state round-trips through JSON exactly.
 
 The fixed-coefficient baselines (``swing``, ``batch``) fit the whole log at once; they are run in
 one piece and only their finished output is stored.
@@ -42,7 +41,7 @@ from .record import FlightRecord
 
 __all__ = ["CheckpointError", "CheckpointInfo", "estimate_checkpointed", "read_checkpoint"]
 
-_FORMAT = 1
+_FORMAT = 2
 
 
 class CheckpointError(ValueError):
@@ -168,13 +167,12 @@ def estimate_checkpointed(
         EstimateOutput,
         EstimatorKind,
         estimate,
-        estimate_frame,
         estimate_summary,
     )
-    from .estimation.ekf import FilterKind, FilterState, anchored_restart, initial_state
-    from .estimation.inputs import prepare_inputs
-    from .estimation.kalman import MODE_ANCHORED, MODE_EKF, run_sequence
-    from .robust import _slice_inputs, jacobian_attitude
+    from .estimation.config import FilterKind
+    from .estimation.engine import Engine, FilterState
+    from .estimation.inputs import prepare_inputs, slice_inputs
+    from .estimation.output import estimate_frame
 
     if not (np.isfinite(every_s) and every_s > 0):
         raise ValueError(f"every_s must be a positive number of seconds, got {every_s!r}")
@@ -226,61 +224,28 @@ def estimate_checkpointed(
             frame = estimate(record, opt).frame
             commit(0, N, frame, {})
     else:
-        lay = cfg.layout
-        n = lay.size
-        x0, P0 = initial_state(inputs, cfg)
-        att = np.ascontiguousarray(jacobian_attitude(inputs, cfg))
-        z, pitch, roll = inputs.mag_nT, inputs.pitch_rad, inputs.roll_rad
-        rates, dt, inc = inputs.rates_rad_s, inputs.dt_s, inputs.increments
-        w_end = N - 1
-        if kind is FilterKind.ANCHORED:
-            elapsed = np.cumsum(np.r_[0.0, dt[1:]])
-            w_end = min(int(np.searchsorted(elapsed, cfg.start_window_s, side="left")), N - 1)
-            if w_end >= N - 1:
-                notes.append("log shorter than the start window: plain EKF output only")
+        engine = Engine(cfg)
+        dt = inputs.dt_s
         dt_med = float(np.median(dt[1:])) if N > 1 else 1.0
         chunk = max(1, int(round(every_s / dt_med))) if dt_med > 0 else N
         if resumed_from == 0:
-            x, P, x_lin, mode = x0.copy(), P0.copy(), x0.copy(), MODE_EKF
+            fs = engine.initial_state(inputs)
         else:
-            fs = FilterState.from_dict(state["filter"])
-            x, P, x_lin, mode = fs.x, fs.P, fs.x_lin, fs.mode
+            try:
+                fs = FilterState.from_dict(state["filter"])
+            except (KeyError, ValueError) as exc:
+                raise CheckpointError(f"{state_path}: damaged filter state ({exc})") from exc
         k = resumed_from
         while k < N:
-            if kind is FilterKind.ANCHORED and mode == MODE_EKF and k == w_end + 1:
-                sl = slice(0, w_end + 1)
-                dtw = dt[sl].copy()
-                dtw[0] = 0.0
-                fs = anchored_restart(cfg, x0, P0, z[sl], pitch[sl], roll[sl], att[sl],
-                                      rates[sl], dtw, inc[sl])
-                x, P, x_lin, mode = fs.x, fs.P, fs.x_lin, MODE_ANCHORED
-            # the segment kernel call ends at the start window's end, as in the batch run
-            stop = w_end + 1 if (mode == MODE_EKF and k <= w_end) else N
-            e = min(k + chunk, stop)
-            while True:
-                xs, Ps, xls = x.copy(), P.copy(), x_lin.copy()
-                m = e - k
-                ox, os_ = np.empty((m, n)), np.empty((m, n))
-                onis, og = np.empty(m), np.zeros(m, dtype=np.bool_)
-                sl = slice(k, e)
-                run_sequence(xs, Ps, xls, z[sl], pitch[sl], roll[sl], att[sl], rates[sl],
-                             dt[sl], inc[sl], cfg.q_rate, cfg.mag_noise_nT**2, cfg.att_var,
-                             np.zeros((3, 3)), lay.bias_index, lay.lag_index, cfg.gate, mode,
-                             ox, os_, onis, og, cfg.max_consecutive_gated)
-                taken = np.flatnonzero(~og)
-                if e == stop or (taken.size and taken[-1] == m - 1):
-                    break
-                if taken.size:  # cut after the last taken update and recompute up to there
-                    e = k + int(taken[-1]) + 1
-                    continue
-                e = min(e + chunk, stop)  # no update taken in the whole chunk: extend it
-            x, P, x_lin = xs, Ps, xls
-            seg = _slice_inputs(inputs, k, e)
-            frame = estimate_frame(seg, lay, ox, os_, onis, og,
-                                   np.full(m, kind is FilterKind.ANCHORED and k <= w_end))
-            fs = FilterState(x, P, x_lin, int(mode), e, 0)
+            e = min(k + chunk, N)
+            out = engine.run_into(fs, inputs, k, e)
+            frame = estimate_frame(slice_inputs(inputs, slice(k, e)), engine.layout, out.x,
+                                   out.sigma, out.nis, out.gated, out.warmup)
             commit(k, e, frame, {"filter": fs.to_dict()})
             k = e
+        if kind is FilterKind.ANCHORED and "filter" in state and \
+                FilterState.from_dict(state["filter"]).in_start_window:
+            notes.append("log shorter than the start window: plain EKF output only")
     frame = pd.concat([_read_part(d / p) for p in state["parts"]], ignore_index=True)
     if len(frame) != N:
         raise CheckpointError(f"{d}: parts hold {len(frame)} rows for a log of {N}")

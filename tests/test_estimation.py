@@ -86,7 +86,7 @@ def test_joseph_update_equals_dense_formula() -> None:
     nu = rng.normal(size=3)
     x = np.zeros(n)
     P1 = P.copy()
-    nis, gated = joseph_update(x, P1, nu, H.copy(), R.copy(), np.inf)
+    nis, gated, loglik = joseph_update(x, P1, nu, H.copy(), R.copy(), np.inf)
     S = H @ P @ H.T + R
     K = P @ H.T @ np.linalg.inv(S)
     M = np.eye(n) - K @ H
@@ -94,10 +94,14 @@ def test_joseph_update_equals_dense_formula() -> None:
     np.testing.assert_allclose(x, K @ nu, atol=1e-12)
     assert nis == pytest.approx(nu @ np.linalg.solve(S, nu))
     assert not gated
-    # the gate rejects and leaves the state alone
+    _, logdet = np.linalg.slogdet(S)
+    assert loglik == pytest.approx(-0.5 * (nu @ np.linalg.solve(S, nu) + logdet
+                                           + 3 * np.log(2 * np.pi)))
+    # the gate rejects and leaves the state alone (the likelihood is still reported)
     x2, P2 = np.zeros(n), P.copy()
-    _, gated2 = joseph_update(x2, P2, nu * 1e3, H.copy(), R.copy(), 10.0)
+    _, gated2, ll2 = joseph_update(x2, P2, nu * 1e3, H.copy(), R.copy(), 10.0)
     assert gated2 and np.all(x2 == 0) and np.all(P2 == P)
+    assert np.isfinite(ll2) and ll2 < loglik
 
 
 def test_streaming_equals_batch() -> None:
@@ -113,13 +117,16 @@ def test_streaming_equals_batch() -> None:
                                      inp.rates_rad_s[k], inp.dt_s[k], inp.increments[k])
         xs.append(x)
     xs = np.array(xs)
-    after = ~batch.warmup
-    np.testing.assert_allclose(xs[after], batch.x[after], rtol=1e-7, atol=1e-7)
+    # one engine: the streaming path equals the batch path on every row, start window included
+    np.testing.assert_allclose(xs, batch.x, rtol=0, atol=1e-9)
     # save / restore gives the same continuation
     from magheading.estimation.ekf import FilterState
 
-    restored = FilterState.from_dict(filt.state.to_dict())
+    import json
+
+    restored = FilterState.from_dict(json.loads(json.dumps(filt.state.to_dict())))
     np.testing.assert_array_equal(restored.P, filt.state.P)
+    np.testing.assert_array_equal(restored.att_buf, filt.state.att_buf)
 
 
 def test_initial_heading_from_magnetometer_not_ins() -> None:

@@ -14,11 +14,11 @@ from magheading.analysis.release_study import release_scenario
 from magheading.estimation.api import OUTPUT_COLUMNS
 from magheading.estimation.ekf import FilterConfig, FilterKind, initial_state
 from magheading.estimation.inputs import prepare_inputs
+from magheading.estimation.engine import Engine, Mode, Sample
 from magheading.estimation.kalman import MODE_ANCHORED, MODE_EKF, ekf_step
 from magheading.estimation.switching import (
     ChangeMethod,
     SwitchingConfig,
-    channel_step,
     estimate_switching,
     events_to_json,
     mix_pair,
@@ -151,27 +151,41 @@ def test_mix_pair_wraps_heading():
 
 
 @pytest.mark.parametrize("mode", [MODE_EKF, MODE_ANCHORED])
-def test_channel_step_equals_ekf_step_and_gives_gaussian_loglik(change_runs, mode):
+def test_engine_update_record_equals_ekf_step_and_gives_gaussian_loglik(change_runs, mode):
+    """The channels' update record (the engine's) is the Kalman core's, and its log-likelihood
+    is the Gaussian density of the innovation under S."""
     _, inp, _ = change_runs[0]
-    cfg = FilterConfig()
+    cfg = FilterConfig(steady_tilt_deg=0.0)
     x0, P0 = initial_state(inp, cfg)
     rng = np.random.default_rng(5)
     k = 400
     xa, Pa = x0 + 0.01 * rng.standard_normal(15), P0.copy()
     xl = xa + 0.001 * rng.standard_normal(15)
-    xb, Pb, xlb = xa.copy(), Pa.copy(), xl.copy()
-    att = np.array([inp.pitch_rad[k], inp.roll_rad[k]])
+    att = np.array([inp.pitch_rad[k], inp.roll_rad[k], 0.0, 0.0, 0.0])
     args = (inp.mag_nT[k], inp.pitch_rad[k], inp.roll_rad[k], att, inp.rates_rad_s[k], 0.1,
             inp.increments[k], cfg.q_rate, cfg.mag_noise_nT**2, cfg.att_var, np.zeros((3, 3)),
             -1, -1, np.inf, mode)
-    nis_a, _ = ekf_step(xa, Pa, xl, *args)
-    nu, H, S, PHt = np.zeros(3), np.zeros((3, 15)), np.zeros((3, 3)), np.zeros((15, 3))
-    nis_b, _, ll = channel_step(xb, Pb, xlb, *args, False, nu, H, S, PHt)
-    np.testing.assert_allclose(xb, xa, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(Pb, Pa, rtol=1e-10, atol=1e-14)
-    assert nis_b == pytest.approx(nis_a)
-    assert ll == pytest.approx(multivariate_normal(np.zeros(3), S).logpdf(nu), rel=1e-9)
+    nis_a, _, ll_a = ekf_step(xa.copy(), Pa, xl.copy(), *args)
+    xa_after = xa.copy()
+    Pa2 = P0.copy()
+    ekf_step(xa_after, Pa2, xl.copy(), *args)
+    engine = Engine(cfg)
+    st = engine.state_from_prior(xa, P0, Mode.ANCHORED if mode == MODE_ANCHORED else Mode.EKF)
+    st.x_lin[:] = xl
+    st2, info = engine.step(st, Sample(inp.mag_nT[k], float(inp.pitch_rad[k]),
+                                       float(inp.roll_rad[k]), inp.rates_rad_s[k], 0.1,
+                                       inp.increments[k]), att_jac=att)
+    np.testing.assert_array_equal(st.x, xa)  # step returns a new state
+    np.testing.assert_allclose(st2.x, xa_after, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(st2.P, Pa2, rtol=1e-10, atol=1e-14)
+    assert info.used and not info.gated
+    assert info.nis == pytest.approx(nis_a)
+    assert info.loglik == pytest.approx(ll_a)
+    nu, S = info.innovation_nT, info.S
+    assert info.loglik == pytest.approx(multivariate_normal(np.zeros(3), S).logpdf(nu), rel=1e-9)
     assert nu @ np.linalg.solve(S, nu) == pytest.approx(nis_a)
+    np.testing.assert_allclose(info.S_chol @ info.S_chol.T, S, rtol=1e-12)
+    np.testing.assert_allclose(info.gain, info.PHt @ np.linalg.inv(S), rtol=1e-9, atol=1e-12)
 
 
 def test_bad_config_and_method():

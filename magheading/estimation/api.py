@@ -18,10 +18,11 @@ import numpy as np
 import pandas as pd
 
 from ..frames import tilt_compensated_heading, wrap_angle, wrap_deg_360
-from ..record import COEFF_NAMES, FlightRecord
+from ..record import FlightRecord
 from .ekf import FilterConfig, FilterKind, FilterResult, run_filter
 from .inputs import FilterInputs, SiteOverride, prepare_inputs
 from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
+from .output import COEFF_COLUMNS, OUTPUT_COLUMNS, estimate_frame
 
 __all__ = [
     "EstimatorKind",
@@ -32,24 +33,6 @@ __all__ = [
     "estimate_summary",
     "OUTPUT_COLUMNS",
 ]
-
-_COEFF_COLS = (*COEFF_NAMES, "P_nT", "Q_nT", "R_nT")
-OUTPUT_COLUMNS: tuple[str, ...] = (
-    "time_s",
-    "heading_mag_deg",
-    "heading_mag_sigma_deg",
-    "heading_deg",
-    "declination_deg",
-    "inclination_deg",
-    "inclination_sigma_deg",
-    "field_nT",
-    "field_sigma_nT",
-    *_COEFF_COLS,
-    *(f"{c}_sigma" for c in _COEFF_COLS),
-    "nis",
-    "gated",
-)
-
 
 class EstimatorKind(str, enum.Enum):
     """Estimators selectable with ``--filter``."""
@@ -82,46 +65,6 @@ class EstimateOutput:
     summary: dict[str, Any]
     inputs: FilterInputs
     result: FilterResult | None = None
-
-
-def estimate_frame(
-    inputs: FilterInputs, layout: StateLayout, x: np.ndarray, sigma: np.ndarray,
-    nis: np.ndarray, gated: np.ndarray, warmup: np.ndarray,
-) -> pd.DataFrame:
-    """Build the output table from state estimates ``x`` and σ, both (N, n)."""
-    dec = inputs.prior.declination_rad
-    cols: dict[str, Any] = {"time_s": inputs.time_s}
-    psi = x[:, HEADING]
-    cols["heading_mag_deg"] = wrap_deg_360(np.degrees(psi))
-    cols["heading_mag_sigma_deg"] = np.degrees(sigma[:, HEADING])
-    cols["heading_deg"] = wrap_deg_360(np.degrees(psi + dec))
-    cols["declination_deg"] = np.degrees(dec)
-    cols["inclination_deg"] = np.degrees(x[:, INCLINATION])
-    cols["inclination_sigma_deg"] = np.degrees(sigma[:, INCLINATION])
-    cols["field_nT"] = x[:, FIELD]
-    cols["field_sigma_nT"] = sigma[:, FIELD]
-    coef = np.column_stack([x[:, INDUCED], x[:, PERMANENT]])
-    coef_s = np.column_stack([sigma[:, INDUCED], sigma[:, PERMANENT]])
-    for i, c in enumerate(_COEFF_COLS):
-        cols[c] = coef[:, i]
-    for i, c in enumerate(_COEFF_COLS):
-        cols[f"{c}_sigma"] = coef_s[:, i]
-    cols["nis"] = nis
-    cols["gated"] = gated.astype(bool)
-    cols["warmup"] = warmup.astype(bool)
-    if layout.yaw_rate_bias:
-        b = layout.bias_index
-        cols["yaw_rate_bias_dps"] = np.degrees(x[:, b])
-        cols["yaw_rate_bias_dps_sigma"] = np.degrees(sigma[:, b])
-    if layout.lag:
-        j = layout.lag_index
-        cols["lag_s"] = x[:, j]
-        cols["lag_s_sigma"] = sigma[:, j]
-    if inputs.ins_yaw_rad is not None:
-        # the INS heading error is ins_yaw − true heading; the corrected INS heading removes it
-        cols["ins_heading_corrected_deg"] = cols["heading_deg"].copy()
-        cols["ins_heading_error_deg"] = np.degrees(wrap_angle(inputs.ins_yaw_rad - (psi + dec)))
-    return pd.DataFrame(cols)
 
 
 def _heading_sigma_from_noise(inputs: FilterInputs, config: FilterConfig) -> np.ndarray:
@@ -187,8 +130,9 @@ def fit_whole_flight(
     inclination and field may wander as random walks on knots that far apart (intensities from
     ``config``), as in the anchored filter's window fit.
     """
+    from .attitude import jacobian_attitude
     from .batch import cumulative_offsets, fit_window
-    from .ekf import initial_state, smoothed_attitude
+    from .start import initial_state
 
     cfg = replace(config, yaw_rate_bias=False, lag=False)
     x0, P0 = initial_state(inputs, cfg)
@@ -196,10 +140,7 @@ def fit_whole_flight(
     step = max(1, n // max_samples)
     idx = np.arange(0, n, step)
     cum, tk = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
-    dt_med = float(np.median(inputs.dt_s[1:])) if n > 1 else 0.0
-    att_jac = smoothed_attitude(inputs.pitch_rad, inputs.roll_rad,
-                                cfg.jacobian_attitude_samples(dt_med),
-                                np.radians(cfg.attitude_noise_deg))
+    att_jac = jacobian_attitude(inputs.pitch_rad, inputs.roll_rad, inputs.dt_s, cfg)
     walk = None
     if knot_spacing_s is not None:
         q = cfg.q_rate
@@ -263,7 +204,7 @@ def _run_swing(inputs: FilterInputs, config: FilterConfig, swing: pd.DataFrame) 
     nan = np.full(12, np.nan)
     frame = _fixed_coefficient_frame(inputs, config, np.zeros((3, 3)), np.zeros(3), psi, sig,
                                      nan)
-    for c in _COEFF_COLS:
+    for c in COEFF_COLUMNS:
         frame[c] = np.nan
     frame.attrs["deviation_deg"] = {k: float(v) for k, v in zip(
         "ABCDE", np.degrees(coeffs.as_array()), strict=True)}

@@ -17,62 +17,30 @@
     Covariance restoration at given event times (a release signal, or the oracle that knows the
     simulated change time).  With no event times it is the plain filter.
 
-All start like the switching filter (:func:`~.switching.start_filter`) and return a
-:class:`~.switching.ChangeRun`.
+All start like the switching filter (:func:`~.changes.start_filter`), step
+:class:`~.changes.Channel` engine states and return a :class:`~.changes.ChangeRun`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 
-from .inputs import FilterInputs
-from .layout import INDUCED, PERMANENT
-from .switching import (
+from .changes import (
     ChangeMethod,
+    ChangeOutputs,
     ChangeRun,
     StartedFilter,
     SwitchingConfig,
-    _alloc,
-    _fill_start,
-    _mark_settling,
-    _store,
-    build_events,
     jump_covariance,
+    known_indices,
     start_filter,
 )
+from .inputs import FilterInputs
+from .layout import INDUCED, PERMANENT
 
 __all__ = ["run_cusum", "run_glr", "run_known_time"]
-
-
-def _known_indices(inputs: FilterInputs, start: int, times: tuple[float, ...]) -> set[int]:
-    t = inputs.time_s
-    out = set()
-    for tt in times:
-        if not np.isfinite(tt) or tt < t[0] or tt > t[-1]:
-            raise ValueError(f"event time {tt} s is outside the log ({t[0]:.1f}–{t[-1]:.1f} s)")
-        k = int(np.searchsorted(t, tt, side="left"))
-        if k < start:
-            raise ValueError(f"event time {tt} s falls inside the start window (before "
-                             f"{t[start]:.1f} s); events there are not supported")
-        out.add(k)
-    return out
-
-
-def _restore(ch, Qj: np.ndarray) -> None:  # type: ignore[no-untyped-def]
-    ch.P += Qj
-    ch.reanchor()
-
-
-def _finish(inputs: FilterInputs, lay: Any, out: dict[str, np.ndarray], det: list[Any],
-            cfg: SwitchingConfig, method: ChangeMethod) -> ChangeRun:
-    """Mark the settling samples after each declared change and package the run."""
-    _mark_settling(out["structure"], inputs.time_s, [d[0] for d in det], cfg.settle_s)
-    events = build_events(inputs, out["x"], out["sigma"], det, cfg.settle_s, method)
-    return ChangeRun(lay, out["x"], out["sigma"], out["nis"], out["gated"], out["warmup"],
-                     out["prob"], out["structure"], out["disturbed"], events)
 
 
 def run_known_time(
@@ -86,24 +54,24 @@ def run_known_time(
     cfg = config or SwitchingConfig()
     lay = cfg.filter.layout
     N = len(inputs)
-    out = _alloc(N, lay.size)
+    out = ChangeOutputs(N, lay.size)
     sf = started or start_filter(inputs, cfg.filter)
-    _fill_start(out, sf)
-    known = _known_indices(inputs, sf.start, tuple(event_times_s))
+    out.fill_start(sf)
+    known = known_indices(inputs, sf.start, tuple(event_times_s))
     Qj = jump_covariance(lay, cfg)
     ch = sf.channel.copy()
     det: list[tuple[int, float]] = []
     for k in range(sf.start, N):
         if k in known:
-            _restore(ch, Qj)
+            ch.restore(Qj)
             det.append((k, 1.0))
-        nis, g, _ = ch.step(inputs, sf.att_jac, k)
-        out["nis"][k], out["gated"][k] = nis, g
-        out["prob"][k] = 1.0 if k in known else 0.0
-        _store(out, k, ch.x, ch.P)
+        nis, g, _ = ch.step(inputs, k)
+        out.nis[k], out.gated[k] = nis, g
+        out.prob[k] = 1.0 if k in known else 0.0
+        out.store(k, ch.x, ch.P, ch)
         if progress is not None and k % 5000 == 0:
             progress(k / N)
-    return _finish(inputs, lay, out, det, cfg, ChangeMethod.KNOWN_TIME)
+    return out.finish(inputs, lay, det, cfg.settle_s, ChangeMethod.KNOWN_TIME)
 
 
 def run_cusum(
@@ -120,10 +88,10 @@ def run_cusum(
     cfg = config or SwitchingConfig()
     lay = cfg.filter.layout
     N = len(inputs)
-    out = _alloc(N, lay.size)
+    out = ChangeOutputs(N, lay.size)
     sf = started or start_filter(inputs, cfg.filter)
-    _fill_start(out, sf)
-    known = _known_indices(inputs, sf.start, tuple(event_times_s))
+    out.fill_start(sf)
+    known = known_indices(inputs, sf.start, tuple(event_times_s))
     Qj = jump_covariance(lay, cfg)
     ch = sf.channel.copy()
     t = inputs.time_s
@@ -132,24 +100,24 @@ def run_cusum(
     det: list[tuple[int, float]] = []
     for k in range(sf.start, N):
         if k in known:
-            _restore(ch, Qj)
+            ch.restore(Qj)
             det.append((k, 1.0))
             g = 0.0
             last = t[k]
-        nis, gated, _ = ch.step(inputs, sf.att_jac, k)
-        out["nis"][k], out["gated"][k] = nis, gated
+        nis, gated, _ = ch.step(inputs, k)
+        out.nis[k], out.gated[k] = nis, gated
         if np.isfinite(nis):
             g = max(0.0, g + min(nis, cfg.cusum_nis_cap) - 3.0 - cfg.cusum_drift)
         if g > cfg.cusum_threshold and t[k] - last >= cfg.rearm_s:
-            _restore(ch, Qj)
+            ch.restore(Qj)
             det.append((k, 1.0))
             g = 0.0
             last = t[k]
-        out["prob"][k] = min(g / cfg.cusum_threshold, 1.0)
-        _store(out, k, ch.x, ch.P)
+        out.prob[k] = min(g / cfg.cusum_threshold, 1.0)
+        out.store(k, ch.x, ch.P, ch)
         if progress is not None and k % 5000 == 0:
             progress(k / N)
-    return _finish(inputs, lay, out, det, cfg, ChangeMethod.EKF_CUSUM)
+    return out.finish(inputs, lay, det, cfg.settle_s, ChangeMethod.EKF_CUSUM)
 
 
 def run_glr(
@@ -167,10 +135,10 @@ def run_glr(
     lay = cfg.filter.layout
     n = lay.size
     N = len(inputs)
-    out = _alloc(N, n)
+    out = ChangeOutputs(N, n)
     sf = started or start_filter(inputs, cfg.filter)
-    _fill_start(out, sf)
-    known = _known_indices(inputs, sf.start, tuple(event_times_s))
+    out.fill_start(sf)
+    known = known_indices(inputs, sf.start, tuple(event_times_s))
     Qj = jump_covariance(lay, cfg)
     idx = np.r_[np.arange(n)[INDUCED], np.arange(n)[PERMANENT]]
     q = len(idx)
@@ -190,7 +158,7 @@ def run_glr(
     det: list[tuple[int, float]] = []
     for k in range(sf.start, N):
         if k in known:
-            _restore(ch, Qj)
+            ch.restore(Qj)
             det.append((k, 1.0))
             F, C, d = F[:0], C[:0], d[:0]
             last = t[k]
@@ -198,8 +166,8 @@ def run_glr(
         F = np.concatenate([F, np.zeros((1, n, q))])[-L:]
         C = np.concatenate([C, np.zeros((1, q, q))])[-L:]
         d = np.concatenate([d, np.zeros((1, q))])[-L:]
-        nis, gated, ll = ch.step(inputs, sf.att_jac, k)
-        out["nis"][k], out["gated"][k] = nis, gated
+        nis, gated, ll = ch.step(inputs, k)
+        out.nis[k], out.gated[k] = nis, gated
         stat = 0.0
         if np.isfinite(ll):
             H, S, nu = ch.H, ch.S, ch.nu
@@ -209,7 +177,8 @@ def run_glr(
             C = C + np.einsum("cjr,crl->cjl", GtSi, G)
             d = d + GtSi @ nu
             if not gated:
-                K = ch.PHt @ Si  # gain of the update just taken
+                assert ch.info is not None and ch.info.gain is not None
+                K = ch.info.gain  # gain of the update just taken
                 F = F + np.einsum("im,cmj->cij", K, G)
             A = C + Qj_inv
             nu_hat = np.linalg.solve(A, d[..., None])[..., 0]
@@ -218,16 +187,16 @@ def run_glr(
             stat = float(stats[j])
             if stat > cfg.glr_threshold and t[k] - last >= cfg.rearm_s:
                 M = E - F[j]
-                ch.x += M @ nu_hat[j]
-                ch.P += M @ np.linalg.inv(A[j]) @ M.T
+                ch.x[:] += M @ nu_hat[j]
+                ch.P[:] += M @ np.linalg.inv(A[j]) @ M.T
                 ch.P[:] = 0.5 * (ch.P + ch.P.T)
                 ch.reanchor()
                 det.append((k, 1.0))
                 last = t[k]
                 F, C, d = F[:0], C[:0], d[:0]
-        out["prob"][k] = min(stat / cfg.glr_threshold, 1.0)
-        _store(out, k, ch.x, ch.P)
+        out.prob[k] = min(stat / cfg.glr_threshold, 1.0)
+        out.store(k, ch.x, ch.P, ch)
         if progress is not None and k % 5000 == 0:
             progress(k / N)
-    return _finish(inputs, lay, out, det, cfg, ChangeMethod.GLR)
+    return out.finish(inputs, lay, det, cfg.settle_s, ChangeMethod.GLR)
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..frames import wrap_angle
+from ..frames import dcm_body_to_nav, wrap_angle
 from .inputs import FilterInputs
 from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
 
@@ -66,17 +66,6 @@ class DisturbanceConfig:
                 raise ValueError(f"DisturbanceConfig.{name} must be > 0")
 
 
-def _c_nb(psi: float, pitch: float, roll: float) -> np.ndarray:
-    """Body→navigation rotation for ZYX angles (transpose of C_bn)."""
-    cy, sy = np.cos(psi), np.sin(psi)
-    cp, sp = np.cos(pitch), np.sin(pitch)
-    cr, sr = np.cos(roll), np.sin(roll)
-    rz = np.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]])
-    ry = np.array([[cp, 0.0, -sp], [0.0, 1.0, 0.0], [sp, 0.0, cp]])
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, sr], [0.0, -sr, cr]])
-    return (rx @ ry @ rz).T
-
-
 def field_disagreement(
     z_nT: np.ndarray, x: np.ndarray, pitch: float, roll: float
 ) -> tuple[float, float, np.ndarray]:
@@ -93,7 +82,7 @@ def field_disagreement(
     """
     A = x[INDUCED].reshape(3, 3)
     c = np.linalg.solve(np.eye(3) + A, z_nT - x[PERMANENT])
-    cn = _c_nb(x[HEADING], pitch, roll) @ c
+    cn = dcm_body_to_nav(x[HEADING], pitch, roll) @ c
     tot = float(np.linalg.norm(cn))
     inc = float(np.arctan2(cn[2], np.hypot(cn[0], cn[1])))
     model = x[FIELD] * np.array([np.cos(x[INCLINATION]), 0.0, np.sin(x[INCLINATION])])
@@ -133,7 +122,7 @@ class DisturbanceMonitor:
         cfg = self.config
         pitch, roll = float(inp.pitch_rad[k]), float(inp.roll_rad[k])
         d_f, d_i, r_nav = field_disagreement(z, x, pitch, roll)
-        cnb = _c_nb(x[HEADING], pitch, roll)
+        cnb = dcm_body_to_nav(x[HEADING], pitch, roll)
         r_body = cnb.T @ r_nav
         att = np.array([x[HEADING], pitch, roll])
         self._buf.append((r_body, r_nav, att))

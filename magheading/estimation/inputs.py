@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import date, datetime
 
 import numpy as np
@@ -10,7 +10,7 @@ import numpy as np
 from ..frames import axis_map_matrix, wrap_angle
 from ..record import FlightRecord, RecordError
 
-__all__ = ["FieldPrior", "FilterInputs", "SiteOverride", "prepare_inputs", "field_prior"]
+__all__ = ["FieldPrior", "FilterInputs", "SiteOverride", "prepare_inputs", "field_prior", "slice_inputs"]
 
 
 @dataclass(frozen=True)
@@ -248,3 +248,19 @@ def prepare_inputs(
         ins_yaw_rad=ins_yaw,
         notes=tuple(notes),
     )
+
+
+def slice_inputs(inputs: FilterInputs, sl: slice) -> FilterInputs:
+    """Rows ``sl`` of ``inputs`` (the field prior sliced along; arrays contiguous copies)."""
+    pr = inputs.prior
+
+    def cut(a: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(a[sl]).copy()
+
+    prior = replace(pr, declination_rad=cut(pr.declination_rad),
+                    inclination_rad=cut(pr.inclination_rad), total_nT=cut(pr.total_nT))
+    return replace(
+        inputs, time_s=cut(inputs.time_s), dt_s=cut(inputs.dt_s), mag_nT=cut(inputs.mag_nT),
+        pitch_rad=cut(inputs.pitch_rad), roll_rad=cut(inputs.roll_rad),
+        rates_rad_s=cut(inputs.rates_rad_s), increments=cut(inputs.increments), prior=prior,
+        ins_yaw_rad=None if inputs.ins_yaw_rad is None else cut(inputs.ins_yaw_rad))

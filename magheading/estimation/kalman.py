@@ -1,5 +1,10 @@
 """Compact Kalman core: Joseph-form update with Cholesky of the innovation covariance, gating.
 
+Pure maths, no policy: one predict + update (:func:`ekf_step_ws`) that reports what it computed
+(NIS, log-likelihood, gate decision; innovation, ``H``, ``H P⁻``, gain, ``S`` and its Cholesky
+factor stay in the caller's workspaces).  The policies that drive it (gating recovery, forced
+updates, anchoring) live in :mod:`.stepper` and :mod:`.engine`.
+
 Written by hand (rather than using filterpy) because the filter runs in a compiled loop over
 tens of thousands of samples and thousands of Monte Carlo runs, and it exploits the structure
 ``Φ ≈ I`` and ``m = 3``; the maths is small and tested against a dense reference.
@@ -9,11 +14,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import jit, jit_inline, jit_parallel, prange
+from ._jit import jit, jit_inline
 from .layout import HEADING
 from .models import measurement_model, predict_state, wrap_pi
 
-__all__ = ["joseph_update", "ekf_step", "run_sequence", "run_many"]
+__all__ = [
+    "joseph_update",
+    "joseph_update_ws",
+    "linearize",
+    "ekf_step",
+    "ekf_step_ws",
+    "make_workspace",
+    "MODE_EKF",
+    "MODE_ANCHORED",
+    "MODE_COVARIANCE",
+]
+
+_LOG_2PI = 1.8378770664093453  # log(2π)
 
 #: Linearization modes of :func:`ekf_step`.
 MODE_EKF = 0  # Jacobian at the current estimate (the paper's EKF)
@@ -30,14 +47,14 @@ def joseph_update(
     R: np.ndarray,
     gate: float,
     update_mean: bool = True,
-) -> tuple[float, bool]:
-    """Kalman update in place (see :func:`_joseph_ws`); allocates its own workspace."""
+) -> tuple[float, bool, float]:
+    """Kalman update in place (see :func:`joseph_update_ws`); allocates its own workspace."""
     ws = np.zeros((nu.shape[0], 4 * x.shape[0] + 2 * nu.shape[0] + 2))
-    return _joseph_ws(x, P, nu, H, R, gate, update_mean, ws)
+    return joseph_update_ws(x, P, nu, H, R, gate, update_mean, ws)
 
 
 @jit
-def _joseph_ws(
+def joseph_update_ws(
     x: np.ndarray,
     P: np.ndarray,
     nu: np.ndarray,
@@ -46,7 +63,7 @@ def _joseph_ws(
     gate: float,
     update_mean: bool,
     ws: np.ndarray,
-) -> tuple[float, bool]:
+) -> tuple[float, bool, float]:
     """Kalman update in place, Joseph form ``P ← (I−KH) P (I−KH)ᵀ + K R Kᵀ``.
 
     Parameters
@@ -62,7 +79,10 @@ def _joseph_ws(
     update_mean : bool
         False updates the covariance only (the mean is a fixed linearization point).
     ws : ndarray (m, 4n + 2m + 2)
-        Workspace (no allocation in the loop).
+        Workspace (no allocation in the loop).  After the call it holds the update record:
+        ``ws[:, 0:n]`` = ``H P⁻`` (prior), ``ws[:, n:2n]`` = ``Kᵀ`` (only when the update was
+        taken), ``ws[:, 4n:4n+m]`` = ``S``, ``ws[:, 4n+m:4n+2m]`` = its lower Cholesky factor
+        (see :data:`WS_HP` and neighbours).
 
     Returns
     -------
@@ -70,6 +90,9 @@ def _joseph_ws(
         Normalized innovation squared ``νᵀ S⁻¹ ν`` (``nan`` if ``S`` is not positive definite).
     gated : bool
         True when the update was rejected (by the gate or a non-PD ``S``).
+    loglik : float
+        Gaussian log-likelihood of the innovation, ``−½(νᵀS⁻¹ν + log det S + m log 2π)``,
+        whether or not the gate rejected it (``nan`` if ``S`` is not positive definite).
     """
     n = x.shape[0]
     m = nu.shape[0]
@@ -111,7 +134,7 @@ def _joseph_ws(
                 acc -= L[i, k] * L[j, k]
             if i == j:
                 if acc <= 0.0:
-                    return np.nan, True
+                    return np.nan, True, np.nan
                 L[i, i] = np.sqrt(acc)
             else:
                 L[i, j] = acc / L[j, j]
@@ -122,10 +145,13 @@ def _joseph_ws(
             acc -= L[i, k] * y[k]
         y[i] = acc / L[i, i]
     nis = 0.0
+    logdet = 0.0
     for i in range(m):
         nis += y[i] * y[i]
+        logdet += 2.0 * np.log(L[i, i])
+    loglik = -0.5 * (nis + logdet + m * _LOG_2PI)
     if nis > gate:
-        return nis, True
+        return nis, True, loglik
     # K = P Hᵀ S⁻¹ = (HP)ᵀ L⁻ᵀ L⁻¹, built as K (n, m) row by row
     for c in range(n):
         for i in range(m):
@@ -165,7 +191,7 @@ def _joseph_ws(
                 acc -= Kt[k, i] * HP[k, j] + A1Ht_t[k, i] * Kt[k, j]
             P[i, j] = acc
             P[j, i] = acc
-    return nis, False
+    return nis, False, loglik
 
 
 @jit
@@ -277,21 +303,28 @@ def ekf_step(
     lag_idx: int,
     gate: float,
     mode: int,
-) -> tuple[float, bool]:
-    """One predict + update (see :func:`_ekf_step_ws`); allocates its own workspace."""
+) -> tuple[float, bool, float]:
+    """One predict + update (see :func:`ekf_step_ws`); allocates its own workspace."""
     ws, wj = make_workspace(x.shape[0])
-    return _ekf_step_ws(x, P, x_lin, z, pitch, roll, att_jac, rates, dt, increments, q_rate,
-                        mag_var, att_var, extra_R, bias_idx, lag_idx, gate, mode, ws, wj)
+    return ekf_step_ws(x, P, x_lin, z, pitch, roll, att_jac, rates, dt, increments, q_rate,
+                       mag_var, att_var, extra_R, bias_idx, lag_idx, gate, mode, ws, wj)
+
+
+#: Column offsets of the update record in the workspaces of :func:`ekf_step_ws` for an
+#: n-state filter: ``ws[:, 0:n]`` = H, ``ws[:, n + WS_H_NU]`` = innovation ν (both in ``ws``);
+#: ``wj[:, 0:n]`` = H P⁻, ``wj[:, n:2n]`` = Kᵀ, ``wj[:, 4n:4n+3]`` = S,
+#: ``wj[:, 4n+3:4n+6]`` = chol(S) (in ``wj``).
+WS_H_NU = 6
 
 
 @jit
 def make_workspace(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Workspaces of :func:`_ekf_step_ws` for an n-state filter."""
+    """Workspaces of :func:`ekf_step_ws` for an n-state filter."""
     return np.zeros((3, n + 8)), np.zeros((3, 4 * n + 8))
 
 
 @jit
-def _ekf_step_ws(
+def ekf_step_ws(
     x: np.ndarray,
     P: np.ndarray,
     x_lin: np.ndarray,
@@ -312,8 +345,8 @@ def _ekf_step_ws(
     mode: int,
     ws: np.ndarray,
     wj: np.ndarray,
-) -> tuple[float, bool]:
-    """One predict + update of the heading filter, in place.
+) -> tuple[float, bool, float]:
+    """One predict + update of the heading filter, in place (no policy: see ``engine``).
 
     Parameters
     ----------
@@ -351,11 +384,13 @@ def _ekf_step_ws(
     mode : int
         ``MODE_EKF``, ``MODE_ANCHORED`` or ``MODE_COVARIANCE``.
     ws, wj : ndarray
-        Workspaces from :func:`make_workspace`.
+        Workspaces from :func:`make_workspace`; afterwards they hold the update record
+        (:data:`WS_H_NU`), valid when a measurement was used.
 
     Returns
     -------
-    nis, gated : float, bool
+    nis, gated, loglik : float, bool, float
+        ``nan, True, nan`` when there was no measurement.
     """
     n = x.shape[0]
     if dt > 0.0:
@@ -366,126 +401,17 @@ def _ekf_step_ws(
             x_lin[2] += increments[2]
     for i in range(3):
         if not np.isfinite(z[i]):
-            return np.nan, True
+            return np.nan, True, np.nan
     H = ws[:, 0:n]
     J = ws[:, n : n + 2]
     R = ws[:, n + 2 : n + 5]
     h = ws[:, n + 5]
-    nu = ws[:, n + 6]
+    nu = ws[:, n + WS_H_NU]
     h_lin = ws[:, n + 7]
     linearize(x, x_lin, pitch, roll, att_jac, rates, mag_var, att_var, extra_R, bias_idx,
               lag_idx, mode, h, H, J, R, h_lin)
     for i in range(3):
         nu[i] = z[i] - h[i]
-    nis, gated = _joseph_ws(x, P, nu, H, R, gate, mode != MODE_COVARIANCE, wj)
+    nis, gated, loglik = joseph_update_ws(x, P, nu, H, R, gate, mode != MODE_COVARIANCE, wj)
     x[HEADING] = wrap_pi(x[HEADING])
-    return nis, gated
-
-
-@jit
-def run_sequence(
-    x: np.ndarray,
-    P: np.ndarray,
-    x_lin: np.ndarray,
-    z: np.ndarray,
-    pitch: np.ndarray,
-    roll: np.ndarray,
-    att_jac: np.ndarray,
-    rates: np.ndarray,
-    dt: np.ndarray,
-    increments: np.ndarray,
-    q_rate: np.ndarray,
-    mag_var: float,
-    att_var: np.ndarray,
-    extra_R: np.ndarray,
-    bias_idx: int,
-    lag_idx: int,
-    gate: float,
-    mode: int,
-    out_x: np.ndarray,
-    out_sigma: np.ndarray,
-    out_nis: np.ndarray,
-    out_gated: np.ndarray,
-    max_consecutive_gated: int = 1 << 30,
-) -> None:
-    """Run :func:`ekf_step` over a whole sequence (N samples), writing outputs per sample.
-
-    ``z`` (N, 3), ``pitch``/``roll``/``dt`` (N,), ``att_jac`` (N, 2), ``rates``/``increments``
-    (N, 3); outputs
-    ``out_x``/``out_sigma`` (N, n), ``out_nis`` (N,), ``out_gated`` (N,) bool.
-    ``x``, ``P`` and ``x_lin`` end as the final values.  After ``max_consecutive_gated`` gated
-    samples in a row the next update is taken whatever its NIS (anchored: after adding a minute
-    of random-walk variance to heading, inclination and field and moving their anchor — not the
-    coefficients' — to the current estimate).
-    """
-    N = z.shape[0]
-    n = x.shape[0]
-    run = 0
-    ws, wj = make_workspace(n)
-    for k in range(N):
-        g = gate
-        if run >= max_consecutive_gated:
-            g = np.inf
-            if mode == MODE_ANCHORED:
-                # a persistent disagreement: the field changed faster than its random walks
-                # allow (an unmapped anomaly); loosen heading, inclination and field instead of
-                # re-linearizing (which would create false information)
-                for i in range(3):
-                    P[i, i] += q_rate[i] * 60.0
-                # move the anchor of the walk states only: the unobservable directions depend
-                # on the coefficients, whose anchor must stay put
-                for i in range(3):
-                    x_lin[i] = x[i]
-        nis, gated = _ekf_step_ws(x, P, x_lin, z[k], pitch[k], roll[k], att_jac[k], rates[k],
-                                  dt[k], increments[k], q_rate, mag_var, att_var, extra_R,
-                                  bias_idx, lag_idx, g, mode, ws, wj)
-        if gated and np.isfinite(nis):
-            run += 1
-        elif not gated:
-            run = 0
-        out_nis[k] = nis
-        out_gated[k] = gated
-        for i in range(n):
-            out_x[k, i] = x[i]
-            out_sigma[k, i] = np.sqrt(max(P[i, i], 0.0))
-
-
-@jit_parallel
-def run_many(
-    X: np.ndarray,
-    Ps: np.ndarray,
-    Z: np.ndarray,
-    pitch: np.ndarray,
-    roll: np.ndarray,
-    rates: np.ndarray,
-    dt: np.ndarray,
-    q_rate: np.ndarray,
-    mag_var: float,
-    att_var: np.ndarray,
-    gate: float,
-    out_heading: np.ndarray,
-    out_heading_sigma: np.ndarray,
-) -> None:
-    """Independent paper-EKF runs in parallel (Monte Carlo): B filters over N samples each.
-
-    ``X`` (B, n), ``Ps`` (B, n, n) initial values (overwritten by the final ones), ``Z`` (B, N, 3),
-    ``pitch``/``roll``/``dt`` (B, N), ``rates`` (B, N, 3).  Writes the heading and its σ, (B, N).
-    """
-    B = X.shape[0]
-    N = Z.shape[1]
-    for b in prange(B):
-        x = X[b]
-        P = Ps[b]
-        x_lin = x.copy()
-        inc = np.zeros(3)
-        extra = np.zeros((3, 3))
-        att = np.zeros(2)
-        ws, wj = make_workspace(x.shape[0])
-        for k in range(N):
-            att[0] = pitch[b, k]
-            att[1] = roll[b, k]
-            _ekf_step_ws(x, P, x_lin, Z[b, k], pitch[b, k], roll[b, k], att, rates[b, k],
-                         dt[b, k], inc, q_rate, mag_var, att_var, extra, -1, -1, gate, MODE_EKF,
-                         ws, wj)
-            out_heading[b, k] = x[0]
-            out_heading_sigma[b, k] = np.sqrt(max(P[0, 0], 0.0))
+    return nis, gated, loglik

@@ -1,11 +1,12 @@
 """Rauch–Tung–Striebel fixed-interval smoother for post-flight identification.
 
 Forward pass
-    The heading filter of :mod:`.kalman`, step by step: the state is propagated with
+    The heading filter, step by step: the state is propagated with
     :func:`~.models.predict_state`, the predicted mean and covariance are saved, and the update is
-    :func:`~.kalman.ekf_step` called with ``dt = 0`` (so it performs exactly the filter's
-    measurement update — Joseph form, attitude noise mapped into ``R``, gating — and nothing
-    else).  No Kalman maths is duplicated here.
+    the engine's step (:meth:`~.engine.Engine.advance`) with ``dt = 0`` (so it performs exactly
+    the filter's measurement update — Joseph form, attitude noise mapped into ``R``, gating and
+    gating recovery — and nothing else), with the attitude input of
+    :func:`~.attitude.jacobian_attitude`.  No Kalman maths or step policy is duplicated here.
 Backward pass
     With ``Φ_k`` the transition from sample ``k−1`` to ``k`` (identity, plus ``Φ[ψ, b] = −Δt_k``
     when the heading-rate-bias state is present)::
@@ -41,11 +42,15 @@ import numpy as np
 
 from ..frames import wrap_angle
 from .batch import cumulative_offsets
-from .ekf import FilterConfig, FilterKind, initial_state, run_filter, smoothed_attitude
+from .attitude import jacobian_attitude
+from .config import FilterConfig, FilterKind
+from .ekf import run_filter
+from .engine import Engine, Mode, Sample
 from .inputs import FilterInputs
-from .kalman import MODE_ANCHORED, MODE_EKF, ekf_step
 from .layout import FIELD, HEADING, INCLINATION, StateLayout
 from .models import measurement_model, predict_state
+from .start import initial_state
+from .stepper import CTR_GATED_RUN
 
 __all__ = [
     "Linearization",
@@ -194,7 +199,7 @@ class _Segment:
 
 
 class _Forward:
-    """The forward filter as a resumable sequence of steps (composes models and kalman)."""
+    """The forward filter as a resumable sequence of steps (composes models and the engine)."""
 
     def __init__(
         self, inputs: FilterInputs, config: FilterConfig, path: np.ndarray | None,
@@ -206,18 +211,23 @@ class _Forward:
         self.path = path
         self.att_jac = att_jac
         self.q = config.q_rate
-        self.mag_var = config.mag_noise_nT**2
-        self.att_var = config.att_var
-        self.gate = config.gate
-        self.extra = np.zeros((3, 3))
+        self.engine = Engine(config)
         n = self.lay.size
+        mode = Mode.EKF if path is None else Mode.ANCHORED
+        self.state = self.engine.state_from_prior(np.zeros(n), np.eye(n), mode)
         self.nis = np.full(len(inputs), np.nan)
         self.gated = np.zeros(len(inputs), dtype=bool)
-        self._run = 0
-        self._x_lin = np.zeros(n)
         self._h = np.zeros(3)
         self._H = np.zeros((3, n))
         self._J = np.zeros((3, 2))
+
+    @property
+    def gated_run(self) -> int:
+        return int(self.state.counters[CTR_GATED_RUN])
+
+    @gated_run.setter
+    def gated_run(self, value: int) -> None:
+        self.state.counters[CTR_GATED_RUN] = int(value)
 
     def predict(self, x: np.ndarray, P: np.ndarray, k: int) -> None:
         inp = self.inp
@@ -227,36 +237,37 @@ class _Forward:
             predict_state(x, P, self.q, dt, float(inp.rates_rad_s[k, 0]), float(inc[0]),
                           float(inc[1]), float(inc[2]), self.lay.bias_index)
 
-    def update(self, x: np.ndarray, P: np.ndarray, k: int) -> None:
+    def _engine_update(self, x: np.ndarray, P: np.ndarray, x_lin: np.ndarray, k: int,
+                       z: np.ndarray) -> tuple[float, bool]:
+        """The engine's update (``dt = 0``) of ``x, P`` linearized at ``x_lin``, in place."""
         inp = self.inp
-        gate = self.gate
-        if self._run >= self.cfg.max_consecutive_gated:
-            gate = np.inf
-        z = inp.mag_nT[k]
+        st = self.state
+        st.x[:] = x
+        st.P[:] = P
+        st.x_lin[:] = x_lin
+        info = self.engine.advance(st, Sample(z, float(inp.pitch_rad[k]), float(inp.roll_rad[k]),
+                                              inp.rates_rad_s[k], 0.0, inp.increments[k]),
+                                   self.att_jac[k])
+        x[:] = st.x
+        P[:] = st.P
+        return info.nis, info.gated
+
+    def update(self, x: np.ndarray, P: np.ndarray, k: int) -> None:
+        z = self.inp.mag_nT[k]
         if self.path is None:  # EKF: Jacobian at the moving estimate
-            self._x_lin[:] = x
-            nis, gated = ekf_step(
-                x, P, self._x_lin, z, float(inp.pitch_rad[k]), float(inp.roll_rad[k]),
-                self.att_jac[k], inp.rates_rad_s[k], 0.0, inp.increments[k], self.q,
-                self.mag_var, self.att_var, self.extra, self.lay.bias_index, self.lay.lag_index,
-                gate, MODE_EKF,
-            )
+            nis, gated = self._engine_update(x, P, x, k, z)
         else:
-            nis, gated = self._update_linearized(x, P, k, z, gate)
-        if gated and np.isfinite(nis):
-            self._run += 1
-        elif not gated:
-            self._run = 0
+            nis, gated = self._update_linearized(x, P, k, z)
         self.nis[k] = nis
         self.gated[k] = gated
 
-    def _update_linearized(self, x: np.ndarray, P: np.ndarray, k: int, z: np.ndarray,
-                           gate: float) -> tuple[float, bool]:
+    def _update_linearized(self, x: np.ndarray, P: np.ndarray, k: int,
+                           z: np.ndarray) -> tuple[float, bool]:
         """Update with ``h`` linearized on the nominal path: ``h(x) ≈ h(x̄) + H̄ (x − x̄)``.
 
-        ``ekf_step`` (anchored mode, anchor = x̄) updates a copy of ``x̄`` with the shifted
+        The engine's step (anchored mode, anchor = x̄) updates a copy of ``x̄`` with the shifted
         measurement ``z − H̄ (x − x̄)``; the same correction is then applied to ``x``.  ``H̄`` is
-        evaluated exactly as ``ekf_step`` does (at x̄ and the smoothed attitude), so the gain,
+        evaluated exactly as the step does (at x̄ and the smoothed attitude), so the gain,
         the Joseph covariance and the gate are the filter's own.
         """
         inp = self.inp
@@ -272,12 +283,7 @@ class _Forward:
                           self._J)
         z_shift = z - self._H @ d
         xc = xbar.copy()
-        self._x_lin[:] = xbar
-        nis, gated = ekf_step(
-            xc, P, self._x_lin, z_shift, float(inp.pitch_rad[k]), float(inp.roll_rad[k]), aj,
-            rates, 0.0, inp.increments[k], self.q, self.mag_var, self.att_var, self.extra,
-            lay.bias_index, lay.lag_index, gate, MODE_ANCHORED,
-        )
+        nis, gated = self._engine_update(xc, P, xbar, k, z_shift)
         corr = xc - xbar
         corr[HEADING] = wrap_angle(corr[HEADING])
         x += corr
@@ -370,7 +376,7 @@ def _one_pass(
                 if k == s:
                     ck_x[i] = x
                     ck_P[i] = P
-                    ck_run[i] = fw._run
+                    ck_run[i] = fw.gated_run
         x_s, P_s = x.copy(), P.copy()
         P_last = P.copy()
         # re-run each segment [s, e] (inclusive end: the prediction at e is needed) backwards
@@ -380,7 +386,7 @@ def _one_pass(
             e = min(s + m, N - 1)
             if e <= s:
                 continue
-            fw._run = int(ck_run[i])  # same gating decisions as the first run
+            fw.gated_run = int(ck_run[i])  # same gating decisions as the first run
             seg = fw.segment(ck_x[i], ck_P[i], s, e + 1, first_is_filtered=True)
             x_s, P_s = _backward(seg, x_s, P_s, dt, bias, out_x, out_s, out_P)
         fw.nis, fw.gated = saved
@@ -473,11 +479,7 @@ def smooth(
     n = config.layout.size
     if N < 1:
         raise ValueError("smooth: empty input")
-    dt_med = float(np.median(inputs.dt_s[1:])) if N > 1 else 0.0
-    att_jac = np.ascontiguousarray(
-        smoothed_attitude(inputs.pitch_rad, inputs.roll_rad,
-                          config.jacobian_attitude_samples(dt_med),
-                          np.radians(config.attitude_noise_deg)))
+    att_jac = jacobian_attitude(inputs.pitch_rad, inputs.roll_rad, inputs.dt_s, config)
     args = (att_jac, opt.checkpoint_every)
     notes: list[str] = list(inputs.notes)
     if opt.linearization is Linearization.FIXED:

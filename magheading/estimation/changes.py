@@ -1,0 +1,498 @@
+"""Shared machinery of the filters that follow abrupt carrier-field changes (SPEC §4).
+
+The switching filter (:mod:`.switching`) and its comparators (:mod:`.detectors`: EKF + CUSUM,
+GLR, known change time) all run :class:`~.engine.Engine` channels: a :class:`Channel` is an
+engine state plus the last update record, stepped by the engine's own step (so gating
+recovery, anchoring and the attitude input of the Jacobian are the plain filter's).  This
+module holds what they share: the method names, the tuning, the start (:func:`start_filter`),
+per-sample output buffers (:class:`ChangeOutputs`), known event times and the events list.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .config import FilterConfig
+from .engine import Engine, FilterState, RunOutput, Sample, UpdateInfo
+from .inputs import FilterInputs
+from .layout import INDUCED, PERMANENT, StateLayout
+
+__all__ = [
+    "ChangeMethod",
+    "SwitchingConfig",
+    "ChangeEvent",
+    "ChangeRun",
+    "Channel",
+    "StartedFilter",
+    "ChangeOutputs",
+    "start_filter",
+    "jump_covariance",
+    "body_rate",
+    "motion_noise_var",
+    "known_indices",
+    "build_events",
+    "mark_settling",
+    "COEFF_LABELS",
+]
+
+#: Labels of the 12 coefficients in event jumps.
+COEFF_LABELS = ("a", "b", "c", "d", "e", "f", "g", "h", "k", "P_nT", "Q_nT", "R_nT")
+
+
+class ChangeMethod(str, enum.Enum):
+    """Ways of following abrupt carrier-field changes (``--filter`` choices)."""
+
+    SWITCHING = "switching"  # two-structure IMM-type filter (this module)
+    EKF_CUSUM = "ekf-cusum"  # filter + CUSUM on NIS + covariance reset
+    GLR = "glr"  # windowed Willsky–Jones GLR with state correction
+    KNOWN_TIME = "known-time"  # covariance restoration at given event times (oracle)
+    NONE = "none"  # the plain filter, no change handling
+
+
+@dataclass(frozen=True)
+class SwitchingConfig:
+    """Tuning of the change-following filters.
+
+    Parameters
+    ----------
+    filter : FilterConfig
+        Tuning of the underlying heading filter (its ``kind`` selects the start: ANCHORED
+        starts with the batch-fitted anchored filter, EKF runs the paper's EKF throughout).
+    hazard_per_s : float
+        Prior rate of changes λ, 1/s (probability ``1 − exp(−λ Δt)`` per step).
+    threshold : float
+        Change probability at which the switching filter collapses and re-arms.
+    jump_induced_sigma : float
+        1σ of the jump of each induced coefficient a…k (dimensionless).
+    jump_permanent_sigma_nT : float
+        1σ of the jump of P, Q, R, nT.
+    settle_s : float
+        The jump reported for an event is the estimate this long after the detection (or just
+        before the next event) minus the estimate just before the detection.
+    cusum_drift : float
+        CUSUM: drift subtracted from ``NIS − 3`` per sample.
+    cusum_threshold : float
+        CUSUM: alarm level.
+    cusum_nis_cap : float
+        CUSUM: per-sample NIS clipped to this (one outlier cannot raise an alarm alone).
+    glr_window_s : float
+        GLR: window of candidate onset times, s.
+    glr_threshold : float
+        GLR: alarm level of the log-likelihood ratio statistic.
+    rearm_s : float
+        Minimum time between two declared changes, s.
+    disturbance : bool
+        Run the external-disturbance monitor (:mod:`.disturbance`): flagged samples are not
+        used, and a declaration is vetoed (the filter re-armed without a change, the sample
+        flagged) when the residuals of the window are world-fixed rather than body-fixed.
+    disturbance_config : DisturbanceConfig | None
+        Tuning of the monitor (None: its defaults, set for aircraft fluxgates).
+    rate_noise_s : float
+        Timing jitter between magnetometer and attitude, s: the motion-dependent variance
+        ``(rate_noise_s · |ω| · |z|)²`` is added to every axis of R in both channels
+        (:func:`motion_noise_var`).  0 (default): R as the filter configuration gives it.
+    confirm_s : float
+        Persistence test, s.  When > 0, a crossing of ``threshold`` only opens a confirmation
+        window: for ``confirm_s`` the nominal channel predicts without updates (its innovation
+        is then the residual of the pre-change coefficients) while the changed channel keeps
+        filtering.  At the end the change is declared if the probability is still above the
+        threshold and the window's residuals are a body-fixed offset (see ``body_*``);
+        otherwise the samples are flagged as disturbed and the filter goes on with the nominal
+        channel.  The declaration time is the end of the window (the jump is measured from the
+        onset).  0 (default): declare at the crossing.
+    body_spread_max : float
+        Confirmation: the spread (norm of the per-axis std) of the body-axes residuals must not
+        exceed this multiple of the norm of their mean.
+    body_drift_max : float
+        Confirmation: the difference of the mean residual of the window's second and first
+        halves must not exceed this multiple of the norm of the mean (a step, not a ramp).
+    body_nav_ratio : float
+        Confirmation, when the attitude swept at least ``confirm_rotation_deg`` in the window:
+        the body-axes spread must not exceed this multiple of the navigation-frame spread (an
+        own-field offset is fixed in body axes and swings in the navigation frame).
+    confirm_rotation_deg : float
+        Sweep needed for the ``body_nav_ratio`` test.
+    rearm_sigma_fraction : float
+        Excitation-based re-arm: after a declaration the filter is armed again only when every
+        permanent coefficient's σ has fallen below this fraction of its jump σ (the new
+        coefficients are identified); until then no change probability accumulates.
+        ``inf`` (default): re-arm after ``rearm_s`` only.
+    """
+
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    hazard_per_s: float = 1e-3
+    threshold: float = 0.99
+    jump_induced_sigma: float = 0.02
+    jump_permanent_sigma_nT: float = 1000.0
+    settle_s: float = 30.0
+    cusum_drift: float = 3.0
+    cusum_threshold: float = 80.0
+    cusum_nis_cap: float = 60.0
+    glr_window_s: float = 2.0
+    glr_threshold: float = 80.0
+    rearm_s: float = 5.0
+    disturbance: bool = True
+    disturbance_config: Any = None
+    rate_noise_s: float = 0.0
+    confirm_s: float = 0.0
+    body_spread_max: float = math.inf
+    body_drift_max: float = math.inf
+    body_nav_ratio: float = math.inf
+    confirm_rotation_deg: float = 45.0
+    rearm_sigma_fraction: float = math.inf
+
+    def __post_init__(self) -> None:
+        if not self.hazard_per_s > 0:
+            raise ValueError(f"SwitchingConfig.hazard_per_s must be > 0, got {self.hazard_per_s}")
+        if not 0.5 < self.threshold < 1:
+            raise ValueError(f"SwitchingConfig.threshold must be in (0.5, 1), got {self.threshold}")
+        for name in ("jump_induced_sigma", "jump_permanent_sigma_nT", "cusum_threshold",
+                     "glr_window_s", "glr_threshold"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SwitchingConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.settle_s < 0 or self.rearm_s < 0:
+            raise ValueError("SwitchingConfig.settle_s and rearm_s must be >= 0")
+        for name in ("rate_noise_s", "confirm_s", "confirm_rotation_deg"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"SwitchingConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("body_spread_max", "body_drift_max", "body_nav_ratio",
+                     "rearm_sigma_fraction"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SwitchingConfig.{name} must be > 0, got {getattr(self, name)}")
+
+
+def body_rate(inputs: FilterInputs) -> np.ndarray:
+    """Magnitude of the body angular rate over each interval, rad/s (N,).
+
+    The attitude ``(ψ, ϑ, γ)`` is rebuilt from pitch, roll and the integrated heading
+    increments (the unknown heading offset does not change relative rotations) and the rate is
+    the angle of ``C_k C_{k−1}ᵀ`` over ``Δt`` — well defined through gimbal lock, where the
+    Euler rates are not.  Sample 0 and intervals with ``Δt ≤ 0`` or missing attitude give 0.
+    """
+    from scipy.spatial.transform import Rotation
+
+    dt = inputs.dt_s
+    psi = np.cumsum(np.where(np.isfinite(inputs.rates_rad_s[:, 0]), inputs.rates_rad_s[:, 0],
+                             0.0) * dt)
+    ang = np.column_stack([psi, inputs.pitch_rad, inputs.roll_rad])
+    ok = np.all(np.isfinite(ang), axis=1)
+    out = np.zeros(len(dt))
+    if ok.sum() < 2:
+        return out
+    rot = Rotation.from_euler("ZYX", np.where(ok[:, None], ang, 0.0))
+    rel = rot[1:] * rot[:-1].inv()
+    w = np.zeros(len(dt))
+    valid = ok[1:] & ok[:-1] & (dt[1:] > 0)
+    w[1:] = np.where(valid, rel.magnitude() / np.where(dt[1:] > 0, dt[1:], 1.0), 0.0)
+    out[:] = w
+    return out
+
+
+def motion_noise_var(inputs: FilterInputs, rate_noise_s: float) -> np.ndarray:
+    """Per-sample extra measurement variance ``(k |ω| |z|)²``, nT² (N,).
+
+    A timing error ``δt`` between magnetometer and attitude leaves a residual
+    ``δt (ω × B)`` of size up to ``δt |ω| |B|``; with ``k = rate_noise_s`` the jitter's σ this
+    is added to every axis of R.  ``|ω|`` is the larger of the two intervals around the sample
+    (:func:`body_rate`), so a sample at the edge of a fast turn is covered too.
+    """
+    N = len(inputs)
+    if rate_noise_s <= 0 or N == 0:
+        return np.zeros(N)
+    w = body_rate(inputs)
+    w = np.maximum(w, np.r_[w[1:], 0.0])
+    b = np.linalg.norm(np.nan_to_num(inputs.mag_nT), axis=1)
+    return (rate_noise_s * w * b) ** 2
+
+
+def jump_covariance(layout: StateLayout, config: SwitchingConfig) -> np.ndarray:
+    """Restoration (jump) covariance ``Q_jump`` (n, n): diagonal on the 12 coefficients."""
+    q = np.zeros(layout.size)
+    q[INDUCED] = config.jump_induced_sigma**2
+    q[PERMANENT] = config.jump_permanent_sigma_nT**2
+    return np.diag(q)
+
+
+@dataclass(frozen=True)
+class ChangeEvent:
+    """A declared change of the carrier field.
+
+    Attributes
+    ----------
+    time_s : float
+        Detection time (for a known event: the given time).
+    index : int
+        Sample index of ``time_s``.
+    probability : float
+        Change probability at the declaration (1 for CUSUM/GLR/known events).
+    jump : dict
+        Estimated jump of each coefficient (``a`` … ``k``, ``P_nT``, ``Q_nT``, ``R_nT``).
+    jump_sigma : dict
+        1σ of each jump.
+    method : str
+    """
+
+    time_s: float
+    index: int
+    probability: float
+    jump: dict[str, float]
+    jump_sigma: dict[str, float]
+    method: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"time_s": self.time_s, "index": self.index, "probability": self.probability,
+                "method": self.method,
+                "jump": self.jump, "jump_sigma": self.jump_sigma}
+
+
+@dataclass(frozen=True)
+class ChangeRun:
+    """Per-sample output of a change-following filter.
+
+    Attributes
+    ----------
+    layout : StateLayout
+    x, sigma : ndarray (N, n)
+        Combined estimate and σ.
+    nis : ndarray (N,)
+        NIS of the nominal channel.
+    gated, warmup : ndarray (N,) bool
+    change_prob : ndarray (N,)
+        Posterior probability of a change since the last re-arm (0/1 alarm level for the
+        detectors that have no probability).
+    structure : ndarray (N,) int
+        Most probable structure (0 nominal, 1 changed); 1 from a declaration for ``settle_s``.
+    disturbed : ndarray (N,) bool
+        Samples flagged as an external disturbance (measurement rejected).
+    events : list of ChangeEvent
+    nominal_x, nominal_sigma : ndarray (N, n)
+        The nominal channel alone (the plain filter's estimate while no change is declared).
+    """
+
+    layout: StateLayout
+    x: np.ndarray
+    sigma: np.ndarray
+    nis: np.ndarray
+    gated: np.ndarray
+    warmup: np.ndarray
+    change_prob: np.ndarray
+    structure: np.ndarray
+    disturbed: np.ndarray
+    events: list[ChangeEvent]
+    nominal_x: np.ndarray | None = None
+    nominal_sigma: np.ndarray | None = None
+
+
+# ------------------------------------------------------------------ channels
+class Channel:
+    """One estimation channel: an engine state and the record of its last update.
+
+    ``x``, ``P`` and ``x_lin`` are the state's own arrays (assigning into them changes the
+    channel, as the mixing step does).  :meth:`step` advances with the engine's step.
+    """
+
+    def __init__(self, engine: Engine, state: FilterState) -> None:
+        self.engine = engine
+        self.state = state
+        self.info: UpdateInfo | None = None
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.state.x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.state.P
+
+    @property
+    def x_lin(self) -> np.ndarray:
+        return self.state.x_lin
+
+    @property
+    def mode(self) -> int:
+        return int(self.state.mode)
+
+    def copy(self) -> Channel:
+        c = Channel(self.engine, self.state.copy())
+        c.info = self.info
+        return c
+
+    def assign(self, other: Channel) -> None:
+        """Take the whole state of ``other`` (a copy)."""
+        self.state = other.state.copy()
+
+    def reanchor(self) -> None:
+        """Move the linearization anchor to the current estimate."""
+        self.state.x_lin[:] = self.state.x
+
+    def restore(self, Qj: np.ndarray) -> None:
+        """Covariance restoration after a change: ``P += Q_jump`` and re-anchor."""
+        self.state.P += Qj
+        self.reanchor()
+
+    def step(self, inputs: FilterInputs, k: int, skip_update: bool = False,
+             extra_var: float = 0.0) -> tuple[float, bool, float]:
+        """Advance over sample ``k``; returns ``(nis, gated, loglik)``.
+
+        ``extra_var`` (nT²) is added to every axis of the measurement noise of this sample.
+        """
+        info = self.engine.advance(self.state, Sample.from_inputs(inputs, k, extra_var,
+                                                                  skip_update))
+        self.info = info
+        return info.nis, info.gated, info.loglik
+
+    @property
+    def nu(self) -> np.ndarray:
+        assert self.info is not None and self.info.innovation_nT is not None
+        return self.info.innovation_nT
+
+    @property
+    def H(self) -> np.ndarray:
+        assert self.info is not None and self.info.H is not None
+        return self.info.H
+
+    @property
+    def S(self) -> np.ndarray:
+        assert self.info is not None and self.info.S is not None
+        return self.info.S
+
+    @property
+    def PHt(self) -> np.ndarray:
+        assert self.info is not None and self.info.PHt is not None
+        return self.info.PHt
+
+
+# ------------------------------------------------------------------ start of all change filters
+@dataclass
+class StartedFilter:
+    """The filter after its start window: outputs there and the channel to continue with."""
+
+    start: int  # first sample the change filter handles
+    output: RunOutput  # plain-filter outputs for samples [0, start)
+    channel: Channel
+
+
+def start_filter(inputs: FilterInputs, config: FilterConfig) -> StartedFilter:
+    """Run the heading filter over its start window and return the channel after it.
+
+    The engine runs the start window (``start_window_s``) plus one sample; with
+    ``FilterKind.ANCHORED`` the returned channel is already anchored, with ``FilterKind.EKF``
+    it is the paper's EKF.  Change detection is armed after the start window in both cases
+    (the EKF's own convergence transient would look like changes).
+    """
+    N = len(inputs)
+    dt = inputs.dt_s
+    elapsed = np.cumsum(np.r_[0.0, dt[1:]])
+    w_end = int(np.searchsorted(elapsed, config.start_window_s, side="left"))
+    start = min(w_end + 2, N)
+    engine = Engine(config)
+    state, out = engine.run(engine.initial_state(inputs), inputs, 0, start)
+    return StartedFilter(start, out, Channel(engine, state))
+
+
+class ChangeOutputs:
+    """Per-sample output buffers of a change-following run (N samples, n states)."""
+
+    def __init__(self, N: int, n: int) -> None:
+        self.x = np.empty((N, n))
+        self.sigma = np.empty((N, n))
+        self.nominal_x = np.empty((N, n))
+        self.nominal_sigma = np.empty((N, n))
+        self.nis = np.full(N, np.nan)
+        self.gated = np.zeros(N, bool)
+        self.warmup = np.zeros(N, bool)
+        self.prob = np.zeros(N)
+        self.structure = np.zeros(N, np.int8)
+        self.disturbed = np.zeros(N, bool)
+
+    def fill_start(self, sf: StartedFilter) -> None:
+        """Rows of the start window: the plain filter's outputs."""
+        r = sf.output
+        s = slice(0, sf.start)
+        for dst in (self.x, self.nominal_x):
+            dst[s] = r.x
+        for dst in (self.sigma, self.nominal_sigma):
+            dst[s] = r.sigma
+        self.nis[s] = r.nis
+        self.gated[s] = r.gated
+        self.warmup[s] = r.warmup
+
+    def store(self, k: int, x: np.ndarray, P: np.ndarray, nominal: Channel) -> None:
+        """Row ``k``: the combined estimate ``x, P`` and the nominal channel's."""
+        self.x[k] = x
+        self.sigma[k] = np.sqrt(np.maximum(np.diag(P), 0.0))
+        self.nominal_x[k] = nominal.x
+        self.nominal_sigma[k] = nominal.state.sigma
+
+    def finish(self, inputs: FilterInputs, layout: StateLayout,
+               detections: list[tuple[int, float]], settle_s: float, method: ChangeMethod,
+               onsets: list[int] | None = None) -> ChangeRun:
+        """Mark the settling samples after each declared change and package the run."""
+        mark_settling(self.structure, inputs.time_s, [d[0] for d in detections], settle_s)
+        events = build_events(inputs, self.x, self.sigma, detections, settle_s, method, onsets)
+        return ChangeRun(layout, self.x, self.sigma, self.nis, self.gated, self.warmup,
+                         self.prob, self.structure, self.disturbed, events, self.nominal_x,
+                         self.nominal_sigma)
+
+
+def known_indices(inputs: FilterInputs, start: int, times: tuple[float, ...]) -> set[int]:
+    """Sample indices of known change times (each must lie after the start window)."""
+    t = inputs.time_s
+    out = set()
+    for tt in times:
+        if not np.isfinite(tt) or tt < t[0] or tt > t[-1]:
+            raise ValueError(f"event time {tt} s is outside the log ({t[0]:.1f}–{t[-1]:.1f} s)")
+        k = int(np.searchsorted(t, tt, side="left"))
+        if k < start:
+            raise ValueError(f"event time {tt} s falls inside the start window (before "
+                             f"{t[start]:.1f} s); events there are not supported")
+        out.add(k)
+    return out
+
+
+def build_events(
+    inputs: FilterInputs,
+    x: np.ndarray,
+    sigma: np.ndarray,
+    detections: list[tuple[int, float]],
+    settle_s: float,
+    method: ChangeMethod,
+    onsets: list[int] | None = None,
+) -> list[ChangeEvent]:
+    """Events from detection indices: jump = estimate ``settle_s`` later − estimate before.
+
+    ``detections`` holds ``(index, probability)``; the "after" sample is ``settle_s`` after the
+    detection or the sample before the next detection, whichever comes first.
+    """
+    t = inputs.time_s
+    N = len(t)
+    events = []
+    for j, (k, prob) in enumerate(detections):
+        before = max((k if onsets is None else min(onsets[j], k)) - 1, 0)
+        nxt = detections[j + 1][0] - 1 if j + 1 < len(detections) else N - 1
+        after = int(min(np.searchsorted(t, t[k] + settle_s, side="left"), nxt, N - 1))
+        after = max(after, k)
+        xb = np.r_[x[before, INDUCED], x[before, PERMANENT]]
+        xa = np.r_[x[after, INDUCED], x[after, PERMANENT]]
+        sb = np.r_[sigma[before, INDUCED], sigma[before, PERMANENT]]
+        sa = np.r_[sigma[after, INDUCED], sigma[after, PERMANENT]]
+        jump = xa - xb
+        js = np.hypot(sa, sb)
+        events.append(ChangeEvent(
+            time_s=float(t[k]), index=int(k), probability=float(prob),
+            jump={c: float(v) for c, v in zip(COEFF_LABELS, jump, strict=True)},
+            jump_sigma={c: float(v) for c, v in zip(COEFF_LABELS, js, strict=True)},
+            method=method.value))
+    return events
+
+
+def mark_settling(structure: np.ndarray, t: np.ndarray, idx: list[int], settle_s: float) -> None:
+    """Structure 1 from each declaration ``idx`` for ``settle_s`` (in place)."""
+    for k in idx:
+        end = int(np.searchsorted(t, t[k] + settle_s, side="left"))
+        structure[k:end] = 1

@@ -1,0 +1,126 @@
+"""Tuning of the heading filters: :class:`FilterKind` and :class:`FilterConfig`.
+
+Parameters only (VQF style): the evolving state lives in :class:`~.engine.FilterState` and the
+coefficients derived from a config (random-walk intensities, gate, noise variances) in
+:class:`~.engine.Engine`.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
+
+__all__ = ["FilterKind", "FilterConfig"]
+
+
+class FilterKind(str, enum.Enum):
+    """Estimator variants of :func:`run_filter`."""
+
+    EKF = "ekf"
+    ANCHORED = "anchored"
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Tuning of the heading filters (documented defaults; degrees/nT at this boundary).
+
+    Priors (1σ): heading 20°, inclination 0.5°, field 300 nT, induced coefficients 0.1,
+    permanent field 5000 nT — the values of SPEC §3.  Random walks are intensities per √s; the
+    inclination and field walks (0.01°/√s, 5 nT/√s) cover an unmapped crustal anomaly crossed
+    at 60 m/s.  Innovations beyond the ``gate_probability`` χ²(3) quantile are rejected, but
+    never more than ``max_consecutive_gated`` in a row (then the update is taken: a persistent
+    disagreement is the model's problem, not an outlier); the anchored filter then first adds
+    ``gated_recovery_s`` seconds of random-walk variance to heading, inclination and field.
+    The initial heading is taken from the first ``init_samples`` usable magnetometer samples;
+    the default 1 keeps every output causal (a larger value makes the first rows depend on the
+    samples after them).  The Jacobian's attitude smoother sizes its window from the first
+    positive sampling interval (``jacobian_attitude_window_s`` of samples).
+    """
+
+    kind: FilterKind = FilterKind.ANCHORED
+    heading_sigma0_deg: float = 20.0
+    inclination_sigma0_deg: float = 0.5
+    field_sigma0_nT: float = 300.0
+    induced_sigma0: float = 0.1
+    permanent_sigma0_nT: float = 5000.0
+    induced_prior: tuple[float, ...] = (0.0,) * 9
+    permanent_prior_nT: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    heading_rw_deg_rts: float = 0.02
+    inclination_rw_deg_rts: float = 0.01
+    field_rw_nT_rts: float = 5.0
+    induced_rw_rts: float = 1e-6
+    permanent_rw_nT_rts: float = 0.05
+    mag_noise_nT: float = 10.0
+    attitude_noise_deg: float = 0.05
+    gate_probability: float = 0.99999
+    max_consecutive_gated: int = 20
+    gated_recovery_s: float = 60.0
+    fix_field: bool = False
+    fix_inclination: bool = False
+    yaw_rate_bias: bool = False
+    yaw_rate_bias_sigma0_dps: float = 0.05
+    yaw_rate_bias_rw_dps_rts: float = 1e-5
+    lag: bool = False
+    lag_prior_s: float = 0.0
+    lag_sigma0_s: float = 0.3
+    start_window_s: float = 120.0
+    init_samples: int = 1
+    jacobian_attitude_window_s: float = 40.0
+    window_knot_spacing_s: float = 5.0
+    steady_tilt_deg: float = 2.0
+    steady_reference_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        for name in ("heading_sigma0_deg", "inclination_sigma0_deg", "field_sigma0_nT",
+                     "induced_sigma0", "permanent_sigma0_nT", "mag_noise_nT"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"FilterConfig.{name} must be > 0, got {getattr(self, name)}")
+        if len(self.induced_prior) != 9:
+            raise ValueError("FilterConfig.induced_prior needs the 9 values a b c d e f g h k")
+        if not 0 < self.gate_probability <= 1:
+            raise ValueError("FilterConfig.gate_probability must be in (0, 1]")
+        if self.start_window_s <= 0:
+            raise ValueError("FilterConfig.start_window_s must be > 0")
+        if self.init_samples < 1 or self.max_consecutive_gated < 1:
+            raise ValueError("FilterConfig.init_samples and max_consecutive_gated must be >= 1")
+        if not self.gated_recovery_s >= 0:
+            raise ValueError("FilterConfig.gated_recovery_s must be >= 0")
+        if self.jacobian_attitude_window_s < 0:
+            raise ValueError("FilterConfig.jacobian_attitude_window_s must be >= 0")
+
+    def jacobian_attitude_samples(self, dt_s: float) -> int:
+        """Samples of the attitude smoother for a sampling interval ``dt_s``."""
+        if not dt_s > 0:
+            return 1
+        return max(1, int(round(self.jacobian_attitude_window_s / dt_s)))
+
+    @property
+    def layout(self) -> StateLayout:
+        return StateLayout(yaw_rate_bias=self.yaw_rate_bias, lag=self.lag)
+
+    @property
+    def gate(self) -> float:
+        return np.inf if self.gate_probability >= 1 else float(chi2.ppf(self.gate_probability, 3))
+
+    @property
+    def q_rate(self) -> np.ndarray:
+        """Random-walk intensities per state, unit²/s."""
+        lay = self.layout
+        q = np.zeros(lay.size)
+        q[HEADING] = np.radians(self.heading_rw_deg_rts) ** 2
+        q[INCLINATION] = 0.0 if self.fix_inclination else np.radians(self.inclination_rw_deg_rts) ** 2
+        q[FIELD] = 0.0 if self.fix_field else self.field_rw_nT_rts**2
+        q[INDUCED] = self.induced_rw_rts**2
+        q[PERMANENT] = self.permanent_rw_nT_rts**2
+        if self.yaw_rate_bias:
+            q[lay.bias_index] = np.radians(self.yaw_rate_bias_rw_dps_rts) ** 2
+        return q
+
+    @property
+    def att_var(self) -> np.ndarray:
+        return np.full(2, np.radians(self.attitude_noise_deg) ** 2)

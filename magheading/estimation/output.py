@@ -1,0 +1,81 @@
+"""The estimate table: one row per input sample, in input order (the output contract).
+
+Columns: ``time_s``, ``heading_mag_deg``, ``heading_mag_sigma_deg``, ``heading_deg`` (true =
+magnetic + declination), ``declination_deg``, ``inclination_deg``, ``inclination_sigma_deg``,
+``field_nT``, ``field_sigma_nT``, ``a`` … ``k``, ``P_nT``, ``Q_nT``, ``R_nT``, each coefficient
+with a ``_sigma`` column, ``nis``, ``gated``, ``warmup`` (inside the start window), and with the
+optional states ``yaw_rate_bias_dps``, ``lag_s`` (+ sigmas) and ``ins_heading_corrected_deg``
+(the INS heading corrected by the filter).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ..frames import wrap_angle, wrap_deg_360
+from ..record import COEFF_NAMES
+from .inputs import FilterInputs
+from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
+
+__all__ = ["COEFF_COLUMNS", "OUTPUT_COLUMNS", "estimate_frame"]
+
+COEFF_COLUMNS = (*COEFF_NAMES, "P_nT", "Q_nT", "R_nT")
+OUTPUT_COLUMNS: tuple[str, ...] = (
+    "time_s",
+    "heading_mag_deg",
+    "heading_mag_sigma_deg",
+    "heading_deg",
+    "declination_deg",
+    "inclination_deg",
+    "inclination_sigma_deg",
+    "field_nT",
+    "field_sigma_nT",
+    *COEFF_COLUMNS,
+    *(f"{c}_sigma" for c in COEFF_COLUMNS),
+    "nis",
+    "gated",
+)
+
+
+
+def estimate_frame(
+    inputs: FilterInputs, layout: StateLayout, x: np.ndarray, sigma: np.ndarray,
+    nis: np.ndarray, gated: np.ndarray, warmup: np.ndarray,
+) -> pd.DataFrame:
+    """Build the output table from state estimates ``x`` and σ, both (N, n)."""
+    dec = inputs.prior.declination_rad
+    cols: dict[str, Any] = {"time_s": inputs.time_s}
+    psi = x[:, HEADING]
+    cols["heading_mag_deg"] = wrap_deg_360(np.degrees(psi))
+    cols["heading_mag_sigma_deg"] = np.degrees(sigma[:, HEADING])
+    cols["heading_deg"] = wrap_deg_360(np.degrees(psi + dec))
+    cols["declination_deg"] = np.degrees(dec)
+    cols["inclination_deg"] = np.degrees(x[:, INCLINATION])
+    cols["inclination_sigma_deg"] = np.degrees(sigma[:, INCLINATION])
+    cols["field_nT"] = x[:, FIELD]
+    cols["field_sigma_nT"] = sigma[:, FIELD]
+    coef = np.column_stack([x[:, INDUCED], x[:, PERMANENT]])
+    coef_s = np.column_stack([sigma[:, INDUCED], sigma[:, PERMANENT]])
+    for i, c in enumerate(COEFF_COLUMNS):
+        cols[c] = coef[:, i]
+    for i, c in enumerate(COEFF_COLUMNS):
+        cols[f"{c}_sigma"] = coef_s[:, i]
+    cols["nis"] = nis
+    cols["gated"] = gated.astype(bool)
+    cols["warmup"] = warmup.astype(bool)
+    if layout.yaw_rate_bias:
+        b = layout.bias_index
+        cols["yaw_rate_bias_dps"] = np.degrees(x[:, b])
+        cols["yaw_rate_bias_dps_sigma"] = np.degrees(sigma[:, b])
+    if layout.lag:
+        j = layout.lag_index
+        cols["lag_s"] = x[:, j]
+        cols["lag_s_sigma"] = sigma[:, j]
+    if inputs.ins_yaw_rad is not None:
+        # the INS heading error is ins_yaw − true heading; the corrected INS heading removes it
+        cols["ins_heading_corrected_deg"] = cols["heading_deg"].copy()
+        cols["ins_heading_error_deg"] = np.degrees(wrap_angle(inputs.ins_yaw_rad - (psi + dec)))
+    return pd.DataFrame(cols)

@@ -1,0 +1,137 @@
+"""The start of the heading filters: the prior at the first sample and the start-window fit.
+
+:func:`initial_state` gives the prior mean and covariance (heading from the first usable
+magnetometer sample, inclination and field from the field model).  :func:`fit_start_window` is
+the anchored filter's switch at the end of its start window: a regularized nonlinear fit of the
+whole window with all residuals linearized at one point, and the covariance of that fit from
+the Kalman recursion along the fitted path.  :class:`~.engine.Engine` calls both.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..frames import tilt_compensated_heading
+from .batch import cumulative_offsets, fit_window
+from .config import FilterConfig
+from .inputs import FilterInputs
+from .kalman import MODE_COVARIANCE, make_workspace
+from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT
+from .stepper import N_COUNTERS, run_steps
+
+__all__ = ["initial_state", "fit_start_window"]
+
+
+def initial_state(inputs: FilterInputs, config: FilterConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Prior mean and covariance at the first sample.
+
+    The heading comes from the first ``init_samples`` measurements, compensated with the prior
+    coefficients and tilt-compensated with the attitude reference (never from the INS yaw);
+    inclination and field from the field model at the first position.
+    """
+    lay = config.layout
+    x = lay.zeros()
+    A0 = np.asarray(config.induced_prior, float).reshape(3, 3)
+    p0 = np.asarray(config.permanent_prior_nT, float)
+    m = min(max(config.init_samples, 1), len(inputs))
+    z = inputs.mag_nT[:m]
+    mag_ok = np.all(np.isfinite(inputs.mag_nT), axis=1)
+    att_ok = np.isfinite(inputs.pitch_rad) & np.isfinite(inputs.roll_rad)
+    ok = mag_ok[:m] & att_ok[:m]
+    if not ok.any():
+        both = np.flatnonzero(mag_ok & att_ok)
+        first = f" (first usable row {both[0]})" if both.size else ""
+        if not mag_ok.any():
+            raise ValueError("no finite magnetometer sample in the log")
+        if not att_ok.any():
+            raise ValueError("no finite attitude (pitch, roll) sample in the log")
+        what = ("magnetometer" if not mag_ok[:m].any() else
+                "attitude (pitch, roll)" if not att_ok[:m].any() else
+                "magnetometer and attitude together")
+        raise ValueError(f"the first {m} samples have no usable {what}{first}; start the "
+                         "estimate there (the robust pipeline of `magheading estimate` does)")
+    corrected = np.linalg.solve(np.eye(3) + A0, (z - p0).T).T
+    psi = tilt_compensated_heading(np.where(ok[:, None], corrected, 0.0),
+                                   np.where(ok, inputs.pitch_rad[:m], 0.0),
+                                   np.where(ok, inputs.roll_rad[:m], 0.0))
+    cum, _ = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
+    psi0 = psi - cum[:m, 0]
+    x[HEADING] = np.arctan2(np.mean(np.sin(psi0[ok])), np.mean(np.cos(psi0[ok])))
+    x[INCLINATION] = inputs.prior.inclination_rad[0]
+    x[FIELD] = inputs.prior.total_nT[0]
+    x[INDUCED] = A0.ravel()
+    x[PERMANENT] = p0
+    var = np.zeros(lay.size)
+    var[HEADING] = np.radians(config.heading_sigma0_deg) ** 2
+    var[INCLINATION] = 0.0 if config.fix_inclination else np.radians(config.inclination_sigma0_deg) ** 2
+    var[FIELD] = 0.0 if config.fix_field else config.field_sigma0_nT**2
+    var[INDUCED] = config.induced_sigma0**2
+    var[PERMANENT] = config.permanent_sigma0_nT**2
+    if config.yaw_rate_bias:
+        var[lay.bias_index] = np.radians(config.yaw_rate_bias_sigma0_dps) ** 2
+    if config.lag:
+        x[lay.lag_index] = config.lag_prior_s
+        var[lay.lag_index] = config.lag_sigma0_s**2
+    return x, np.diag(var)
+
+
+def fit_start_window(
+    config: FilterConfig,
+    x0: np.ndarray,
+    P0: np.ndarray,
+    z: np.ndarray,
+    pitch: np.ndarray,
+    roll: np.ndarray,
+    att_jac: np.ndarray,
+    rates: np.ndarray,
+    dt: np.ndarray,
+    inc: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fit the start window; covariance of the window from the Jacobians along the fit.
+
+    The window is fitted with heading, inclination and field free to wander as random walks
+    (knots every ``window_knot_spacing_s``), so anomalies crossed in the window do not bias the
+    coefficients.  The mean at the window end is the fitted end state; the covariance is the
+    Kalman recursion (prior, process noise, Joseph updates) with the Jacobians along the fitted
+    path, so all information in it comes from one linearization point.
+
+    Parameters
+    ----------
+    config : FilterConfig
+    x0, P0 : ndarray (n,), (n, n)
+        Prior at the window's first sample.
+    z, pitch, roll, att_jac, rates, dt, inc
+        The window's samples (as :func:`~.stepper.run_steps` takes them; ``dt[0] = 0``).
+
+    Returns
+    -------
+    x, P : ndarray (n,), (n, n)
+        Mean and covariance at the window's last sample; ``x`` is also the new anchor.
+    """
+    lay = config.layout
+    cum, tk = cumulative_offsets(rates, dt, inc, 0)
+    q = config.q_rate
+    walk = np.array([q[HEADING], q[INCLINATION], q[FIELD]])
+    fit = fit_window(x0, P0, z, pitch, roll, np.ascontiguousarray(att_jac), rates, cum, tk,
+                     config.mag_noise_nT**2, config.att_var, lay.bias_index, lay.lag_index,
+                     knot_spacing_s=config.window_knot_spacing_s, walk_rates=walk)
+    n = x0.size
+    N = z.shape[0]
+    # covariance along the fitted path: known increments plus the fitted offsets
+    inc_fit = np.array(inc, dtype=float, copy=True)
+    inc_fit[1:] += np.diff(fit.offsets, axis=0)
+    x = fit.theta.copy()
+    P = P0.copy()
+    x_lin = fit.theta.copy()
+    ctr = np.zeros(N_COUNTERS, dtype=np.int64)
+    ws, wj = make_workspace(n)
+    run_steps(x, P, x_lin, ctr, np.zeros((1, 2)), np.zeros(2), np.zeros(3),
+              np.ascontiguousarray(z), np.ascontiguousarray(pitch), np.ascontiguousarray(roll),
+              np.ascontiguousarray(rates), np.ascontiguousarray(dt),
+              np.ascontiguousarray(inc_fit), np.zeros(N), np.zeros(N, dtype=np.bool_), False,
+              np.ascontiguousarray(att_jac), config.q_rate, config.mag_noise_nT**2,
+              config.att_var, lay.bias_index, lay.lag_index, config.gate, MODE_COVARIANCE,
+              1 << 30, 0.0, ws, wj, np.empty((N, n)), np.empty((N, n)), np.empty(N),
+              np.zeros(N, dtype=np.bool_), np.empty(N))
+    x_end = fit.state_at(N - 1, cum, tk, lay.bias_index)
+    return x_end, P

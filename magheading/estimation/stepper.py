@@ -1,0 +1,260 @@
+"""The compiled per-sample driver of the engine: the only place where the step policies live.
+
+:func:`run_steps` advances a filter over a block of samples (one sample for streaming, a whole
+log for batch, a window for the start fit).  Per sample, in this order:
+
+1. the attitude input of the Jacobian (:func:`~.attitude.attitude_step`, unless given);
+2. **gating recovery**: after ``max_gated`` usable measurements in a row were rejected by the
+   gate, the next usable one is taken whatever its NIS (a persistent disagreement is the
+   model's problem, not an outlier); in the anchored mode ``recovery_s`` seconds of random-walk
+   variance are first added to heading, inclination and field and their anchor (not the
+   coefficients', which fixes the unobservable directions) is moved to the current estimate;
+3. prediction and update (:func:`~.kalman.ekf_step_ws`) with the per-sample extra noise and
+   the skip flag (prediction only);
+4. the counters (:data:`CTR_GATED_RUN` …) and the outputs.
+
+Everything that evolves is in the arguments (the engine's :class:`~.engine.FilterState`), so a
+block split anywhere gives the same result as one block.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._jit import jit, jit_inline, jit_parallel, prange
+from .attitude import attitude_step
+from .kalman import MODE_ANCHORED, MODE_EKF, ekf_step_ws, make_workspace
+
+__all__ = [
+    "CTR_GATED_RUN",
+    "CTR_STEPS",
+    "CTR_GATED",
+    "CTR_MISSING",
+    "CTR_ATT",
+    "N_COUNTERS",
+    "policy_step",
+    "run_steps",
+    "run_batch",
+]
+
+#: Positions in the integer counter array of :func:`run_steps`.
+CTR_GATED_RUN = 0  # usable measurements rejected by the gate in a row
+CTR_STEPS = 1  # samples processed
+CTR_GATED = 2  # usable measurements rejected by the gate (total)
+CTR_MISSING = 3  # samples without a usable measurement (NaN, skipped, non-PD S)
+CTR_ATT = 4  # samples seen by the attitude smoother
+N_COUNTERS = 5
+
+
+@jit
+def run_steps(
+    x: np.ndarray,
+    P: np.ndarray,
+    x_lin: np.ndarray,
+    ctr: np.ndarray,
+    att_buf: np.ndarray,
+    att_ref: np.ndarray,
+    att_params: np.ndarray,
+    z: np.ndarray,
+    pitch: np.ndarray,
+    roll: np.ndarray,
+    rates: np.ndarray,
+    dt: np.ndarray,
+    increments: np.ndarray,
+    extra_var: np.ndarray,
+    skip: np.ndarray,
+    compute_att: bool,
+    att: np.ndarray,
+    q_rate: np.ndarray,
+    mag_var: float,
+    att_var: np.ndarray,
+    bias_idx: int,
+    lag_idx: int,
+    gate: float,
+    mode: int,
+    max_gated: int,
+    recovery_s: float,
+    ws: np.ndarray,
+    wj: np.ndarray,
+    out_x: np.ndarray,
+    out_sigma: np.ndarray,
+    out_nis: np.ndarray,
+    out_gated: np.ndarray,
+    out_loglik: np.ndarray,
+) -> None:
+    """Advance a filter over N samples in place (see the module docstring for the policy).
+
+    Parameters
+    ----------
+    x, P, x_lin : ndarray (n,), (n, n), (n,)
+        Estimate, covariance and linearization anchor (updated).
+    ctr : ndarray (N_COUNTERS,) int64
+        Counters (updated).
+    att_buf, att_ref : ndarray (M, 2), (2,)
+        Attitude-smoother state (updated when ``compute_att``).
+    att_params : ndarray (3,)
+        From :func:`~.attitude.attitude_params`.
+    z : ndarray (N, 3)
+        Magnetometer, nT (NaN: prediction only).
+    pitch, roll, dt : ndarray (N,)
+        Attitude reference, rad; interval to the previous sample, s (0: no prediction).
+    rates, increments : ndarray (N, 3)
+        Rate inputs, rad/s; known increments of heading, inclination, field.
+    extra_var : ndarray (N,)
+        Extra measurement variance per sample on every axis, nT².
+    skip : ndarray (N,) bool
+        Prediction only for these samples.
+    compute_att : bool
+        Compute the attitude input into ``att`` (else read it from ``att``).
+    att : ndarray (N, 5)
+        Attitude input of the Jacobian (:data:`~.attitude.ATT_COLUMNS`).
+    q_rate, mag_var, att_var, bias_idx, lag_idx, gate, mode
+        As for :func:`~.kalman.ekf_step_ws`.
+    max_gated : int
+        Gated usable measurements in a row before an update is forced.
+    recovery_s : float
+        Random-walk seconds added to heading, inclination and field at a forced anchored update.
+    ws, wj : ndarray
+        Workspaces (:func:`~.kalman.make_workspace`); they end holding the last update record.
+    out_x, out_sigma : ndarray (N, n)
+    out_nis, out_loglik : ndarray (N,)
+    out_gated : ndarray (N,) bool
+        Per-sample outputs (after the update).
+    """
+    N = z.shape[0]
+    n = x.shape[0]
+    nan_z = np.full(3, np.nan)
+    extra_R = np.zeros((3, 3))
+    for k in range(N):
+        nis, gated, ll = policy_step(
+            x, P, x_lin, ctr, att_buf, att_ref, att_params, z[k], pitch[k], roll[k], rates[k],
+            dt[k], increments[k], extra_var[k], skip[k], compute_att, att[k], q_rate, mag_var,
+            att_var, bias_idx, lag_idx, gate, mode, max_gated, recovery_s, ws, wj, nan_z,
+            extra_R)
+        out_nis[k] = nis
+        out_gated[k] = gated
+        out_loglik[k] = ll
+        for i in range(n):
+            out_x[k, i] = x[i]
+            out_sigma[k, i] = np.sqrt(max(P[i, i], 0.0))
+
+
+@jit_inline
+def policy_step(
+    x: np.ndarray,
+    P: np.ndarray,
+    x_lin: np.ndarray,
+    ctr: np.ndarray,
+    att_buf: np.ndarray,
+    att_ref: np.ndarray,
+    att_params: np.ndarray,
+    z: np.ndarray,
+    pitch: float,
+    roll: float,
+    rates: np.ndarray,
+    dt: float,
+    increments: np.ndarray,
+    extra_var: float,
+    skip: bool,
+    compute_att: bool,
+    att: np.ndarray,
+    q_rate: np.ndarray,
+    mag_var: float,
+    att_var: np.ndarray,
+    bias_idx: int,
+    lag_idx: int,
+    gate: float,
+    mode: int,
+    max_gated: int,
+    recovery_s: float,
+    ws: np.ndarray,
+    wj: np.ndarray,
+    nan_z: np.ndarray,
+    extra_R: np.ndarray,
+) -> tuple[float, bool, float]:
+    """One sample of :func:`run_steps` (the policy of the module docstring), in place.
+
+    ``z``, ``rates``, ``increments`` (3,) and ``att`` (5,) are this sample's rows; ``nan_z``
+    (3,) NaN and ``extra_R`` (3, 3) zero off the diagonal are scratch.  Returns
+    ``(nis, gated, loglik)`` of :func:`~.kalman.ekf_step_ws`.
+    """
+    if compute_att:
+        ctr[4] = attitude_step(att_buf, ctr[4], att_ref, pitch, roll, dt, att_params, att)
+    usable = not skip
+    for i in range(3):
+        if not np.isfinite(z[i]):
+            usable = False
+    g = gate
+    if usable and ctr[0] >= max_gated:
+        g = np.inf
+        if mode == MODE_ANCHORED:
+            for i in range(3):
+                P[i, i] += q_rate[i] * recovery_s
+                x_lin[i] = x[i]
+    for i in range(3):
+        extra_R[i, i] = extra_var
+    zk = z if usable else nan_z
+    nis, gated, ll = ekf_step_ws(x, P, x_lin, zk, pitch, roll, att, rates, dt, increments,
+                                 q_rate, mag_var, att_var, extra_R, bias_idx, lag_idx, g, mode,
+                                 ws, wj)
+    ctr[1] += 1
+    if gated and np.isfinite(nis):
+        ctr[0] += 1
+        ctr[2] += 1
+    elif not gated:
+        ctr[0] = 0
+    else:
+        ctr[3] += 1
+    return nis, gated, ll
+
+
+@jit_parallel
+def run_batch(
+    X: np.ndarray,
+    Ps: np.ndarray,
+    Z: np.ndarray,
+    pitch: np.ndarray,
+    roll: np.ndarray,
+    rates: np.ndarray,
+    dt: np.ndarray,
+    q_rate: np.ndarray,
+    mag_var: float,
+    att_var: np.ndarray,
+    gate: float,
+    max_gated: int,
+    out_heading: np.ndarray,
+    out_heading_sigma: np.ndarray,
+) -> None:
+    """Independent paper-EKF runs in parallel (Monte Carlo): B filters over N samples each.
+
+    Each filter is advanced by :func:`policy_step` (the same per-sample policy as every other
+    path; the paper's EKF does not use the attitude input of the Jacobian, so it is not
+    computed).  ``X`` (B, n), ``Ps`` (B, n, n) initial values (overwritten by the final ones),
+    ``Z`` (B, N, 3), ``pitch``/``roll``/``dt`` (B, N), ``rates`` (B, N, 3).  Writes the heading
+    and its σ, (B, N).
+    """
+    B = X.shape[0]
+    N = Z.shape[1]
+    n = X.shape[1]
+    for b in prange(B):
+        x = X[b]
+        P = Ps[b]
+        x_lin = x.copy()
+        ctr = np.zeros(N_COUNTERS, dtype=np.int64)
+        buf = np.zeros((1, 2))
+        ref = np.zeros(2)
+        par = np.zeros(3)
+        inc = np.zeros(3)
+        att = np.zeros(5)
+        nan_z = np.full(3, np.nan)
+        extra_R = np.zeros((3, 3))
+        ws, wj = make_workspace(n)
+        for k in range(N):
+            att[0] = pitch[b, k]
+            att[1] = roll[b, k]
+            policy_step(x, P, x_lin, ctr, buf, ref, par, Z[b, k], pitch[b, k], roll[b, k],
+                        rates[b, k], dt[b, k], inc, 0.0, False, False, att, q_rate, mag_var,
+                        att_var, -1, -1, gate, MODE_EKF, max_gated, 0.0, ws, wj, nan_z,
+                        extra_R)
+            out_heading[b, k] = x[0]
+            out_heading_sigma[b, k] = np.sqrt(max(P[0, 0], 0.0))
