@@ -1,5 +1,12 @@
 """Public estimation API: record in, estimate table out (the output contract of issue 3).
 
+One vocabulary of methods (:class:`Method`, the values of ``--filter``): the engine-driven
+filters ``anchored`` (default), ``ekf``, the change followers ``switching``, ``cusum``, ``glr``,
+and the fixed-coefficient baselines ``swing`` and ``batch``.  Known change times
+(``event_times_s``, ``--event-time``) give covariance restoration there with ``anchored`` and
+``ekf`` (the known-time oracle) and are added as known events to the change followers.  An
+option that does not apply to the chosen method is an error naming both.
+
 Output columns (one row per input sample, same order): ``time_s``, ``heading_mag_deg``,
 ``heading_mag_sigma_deg``, ``heading_deg`` (true = magnetic + declination), ``declination_deg``,
 ``inclination_deg``, ``inclination_sigma_deg``, ``field_nT``, ``field_sigma_nT``, ``a`` … ``k``,
@@ -25,29 +32,70 @@ from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
 from .output import COEFF_COLUMNS, OUTPUT_COLUMNS, estimate_frame
 
 __all__ = [
+    "Method",
     "EstimatorKind",
     "EstimateOptions",
     "EstimateOutput",
     "estimate",
+    "estimate_inputs",
     "estimate_frame",
     "estimate_summary",
     "OUTPUT_COLUMNS",
 ]
 
-class EstimatorKind(str, enum.Enum):
-    """Estimators selectable with ``--filter``."""
+class Method(str, enum.Enum):
+    """Estimation methods (``--filter``; case-insensitive, ``ekf-cusum`` accepted for ``cusum``)."""
 
     ANCHORED = "anchored"  # default: consistent, batch-started first-estimate-Jacobian filter
     EKF = "ekf"  # the paper's EKF
     SWING = "swing"  # fixed deviation A–E from a ground compass swing (traditional)
     BATCH = "batch"  # fixed full 3×3 + hard-iron batch least-squares fit (autopilot style)
+    SWITCHING = "switching"  # two-structure switching filter for abrupt carrier-field changes
+    CUSUM = "cusum"  # anchored filter + CUSUM on NIS + covariance reset
+    GLR = "glr"  # anchored filter + windowed Willsky–Jones GLR with state correction
+
+    @classmethod
+    def parse(cls, text: str | Method) -> Method:
+        """Method from a name (case-insensitive); the error lists the choices."""
+        if isinstance(text, cls):
+            return text
+        key = str(text).strip().lower()
+        key = {"ekf-cusum": "cusum"}.get(key, key)
+        try:
+            return cls(key)
+        except ValueError:
+            raise ValueError(f"--filter {text!r}: choose one of "
+                             f"{', '.join(m.value for m in cls)}") from None
+
+    @property
+    def runs_engine(self) -> bool:
+        """Driven by the filter engine (causal, online; the baselines fit the whole log)."""
+        return self not in (Method.SWING, Method.BATCH)
+
+    @property
+    def follows_changes(self) -> bool:
+        return self in (Method.SWITCHING, Method.CUSUM, Method.GLR)
+
+    @property
+    def filter_kind(self) -> FilterKind:
+        """Kind of the underlying heading filter."""
+        return FilterKind.EKF if self is Method.EKF else FilterKind.ANCHORED
+
+
+#: Former name of :class:`Method` (the same enum).
+EstimatorKind = Method
 
 
 @dataclass(frozen=True)
 class EstimateOptions:
-    """What to run and how (see :class:`FilterConfig` for the filter tuning)."""
+    """What to run and how (see :class:`FilterConfig` for the filter tuning).
 
-    kind: EstimatorKind = EstimatorKind.ANCHORED
+    ``event_times_s``: known carrier-field change times, s (record time).  ``switching``:
+    tuning of the change followers (its ``filter`` is replaced by ``config`` with the method's
+    filter kind).  Options that do not apply to ``kind`` raise ``ValueError`` naming both.
+    """
+
+    kind: Method = Method.ANCHORED
     config: FilterConfig = field(default_factory=FilterConfig)
     site: SiteOverride = field(default_factory=SiteOverride)
     field_model: str = "auto"
@@ -55,16 +103,51 @@ class EstimateOptions:
     axis_map: str | None = None
     swing: pd.DataFrame | None = None  # columns heading_mag_deg, compass_deg (swing baseline)
     swing_noise_deg: float = 0.1
+    event_times_s: tuple[float, ...] = ()
+    switching: Any = None
+
+    def __post_init__(self) -> None:
+        kind = Method.parse(self.kind)
+        object.__setattr__(self, "kind", kind)
+        object.__setattr__(self, "event_times_s", tuple(float(t) for t in self.event_times_s))
+        bad: list[str] = []
+        if self.swing is not None and kind is not Method.SWING:
+            bad.append("--swing (a compass swing table) applies only to --filter swing")
+        if not kind.runs_engine:
+            if self.event_times_s:
+                bad.append("--event-time (known change times) needs a filter "
+                           "(anchored, ekf, switching, cusum, glr)")
+            if self.config.lag:
+                bad.append("--lag (fluxgate lag state) needs a filter")
+            if self.config.yaw_rate_bias:
+                bad.append("--yaw-rate-bias (heading-rate bias state) needs a filter")
+        if self.switching is not None and not (kind.follows_changes or self.event_times_s):
+            bad.append("a switching configuration applies only to switching, cusum, glr or "
+                       "--event-time")
+        if bad:
+            raise ValueError("; ".join(f"{b}, not --filter {kind.value}" for b in bad))
+
+    def change_config(self) -> Any:
+        """The :class:`~.changes.SwitchingConfig` of a change-following run."""
+        from .changes import SwitchingConfig
+
+        base = self.switching or SwitchingConfig()
+        return replace(base, filter=replace(self.config, kind=self.kind.filter_kind))
 
 
 @dataclass(frozen=True)
 class EstimateOutput:
-    """Result of :func:`estimate`: the output table and a summary dictionary."""
+    """Result of :func:`estimate`: the output table and a summary dictionary.
+
+    ``result`` holds the plain filters' per-sample states (None for other methods); ``events``
+    the declared or known carrier-field changes (:class:`~.changes.ChangeEvent`).
+    """
 
     frame: pd.DataFrame
     summary: dict[str, Any]
     inputs: FilterInputs
     result: FilterResult | None = None
+    events: list[Any] = field(default_factory=list)
 
 
 def _heading_sigma_from_noise(inputs: FilterInputs, config: FilterConfig) -> np.ndarray:
@@ -213,7 +296,11 @@ def _run_swing(inputs: FilterInputs, config: FilterConfig, swing: pd.DataFrame) 
 
 
 def estimate(record: FlightRecord, options: EstimateOptions | None = None) -> EstimateOutput:
-    """Estimate heading (and the carrier field, inclination, field modulus) over a record.
+    """Estimate heading (and the carrier field, inclination, field modulus) over a clean record.
+
+    This runs one method over a record as it is (a log with faults is refused by the input
+    checks); :func:`magheading.pipeline.estimate_robust` is the robust, causal pipeline around
+    it that ``magheading estimate`` runs.
 
     Parameters
     ----------
@@ -223,33 +310,48 @@ def estimate(record: FlightRecord, options: EstimateOptions | None = None) -> Es
     Returns
     -------
     EstimateOutput
-        ``frame`` follows the output contract (module docstring); ``summary`` has counts and
-        final values.
+        ``frame`` follows the output contract (module docstring, plus ``change_prob``,
+        ``structure`` and ``disturbed`` for the change followers and known events);
+        ``summary`` has counts and final values.
     """
     opt = options or EstimateOptions()
     inputs = prepare_inputs(record, site=opt.site, field_model=opt.field_model,
                             anomaly=opt.anomaly, axis_map=opt.axis_map)
+    return estimate_inputs(record, inputs, opt)
+
+
+def estimate_inputs(record: FlightRecord | None, inputs: FilterInputs,
+                    options: EstimateOptions) -> EstimateOutput:
+    """:func:`estimate` on prepared inputs (``record`` only for a simulated swing's truth)."""
+    opt = options
     result: FilterResult | None = None
-    if opt.kind in (EstimatorKind.ANCHORED, EstimatorKind.EKF):
-        kind = FilterKind.ANCHORED if opt.kind is EstimatorKind.ANCHORED else FilterKind.EKF
-        cfg = replace(opt.config, kind=kind)
+    events: list[Any] = []
+    kind = opt.kind
+    if kind.runs_engine and (kind.follows_changes or opt.event_times_s):
+        from .switching import estimate_changes
+
+        frame, events = estimate_changes(inputs, kind.value, opt.change_config(),
+                                         opt.event_times_s)
+    elif kind.runs_engine:
+        cfg = replace(opt.config, kind=kind.filter_kind)
         result = run_filter(inputs, cfg)
         frame = estimate_frame(inputs, cfg.layout, result.x, result.sigma, result.nis,
                                result.gated, result.warmup)
-    elif opt.kind is EstimatorKind.BATCH:
+    elif kind is Method.BATCH:
         frame = _run_batch(inputs, opt.config)
-    elif opt.kind is EstimatorKind.SWING:
+    else:
         swing = opt.swing
         if swing is None:
-            if not record.has_truth:
+            if record is None or not record.has_truth:
                 raise ValueError("the swing baseline needs a compass swing table (--swing FILE "
                                  "with columns heading_mag_deg, compass_deg)")
             swing = simulate_ground_swing(record, np.random.default_rng(0), opt.swing_noise_deg)
         frame = _run_swing(inputs, opt.config, swing)
-    else:  # pragma: no cover
-        raise ValueError(f"unknown estimator {opt.kind}")
-    notes = list(inputs.notes) + (list(result.notes) if result else [])
-    return EstimateOutput(frame, estimate_summary(opt, inputs, frame, notes), inputs, result)
+    notes = list(inputs.notes) + (list(result.notes[len(inputs.notes):]) if result else [])
+    summary = estimate_summary(opt, inputs, frame, notes)
+    if kind.follows_changes or opt.event_times_s:
+        summary["changes"] = [e.to_dict() for e in events]
+    return EstimateOutput(frame, summary, inputs, result, events)
 
 
 def estimate_summary(

@@ -69,6 +69,7 @@ __all__ = [
     "mix_pair",
     "run_switching",
     "estimate_switching",
+    "estimate_changes",
     "events_path",
     "events_to_json",
 ]
@@ -331,23 +332,40 @@ def estimate_switching(
         ``structure`` and ``disturbed``.
     events : list of ChangeEvent
     """
-    cfg = config or SwitchingConfig()
-    method = ChangeMethod(method)
     if inputs is None:
         inputs = prepare_inputs(record, site=site, field_model=field_model, anomaly=anomaly,
                                 axis_map=axis_map)
-    if method is ChangeMethod.KNOWN_TIME and not event_times_s:
+    return estimate_changes(inputs, method, config, event_times_s, progress, started)
+
+
+def estimate_changes(
+    inputs: FilterInputs,
+    method: ChangeMethod | str = ChangeMethod.SWITCHING,
+    config: SwitchingConfig | None = None,
+    event_times_s: tuple[float, ...] = (),
+    progress: Callable[[float], None] | None = None,
+    started: StartedFilter | None = None,
+) -> tuple[pd.DataFrame, list[ChangeEvent]]:
+    """:func:`estimate_switching` on prepared inputs.
+
+    ``method`` is a :class:`ChangeMethod` or a method name of ``--filter``: ``switching``,
+    ``cusum`` / ``ekf-cusum``, ``glr``, or ``anchored`` / ``ekf`` (the plain filter with
+    covariance restoration at the known ``event_times_s``).
+    """
+    cfg = config or SwitchingConfig()
+    name = method.value if isinstance(method, ChangeMethod) else str(method).lower()
+    name = {"anchored": "known-time", "ekf": "known-time", "cusum": "ekf-cusum"}.get(name, name)
+    m = ChangeMethod(name)
+    if m is ChangeMethod.KNOWN_TIME and not event_times_s:
         raise ValueError("method known-time needs at least one event time (--event-time)")
-    if method is ChangeMethod.SWITCHING:
+    if m is ChangeMethod.SWITCHING:
         run = run_switching(inputs, cfg, progress, started, event_times_s)
-    elif method is ChangeMethod.EKF_CUSUM:
+    elif m is ChangeMethod.EKF_CUSUM:
         run = run_cusum(inputs, cfg, event_times_s, progress, started)
-    elif method is ChangeMethod.GLR:
+    elif m is ChangeMethod.GLR:
         run = run_glr(inputs, cfg, event_times_s, progress, started)
-    elif method in (ChangeMethod.KNOWN_TIME, ChangeMethod.NONE):
+    else:
         run = run_known_time(inputs, cfg, event_times_s, progress, started)
-    else:  # pragma: no cover
-        raise ValueError(f"unknown change method {method}")
     frame = estimate_frame(inputs, run.layout, run.x, run.sigma, run.nis, run.gated, run.warmup)
     frame["change_prob"] = run.change_prob
     frame["structure"] = run.structure.astype(int)
