@@ -4,7 +4,7 @@ Every injector takes a record (or the result of an earlier injection, so faults 
 returns a :class:`FaultyLog`: the modified table plus the ground-truth list of what was done
 and where (rows of the *output* table).  The table is deliberately not wrapped in a
 :class:`~magheading.record.FlightRecord`, because some faults (time going backwards, duplicated
-timestamps) make it invalid as a canonical record; :func:`magheading.robust.clean_record` takes
+timestamps) make it invalid as a canonical record; :func:`magheading.cleaning.clean_record` takes
 it as it is.
 
 Faults
@@ -347,7 +347,7 @@ def inject(log: Any, specs: Sequence[tuple[FaultKind | str, dict[str, Any]]],
     return out
 
 
-#: Which reported kinds (:class:`magheading.robust.DataFault` values) count as reporting a fault.
+#: Which reported kinds (:class:`magheading.cleaning.DataFault` values) count as reporting a fault.
 REPORTED_AS: dict[FaultKind, tuple[str, ...]] = {
     FaultKind.DROPOUT: ("gap",),
     FaultKind.MISSING: ("missing_mag",),

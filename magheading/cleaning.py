@@ -1,0 +1,587 @@
+"""Input cleaning: turn a raw table into a valid canonical record plus a report of every fault.
+
+:func:`clean_record` sits between the record contract (:mod:`magheading.record`) and the
+estimators: it repairs what can be repaired (time order, duplicates, unusable samples), says
+what it did in a :class:`FaultReport` (events with INPUT row positions, the input → cleaned
+row map, the rows where an estimator must restart) and raises
+:class:`~magheading.record.RecordError` for what cannot be repaired.
+:func:`magheading.robust.estimate_robust` runs the filters on its output.
+
+Decisions (documented once here)
+--------------------------------
+* **Infinite values** in the sensor columns (magnetometer, attitude, heading rate, INS yaw) are
+  read as missing (NaN) and handled below; an infinite pitch does not make the log "out of
+  range".
+* **Non-finite timestamps** and **duplicated timestamps** (same time as the previous kept row):
+  the row is dropped; its output row repeats the estimate of the kept row at that time.
+* **Time going backwards**: if the time stays below the last kept time for at least
+  ``reset_min_samples`` rows, it is a *clock reset*: the rest of the log is re-based so that the
+  reset step equals the median step, and the estimator is restarted there.  A shorter excursion
+  is a burst of *out-of-order* rows: they are dropped (output = estimate of the previous row).
+* **Gaps** (a step above ``gap_factor`` × median step and ``min_gap_s``): kept as real time (a
+  dropout), and the estimator is restarted after it (a forward time jump cannot be told from a
+  dropout, and either leaves the heading propagation unverified).
+* **Irregular steps** (outside 0.5–1.5 × median): counted only.
+* **Missing magnetometer samples** (NaN/inf), **missing attitude** (pitch or roll NaN/inf, also
+  at the start or the end of the log, and also on rows whose magnetometer sample is missing:
+  both kinds are flagged), **saturation** (an axis at or beyond ``saturation_limit_nT``, or
+  holding, for ``rail_min_samples``, one value within 10 % of its largest magnitude that the
+  neighbouring samples never exceed), **a stuck or dead axis** (one axis exactly constant for
+  ``stuck_min_s`` while the others move, or all three constant) and **frozen attitude** (pitch
+  and roll exactly constant for ``frozen_min_s``): the magnetometer sample becomes NaN, which the
+  filter treats as prediction only, so an estimator starts at the first row where both the
+  magnetometer and the attitude are usable (:attr:`FaultReport.first_usable`).  A constant run
+  that opens the log includes its first row (there is no earlier good sample).  The heading
+  rate of a frozen INS is not trusted either: the estimator restarts after a freeze and after
+  a measurement outage longer than ``outage_restart_s``.
+* **Missing heading rate** (the rate source only: ``yaw_rate_dps`` when present, else
+  ``ins_yaw_deg``): ``yaw_rate_dps`` is filled from the increments of ``ins_yaw_deg`` where both
+  neighbouring INS yaws exist, else linearly interpolated in time between the neighbouring rates,
+  else (before the first or after the last rate) held at 0; a missing ``ins_yaw_deg`` is
+  interpolated along the shortest turn between its neighbours (the heading change across the
+  hole is spread over it) and held before the first / after the last value (rate 0).  A NaN
+  ``ins_yaw_deg`` beside a ``yaw_rate_dps`` column is left alone (the filters do not read it).
+* **Spikes** (an axis more than ``spike_threshold_nT`` from its 5-sample running median): counted
+  and left to the filter's innovation gate (its gated count is reported beside).
+* Structural problems (missing columns, text in numeric columns, units) are not repairable: they
+  raise :class:`~magheading.record.RecordError` naming the problem.  A log in which no row has
+  both a usable magnetometer sample and attitude is cleaned and reported (all rows flagged);
+  :meth:`FaultReport.unusable_summary` says why, for the error an estimator raises.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import pandas as pd
+
+from .record import FlightRecord, RecordError, validate_frame
+
+__all__ = [
+    "DataFault",
+    "CleanConfig",
+    "FaultEvent",
+    "FaultReport",
+    "RestartInfo",
+    "clean_record",
+    "true_runs",
+]
+
+_MAG = ["mag_x_nT", "mag_y_nT", "mag_z_nT"]
+_ATT = ["pitch_deg", "roll_deg"]
+#: Sensor columns whose infinite values are read as missing.
+_SENSOR_COLUMNS = (*_MAG, *_ATT, "yaw_rate_dps", "ins_yaw_deg")
+
+
+class DataFault(enum.StrEnum):
+    """Kinds of handled input problems and filter events."""
+
+    NAN_TIME = "nan_time"
+    DUPLICATE_TIME = "duplicate_time"
+    OUT_OF_ORDER = "out_of_order"
+    TIME_RESET = "time_reset"
+    GAP = "gap"
+    IRREGULAR_RATE = "irregular_rate"
+    MISSING_MAG = "missing_mag"
+    MISSING_ATTITUDE = "missing_attitude"
+    MISSING_RATE = "missing_rate"
+    SATURATION = "saturation"
+    STUCK_AXIS = "stuck_axis"
+    FROZEN_ATTITUDE = "frozen_attitude"
+    SPIKE = "spike"
+    GATED = "gated"
+    DIVERGENCE = "divergence"
+    UNHEALTHY_COVARIANCE = "unhealthy_covariance"
+    SEGMENT_FAILED = "segment_failed"
+
+
+#: Kinds that make a row's magnetometer sample unusable, with the words used in messages.
+_UNUSABLE_WORDS: dict[DataFault, str] = {
+    DataFault.MISSING_ATTITUDE: "attitude (pitch/roll) missing",
+    DataFault.MISSING_MAG: "magnetometer sample missing",
+    DataFault.SATURATION: "magnetometer saturated",
+    DataFault.STUCK_AXIS: "magnetometer axis stuck or dead (constant)",
+    DataFault.FROZEN_ATTITUDE: "attitude frozen (pitch and roll constant)",
+}
+
+
+@dataclass(frozen=True)
+class CleanConfig:
+    """Thresholds of :func:`clean_record` (see the module notes for what each one does)."""
+
+    gap_factor: float = 3.0
+    min_gap_s: float = 0.5
+    reset_min_samples: int = 5
+    saturation_limit_nT: float | None = None
+    rail_min_samples: int = 3
+    stuck_min_s: float = 3.0
+    frozen_min_s: float = 2.0
+    spike_threshold_nT: float = 3000.0
+    outage_restart_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not self.gap_factor > 1:
+            raise ValueError("CleanConfig.gap_factor must be > 1")
+        if self.reset_min_samples < 1 or self.rail_min_samples < 2:
+            raise ValueError("CleanConfig: reset_min_samples >= 1 and rail_min_samples >= 2")
+        if self.saturation_limit_nT is not None and not self.saturation_limit_nT > 0:
+            raise ValueError("CleanConfig.saturation_limit_nT must be > 0")
+        for name in ("stuck_min_s", "frozen_min_s", "spike_threshold_nT", "outage_restart_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"CleanConfig.{name} must be > 0")
+
+
+@dataclass(frozen=True)
+class FaultEvent:
+    """One run of consecutive rows with the same problem.
+
+    Attributes
+    ----------
+    kind : DataFault
+    first_row, last_row : int
+        Positions in the INPUT table (inclusive).
+    count : int
+        Rows concerned.
+    time_s : float
+        Input time of the first row, s.
+    action : str
+        What was done.
+    """
+
+    kind: DataFault
+    first_row: int
+    last_row: int
+    count: int
+    time_s: float
+    action: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind.value, "first_row": self.first_row, "last_row": self.last_row,
+                "count": self.count, "time_s": self.time_s, "action": self.action}
+
+
+class RestartInfo(Protocol):
+    """What a :class:`FaultReport` reads of an estimator restart
+    (:class:`magheading.robust.Restart` is one)."""
+
+    @property
+    def row(self) -> int: ...
+    @property
+    def time_s(self) -> float: ...
+    @property
+    def reason(self) -> DataFault: ...
+    @property
+    def heading_sigma0_deg(self) -> float: ...
+    @property
+    def continued(self) -> bool: ...
+
+
+@dataclass
+class FaultReport:
+    """Everything :func:`clean_record` and :func:`magheading.robust.estimate_robust` handled.
+
+    Attributes
+    ----------
+    n_input : int
+        Rows of the input table.
+    events : list of FaultEvent
+    kept_rows : ndarray (M,)
+        Input row of each cleaned-record row.
+    row_map : ndarray (n_input,)
+        Cleaned-record row whose estimate each input row receives (-1: none, e.g. rows before
+        the first usable timestamp).
+    boundaries : list of (int, DataFault)
+        Cleaned rows where the estimator must restart (gap, clock reset, freeze, outage).
+    restarts : list of RestartInfo
+        Filled by the estimator.
+    health : list of str
+        Health-check notes.
+    usable : ndarray (M,) bool
+        Cleaned rows whose magnetometer sample reaches the filter (magnetometer and attitude
+        both usable).
+    empty_columns : tuple of str
+        Magnetometer and attitude columns without a single finite value.
+    constant_columns : tuple of str
+        Magnetometer and attitude columns holding one value over the whole log (dead or frozen).
+    """
+
+    n_input: int
+    events: list[FaultEvent] = field(default_factory=list)
+    kept_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    row_map: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    boundaries: list[tuple[int, DataFault]] = field(default_factory=list)
+    restarts: list[RestartInfo] = field(default_factory=list)
+    health: list[str] = field(default_factory=list)
+    usable: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    empty_columns: tuple[str, ...] = ()
+    constant_columns: tuple[str, ...] = ()
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Rows per fault kind."""
+        out: dict[str, int] = {}
+        for e in self.events:
+            out[e.kind.value] = out.get(e.kind.value, 0) + e.count
+        return out
+
+    @property
+    def first_usable(self) -> int | None:
+        """First cleaned row with a usable magnetometer sample and attitude (``None``: none)."""
+        idx = np.flatnonzero(self.usable)
+        return int(idx[0]) if idx.size else None
+
+    def rows_of(self, kind: DataFault) -> np.ndarray:
+        """Input rows flagged with ``kind``."""
+        parts = [np.arange(e.first_row, e.last_row + 1) for e in self.events if e.kind is kind]
+        return np.unique(np.concatenate(parts)) if parts else np.zeros(0, int)
+
+    def unusable_summary(self) -> str:
+        """Why rows lack a usable measurement, most frequent reason first (the message of the
+        error raised when no row is usable)."""
+        n = int(self.kept_rows.size)
+        counts = self.counts
+        parts = []
+        if self.empty_columns:
+            parts.append(f"no finite value in {', '.join(self.empty_columns)}")
+        if self.constant_columns:
+            parts.append(f"one value in every row of {', '.join(self.constant_columns)}")
+        found = sorted(((counts.get(k.value, 0), words) for k, words in _UNUSABLE_WORDS.items()),
+                       key=lambda cw: -cw[0])
+        parts += [f"{words} in {c} of {n} rows" for c, words in found if c > 0]
+        bad = n - int(np.count_nonzero(self.usable))
+        head = ("no row has both a usable magnetometer sample and attitude" if bad == n else
+                f"{bad} of {n} rows lack a usable magnetometer sample with attitude")
+        return head + (": " + "; ".join(parts) if parts else "")
+
+    def lines(self) -> list[str]:
+        """Human-readable summary, one line per event kind, restart and health note."""
+        out = [f"input rows: {self.n_input}, used rows: {self.kept_rows.size}"]
+        for kind, n in sorted(self.counts.items()):
+            ev = [e for e in self.events if e.kind.value == kind]
+            where = ", ".join(f"{e.first_row}" + (f"-{e.last_row}" if e.last_row > e.first_row
+                                                   else "") for e in ev[:4])
+            more = ", …" if len(ev) > 4 else ""
+            out.append(f"{kind}: {n} rows in {len(ev)} run(s) at rows {where}{more}: "
+                       f"{ev[0].action}")
+        for r in self.restarts:
+            how = ("new start" if not r.continued else "state carried over" +
+                   ("" if r.reason is DataFault.MISSING_MAG else ", heading re-derived"))
+            out.append(f"restart at row {r.row} (t={r.time_s:.1f} s): {r.reason.value}, "
+                       f"{how}, heading σ0 {r.heading_sigma0_deg:.2g}°")
+        out += [f"health: {h}" for h in self.health]
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"n_input": self.n_input, "n_used": int(self.kept_rows.size),
+                "counts": self.counts, "events": [e.to_dict() for e in self.events],
+                "restarts": [{"row": r.row, "time_s": r.time_s, "reason": r.reason.value,
+                              "heading_sigma0_deg": r.heading_sigma0_deg,
+                              "continued": r.continued}
+                             for r in self.restarts],
+                "health": list(self.health)}
+
+
+def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Inclusive ``(first, last)`` index runs where ``mask`` is True."""
+    m = np.asarray(mask, bool)
+    if not m.any():
+        return []
+    d = np.diff(np.r_[0, m.astype(np.int8), 0])
+    starts = np.flatnonzero(d == 1)
+    ends = np.flatnonzero(d == -1) - 1
+    return list(zip(starts.tolist(), ends.tolist(), strict=True))
+
+
+def _constant_runs(v: np.ndarray, min_len: int) -> np.ndarray:
+    """Mask of samples inside runs of exactly repeated values at least ``min_len`` long
+    (the first sample of a run is the last good one and is not flagged, unless the run opens
+    the series: then nothing shows that sample was good)."""
+    same = np.r_[False, np.diff(v) == 0.0]
+    out = np.zeros(v.size, bool)
+    for a, b in true_runs(same):
+        if b - a + 2 >= min_len:
+            out[a - 1 if a == 1 else a: b + 1] = True
+    return out
+
+
+def _bridge_breaks(mask: np.ndarray, v: np.ndarray, max_break: int = 3) -> np.ndarray:
+    """Join runs of ``mask`` separated by at most ``max_break`` samples when the value on both
+    sides is the same (a spike or a glitch on a stuck axis does not end the fault)."""
+    out = mask.copy()
+    runs = true_runs(mask)
+    for (_, b0), (a1, _) in zip(runs[:-1], runs[1:], strict=True):
+        if 0 < a1 - b0 - 1 <= max_break and v[b0] == v[a1]:
+            out[b0 + 1: a1] = True
+    return out
+
+
+def _finite(v: np.ndarray) -> np.ndarray:
+    return v[np.isfinite(v)]
+
+
+def _structural_check(df: pd.DataFrame, source: str) -> None:
+    rep = validate_frame(df, source)
+    fatal = [e for e in rep.errors if "time_s" not in e]
+    if fatal:
+        raise RecordError("; ".join(fatal))
+
+
+def _infinite_to_nan(df: pd.DataFrame) -> pd.DataFrame:
+    """Copy of ``df`` with ±inf in the numeric sensor columns replaced by NaN."""
+    bad = [c for c in _SENSOR_COLUMNS if c in df and pd.api.types.is_numeric_dtype(df[c])
+           and np.isinf(df[c].to_numpy(float)).any()]
+    if not bad:
+        return df
+    out = df.copy()
+    for c in bad:
+        v = out[c].to_numpy(float)
+        out[c] = np.where(np.isinf(v), np.nan, v)
+    return out
+
+
+def _fill_rate(rate: np.ndarray, t: np.ndarray, ins_yaw: np.ndarray | None,
+               ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Fill missing ``yaw_rate_dps`` samples (row 0 is never read: set to 0, not flagged).
+
+    Returns the filled rate and the flagged rows per way of filling."""
+    out = rate.copy()
+    miss = ~np.isfinite(out)
+    miss[0] = False
+    out[0] = out[0] if np.isfinite(out[0]) else 0.0
+    how = {"ins": np.zeros(out.size, bool), "interp": np.zeros(out.size, bool),
+           "zero": np.zeros(out.size, bool)}
+    if not miss.any():
+        return out, how
+    if ins_yaw is not None:
+        step = np.r_[np.nan, (np.diff(ins_yaw) + 180.0) % 360.0 - 180.0]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            from_ins = step / np.r_[np.nan, np.diff(t)]
+        use = miss & np.isfinite(from_ins)
+        out[use] = from_ins[use]
+        how["ins"] = use
+    left = miss & ~how["ins"]
+    ok = np.flatnonzero(np.isfinite(rate) & (np.arange(rate.size) > 0))
+    if ok.size:
+        inside = left & (t > t[ok[0]]) & (t < t[ok[-1]])
+        out[inside] = np.interp(t[inside], t[ok], rate[ok])
+        how["interp"] = inside
+    how["zero"] = left & ~how["interp"]
+    out[how["zero"]] = 0.0
+    return out, how
+
+
+def _fill_ins_yaw(yaw: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fill missing ``ins_yaw_deg`` samples: interpolated along the shortest turn between the
+    neighbouring values, held before the first and after the last.  Returns the filled yaw and
+    the interpolated and held rows."""
+    miss = ~np.isfinite(yaw)
+    out = yaw.copy()
+    ok = np.flatnonzero(~miss)
+    if not miss.any() or ok.size == 0:
+        return out, np.zeros(yaw.size, bool), miss
+    unwrapped = np.degrees(np.unwrap(np.radians(yaw[ok])))
+    out[miss] = np.interp(t[miss], t[ok], unwrapped) % 360.0
+    inside = miss & (t > t[ok[0]]) & (t < t[ok[-1]])
+    return out, inside, miss & ~inside
+
+
+def clean_record(
+    record: FlightRecord | pd.DataFrame, config: CleanConfig | None = None,
+    source: str | None = None,
+) -> tuple[FlightRecord, FaultReport]:
+    """Detect and handle bad samples (see the module notes for every decision).
+
+    Parameters
+    ----------
+    record : FlightRecord or DataFrame
+        The input; a table may break the record contract in ways this function repairs (time
+        order, duplicates).
+    config : CleanConfig, optional
+    source : str, optional
+        Name used in messages (defaults to the record's ``source`` metadata).
+
+    Returns
+    -------
+    cleaned : FlightRecord
+        Valid canonical record (strictly increasing time; unusable magnetometer samples NaN;
+        heading-rate input filled).
+    report : FaultReport
+        Events with input-row positions, the input→cleaned row map, the restart boundaries
+        and the usable rows.
+
+    Raises
+    ------
+    RecordError
+        Problems no cleaning can repair (missing columns, non-numeric data, unit errors, fewer
+        than two usable timestamps).
+    """
+    cfg = config or CleanConfig()
+    if isinstance(record, FlightRecord):
+        df0, meta = record.data, dict(record.meta)
+    else:
+        df0, meta = record, {}
+    src = source or str(meta.get("source", "record"))
+    df0 = df0.drop(columns=[c for c in df0.columns if str(c).startswith("_")])
+    df0 = _infinite_to_nan(df0.reset_index(drop=True))
+    _structural_check(df0, src)
+    n_in = len(df0)
+    rep = FaultReport(n_input=n_in)
+    t_in = df0["time_s"].to_numpy(float)
+
+    def add(kind: DataFault, rows: np.ndarray, action: str) -> None:
+        for a, b in true_runs(np.isin(np.arange(n_in), rows)):
+            rep.events.append(FaultEvent(kind, a, b, b - a + 1, float(t_in[a]), action))
+
+    # --- timestamps ---------------------------------------------------------------------------
+    finite_t = np.isfinite(t_in)
+    add(DataFault.NAN_TIME, np.flatnonzero(~finite_t), "row dropped")
+    pos_dt = np.diff(t_in[finite_t])
+    pos_dt = pos_dt[pos_dt > 0]
+    if pos_dt.size == 0:
+        raise RecordError(f"{src}: fewer than two distinct finite timestamps")
+    med = float(np.median(pos_dt))
+    t = t_in.copy()
+    keep = np.zeros(n_in, bool)
+    dup, ooo, resets = [], [], []
+    last = -np.inf
+    offset = 0.0
+    cand = np.flatnonzero(finite_t)
+    for j, i in enumerate(cand):
+        ti = t_in[i] + offset
+        if ti > last:
+            keep[i], t[i], last = True, ti, ti
+            continue
+        if ti == last:
+            dup.append(i)
+            continue
+        ahead = cand[j + 1: j + 1 + cfg.reset_min_samples]
+        if ahead.size >= cfg.reset_min_samples and np.all(t_in[ahead] + offset < last):
+            offset += last + med - ti
+            ti = t_in[i] + offset
+            keep[i], t[i], last = True, ti, ti
+            resets.append(i)
+        else:
+            ooo.append(i)
+    add(DataFault.DUPLICATE_TIME, np.array(dup, int), "row dropped (same time as previous)")
+    add(DataFault.OUT_OF_ORDER, np.array(ooo, int), "row dropped (time went backwards)")
+    add(DataFault.TIME_RESET, np.array(resets, int),
+        "clock reset: later time re-based, estimator restarted")
+    kept = np.flatnonzero(keep)
+    if kept.size < 2:
+        raise RecordError(f"{src}: fewer than two usable timestamps")
+    row_map = np.full(n_in, -1, int)
+    row_map[kept] = np.arange(kept.size)
+    # dropped rows take the estimate of the last kept row before them
+    filled = np.maximum.accumulate(np.where(row_map >= 0, row_map, -1))
+    row_map = filled
+    df = df0.iloc[kept].reset_index(drop=True).copy()
+    df["time_s"] = t[kept]
+    tc = t[kept]
+    dt = np.diff(tc)
+    gap = np.r_[False, dt > max(cfg.gap_factor * med, cfg.min_gap_s)]
+    add(DataFault.GAP, kept[gap], "gap kept as time; estimator restarted after it")
+    irregular = np.r_[False, ((dt < 0.5 * med) | (dt > 1.5 * med))] & ~gap
+    add(DataFault.IRREGULAR_RATE, kept[irregular], "counted (filter uses the actual step)")
+    boundaries: list[tuple[int, DataFault]] = [(int(i), DataFault.GAP)
+                                               for i in np.flatnonzero(gap)]
+    boundaries += [(int(row_map[i]), DataFault.TIME_RESET) for i in resets]
+
+    # --- heading rate -------------------------------------------------------------------------
+    ins = df["ins_yaw_deg"].to_numpy(float) if "ins_yaw_deg" in df else None
+    if "yaw_rate_dps" in df:
+        rate, how = _fill_rate(df["yaw_rate_dps"].to_numpy(float), tc, ins)
+        add(DataFault.MISSING_RATE, kept[how["ins"]], "heading rate from ins_yaw_deg increments")
+        add(DataFault.MISSING_RATE, kept[how["interp"]],
+            "heading rate interpolated between its neighbours")
+        add(DataFault.MISSING_RATE, kept[how["zero"]], "heading rate held at 0")
+        df["yaw_rate_dps"] = rate
+    elif ins is not None:
+        yaw, inside, held = _fill_ins_yaw(ins, tc)
+        add(DataFault.MISSING_RATE, kept[inside],
+            "ins_yaw_deg interpolated (heading change spread over the hole)")
+        add(DataFault.MISSING_RATE, kept[held], "ins_yaw_deg held (heading rate 0)")
+        df["ins_yaw_deg"] = yaw
+
+    # --- magnetometer and attitude ---------------------------------------------------------------
+    mag = df[_MAG].to_numpy(float).copy()
+    unusable = np.zeros(len(df), bool)
+    miss = ~np.all(np.isfinite(mag), axis=1)
+    add(DataFault.MISSING_MAG, kept[miss], "prediction only")
+    unusable |= miss
+    pr = df[_ATT].to_numpy(float)
+    miss_att = ~np.all(np.isfinite(pr), axis=1)
+    add(DataFault.MISSING_ATTITUDE, kept[miss_att], "magnetometer sample unused: prediction only")
+    unusable |= miss_att
+    sat = np.zeros(len(df), bool)
+    for j in range(3):
+        v = mag[:, j]
+        with np.errstate(invalid="ignore"):
+            if cfg.saturation_limit_nT is not None:
+                sat |= np.abs(v) >= cfg.saturation_limit_nT
+            if not np.isfinite(v).any():
+                continue
+            top = float(np.nanmax(np.abs(v)))
+            const = _constant_runs(v, cfg.rail_min_samples)
+            for a, b in true_runs(const):
+                # a rail: one value near the axis's extreme that its neighbours never exceed
+                lo, hi = max(a - 1 - (b - a + 1), 0), min(b + 1 + (b - a + 1), v.size)
+                around = np.abs(np.r_[v[lo: max(a - 1, 0)], v[b + 1: hi]])
+                around = around[np.isfinite(around)]
+                # (a dead axis held at 0 is no rail: it is left to the stuck-axis check)
+                if abs(v[b]) > 0 and abs(v[b]) >= 0.9 * top and (
+                        around.size == 0 or around.max() <= abs(v[b])):
+                    sat[max(a - 1, 0): b + 1] = True
+    sat &= ~miss
+    add(DataFault.SATURATION, kept[sat], "sample at the rail: prediction only")
+    unusable |= sat
+    m_stuck = max(2, int(round(cfg.stuck_min_s / med)) + 1)
+    stuck = np.zeros(len(df), bool)
+    const_axes = np.column_stack([_bridge_breaks(_constant_runs(mag[:, j], m_stuck), mag[:, j])
+                                  for j in range(3)])
+    moving = ~np.all(np.r_[[[False] * 3], np.diff(mag, axis=0) == 0.0], axis=1)
+    for j in range(3):
+        stuck |= const_axes[:, j] & ~sat & ~miss
+    stuck &= moving | np.all(const_axes, axis=1)
+    for a, b in true_runs(stuck):
+        axes = [_MAG[j] for j in range(3) if const_axes[a: b + 1, j].any()]
+        add(DataFault.STUCK_AXIS, kept[a: b + 1],
+            f"axis constant ({', '.join(axes)}): prediction only")
+    unusable |= stuck
+    m_frozen = max(2, int(round(cfg.frozen_min_s / med)) + 1)
+    frozen = _constant_runs(pr[:, 0], m_frozen) & _constant_runs(pr[:, 1], m_frozen)
+    add(DataFault.FROZEN_ATTITUDE, kept[frozen],
+        "attitude frozen: prediction only, estimator restarted after it")
+    unusable |= frozen
+    for _, b in true_runs(frozen):
+        if b + 1 < len(df):
+            boundaries.append((b + 1, DataFault.FROZEN_ATTITUDE))
+    mag[unusable] = np.nan
+    m_out = max(2, int(round(cfg.outage_restart_s / med)))
+    for a, b in true_runs(unusable & ~frozen):
+        if b - a + 1 >= m_out and b + 1 < len(df):
+            boundaries.append((b + 1, DataFault.MISSING_MAG))
+    # spikes: far from the running median (left to the filter's gate)
+    med5 = pd.DataFrame(mag).rolling(5, center=True, min_periods=3).median().to_numpy()
+    with np.errstate(invalid="ignore"):
+        spike = np.any(np.abs(mag - med5) > cfg.spike_threshold_nT, axis=1)
+    add(DataFault.SPIKE, kept[spike], "left to the innovation gate")
+    df[_MAG] = mag
+    rep.events.sort(key=lambda e: (e.first_row, e.kind.value))
+    rep.kept_rows = kept
+    rep.row_map = row_map
+    rep.boundaries = sorted({b: k for b, k in sorted(boundaries, reverse=True)}.items())
+    rep.usable = ~unusable
+    rep.empty_columns = tuple(c for c in (*_MAG, *_ATT)
+                              if not np.isfinite(df0[c].to_numpy(float)).any())
+    rep.constant_columns = tuple(c for c in (*_MAG, *_ATT)
+                                 if _finite(df0[c].to_numpy(float)).size > 1
+                                 and np.unique(_finite(df0[c].to_numpy(float))).size == 1)
+    meta = {**meta, "source": src, "cleaned": True}
+    try:
+        cleaned = FlightRecord(df, meta)
+    except RecordError as exc:
+        raise RecordError(f"{src}: unusable after cleaning: {exc}") from exc
+    return cleaned, rep
