@@ -12,7 +12,7 @@ from magheading.estimation.ekf import FilterConfig, FilterKind
 from magheading.estimation.inputs import prepare_inputs
 from magheading.estimation.layout import StateLayout
 from magheading.estimation.switching import SwitchingConfig, start_filter
-from magheading.frames import body_field
+from magheading.frames import body_field, dcm_nav_to_body
 from magheading.scenario import simulate
 
 CFG = SwitchingConfig(filter=FilterConfig(kind=FilterKind.EKF))
@@ -99,9 +99,7 @@ def _stream(world_fixed: bool):
     H = body_field(psi, pitch, roll, tot, inc)
     extra_nav = np.array([800.0, 600.0, 0.0])
     if world_fixed:  # magnet in the room: fixed in the navigation frame
-        from magheading.estimation.disturbance import _c_nb
-
-        extra = np.array([_c_nb(p, a, b).T @ extra_nav for p, a, b in zip(psi, pitch, roll, strict=True)])
+        extra = dcm_nav_to_body(psi, pitch, roll) @ extra_nav
     else:  # own-field change: fixed in body axes
         extra = np.tile(extra_nav, (n, 1))
     return _Inputs(H + extra, psi, pitch, roll), inc, tot

@@ -17,10 +17,13 @@ Formats, chosen by the file suffix:
     ``alt``.  The axis units (degrees, radians or metres) are recognised from the stored ``dx``
     spacing when present, or given with ``xy_units=``.
 
-Latitude/longitude axes are mapped to the local plane of :mod:`magheading.field.anomaly` with the
-origin at the centre of the grid (unless ``origin_lat_deg``/``origin_lon_deg`` are passed).  Axes
-stored in decreasing order (rows bottom-up or top-down) are flipped so that the grid's axes
-increase.
+Latitude/longitude axes are mapped to the local plane of :mod:`magheading.field.anomaly_grid`
+with the origin at the centre of the grid (unless ``origin_lat_deg``/``origin_lon_deg`` are
+passed).  Axes stored in decreasing order (rows bottom-up or top-down) are flipped so that the
+grid's axes increase.
+
+This module builds on :mod:`magheading.field.anomaly_grid` and must not import
+:mod:`magheading.field.anomaly` (that module re-exports this one).
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from magheading.field.anomaly import (
+from magheading.field.anomaly_grid import (
     AnomalyFileNotFoundError,
     AnomalyGrid,
     AnomalyMapError,
