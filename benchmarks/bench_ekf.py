@@ -24,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fair_filterpy import measurement_fair  # noqa: E402
 from synth import synth_flight  # noqa: E402
 
-from magheading.estimation.engine import Engine  # noqa: E402
 from magheading.estimation.ekf import FilterConfig, FilterKind, initial_state  # noqa: E402
+from magheading.estimation.engine import Engine  # noqa: E402
 from magheading.estimation.stepper import run_batch  # noqa: E402
 
 

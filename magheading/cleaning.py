@@ -421,8 +421,8 @@ def clean_record(
     cfg = config or CleanConfig()
     if isinstance(record, FlightRecord):
         df0, meta = record.data, dict(record.meta)
-    else:
-        df0, meta = record, {}
+    else:  # a raw table; a reader may have left the file's metadata in its attrs
+        df0, meta = record, dict(record.attrs.get("magheading_meta", {}))
     src = source or str(meta.get("source", "record"))
     df0 = df0.drop(columns=[c for c in df0.columns if str(c).startswith("_")])
     df0 = _infinite_to_nan(df0.reset_index(drop=True))

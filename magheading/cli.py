@@ -191,11 +191,31 @@ def _read_any_log(path: str):  # noqa: ANN202 - FlightRecord
     return read_log(p)
 
 
+def _read_raw_log(path: str):  # noqa: ANN202 - FlightRecord or DataFrame
+    """A log for the robust pipeline: a canonical table that breaks the record contract in
+    ways cleaning repairs (time order, duplicates, NaN blocks) is returned as read, with its
+    metadata in ``attrs``; anything else as :func:`_read_any_log` reads it."""
+    from pathlib import Path
+
+    from .record import REQUIRED_COLUMNS, RecordError, read_frame
+
+    try:
+        return _read_any_log(path)
+    except RecordError:
+        if Path(path).suffix.lower() not in (".csv", ".parquet", ".pq", ".nc"):
+            raise
+        df, meta = read_frame(path)
+        if not set(REQUIRED_COLUMNS) <= set(df.columns):
+            raise
+        df.attrs["magheading_meta"] = meta
+        return df
+
+
 @app.command("estimate")
 def estimate_command(
     log: str = typer.Argument(..., help="Flight log (canonical CSV/Parquet/netCDF or a supported format)."),
     output: str = typer.Option(..., "-o", "--output", help="Output estimate file (.csv or .parquet)."),
-    filter_kind: str = typer.Option("anchored", "--filter", help="anchored (default) | ekf | swing | batch | switching | ekf-cusum | glr."),
+    filter_kind: str = typer.Option("anchored", "--filter", help="anchored (default) | ekf | switching | cusum | glr | swing | batch (case-insensitive)."),
     event_time: list[float] = typer.Option(None, "--event-time", help="Known carrier-field change time, s (repeatable): covariance restoration there; writes EST.events.json."),  # noqa: B008
     date: str = typer.Option(None, "--date", help="Date YYYY-MM-DD when the log has none."),
     lat: float = typer.Option(None, "--lat", help="Latitude, deg, when the log has none."),
@@ -204,16 +224,30 @@ def estimate_command(
     field_model: str = typer.Option("auto", "--field-model", help="wmm2025 | igrf14 | auto."),
     anomaly_map: str = typer.Option(None, "--anomaly-map", help="Crustal anomaly grid file (netCDF/GeoTIFF/.mat)."),
     axis_map: str = typer.Option(None, "--axis-map", help="Sensor-to-body axis map, e.g. 'x,-y,-z'."),
-    swing: str = typer.Option(None, "--swing", help="Compass swing CSV (heading_mag_deg, compass_deg) for --filter swing."),
+    swing: str = typer.Option(None, "--swing", help="Compass swing CSV (heading_mag_deg, compass_deg); --filter swing only."),
     fix_field: bool = typer.Option(False, "--fix-field", help="Hold T at the field model."),
     fix_inclination: bool = typer.Option(False, "--fix-inclination", help="Hold I at the field model."),
-    yaw_rate_bias: bool = typer.Option(False, "--yaw-rate-bias", help="Estimate the heading-rate bias (INS heading correction)."),
-    lag: bool = typer.Option(False, "--lag", help="Estimate the fluxgate time constant."),
+    yaw_rate_bias: bool = typer.Option(False, "--yaw-rate-bias", help="Estimate the heading-rate bias (INS heading correction); filters only."),
+    lag: bool = typer.Option(False, "--lag", help="Estimate the fluxgate time constant; filters only."),
     mag_noise_nT: float = typer.Option(10.0, "--mag-noise-nT", help="Fluxgate white noise, nT."),
     attitude_noise_deg: float = typer.Option(0.05, "--attitude-noise-deg", help="Attitude reference noise, deg."),
-    checkpoint: str = typer.Option(None, "--checkpoint", help="Checkpoint directory: save progress every 60 s of log, resume an interrupted run."),
+    checkpoint: str = typer.Option(None, "--checkpoint", help="Checkpoint directory (anchored or ekf, clean logs): save progress every 60 s of log, resume an interrupted run."),
 ) -> None:
-    """Estimate magnetic and true heading, the 12 Poisson coefficients, I and T over a log."""
+    """Estimate magnetic and true heading, the 12 Poisson coefficients, I and T over a log.
+
+    Runs the robust, causal pipeline: input faults (NaN blocks, duplicated or non-increasing
+    timestamps, spikes, frozen attitude, saturated or dead axes) are handled, counted in the
+    summary and flagged per row (column ``fault``); one output row per input row, in order.
+    """
+    _run_estimate(log, output, filter_kind, tuple(event_time or ()), date, lat, lon, alt,
+                  field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
+                  yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint)
+
+
+def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  # type: ignore[no-untyped-def]
+                  field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
+                  yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint) -> None:
+    """The body of ``estimate`` (and of its alias ``estimate-switching``)."""
     import datetime as _dt
     import json
     from dataclasses import replace
@@ -221,22 +255,28 @@ def estimate_command(
 
     import pandas as pd
 
-    from .estimation.api import EstimateOptions, EstimatorKind, estimate
+    from .estimation.api import EstimateOptions, Method
     from .estimation.ekf import FilterConfig
     from .estimation.inputs import SiteOverride
+    from .estimation.switching import events_path, events_to_json
 
-    change_filter = filter_kind in _CHANGE_FILTERS or bool(event_time)
     try:
-        kind = None if filter_kind in _CHANGE_FILTERS else EstimatorKind(filter_kind)
-    except ValueError:
-        _fail(f"--filter {filter_kind!r}: choose one of "
-              f"{[k.value for k in EstimatorKind] + list(_CHANGE_FILTERS)}")
+        method = Method.parse(filter_kind)
+    except ValueError as exc:
+        _fail(str(exc))
+    if checkpoint and (not method.runs_engine or method.follows_changes or event_times):
+        what = f"--filter {method.value}" + (" with --event-time" if event_times else "")
+        _fail(f"--checkpoint applies only to --filter anchored or ekf without --event-time, "
+              f"not {what}")
     try:
         when = _dt.date.fromisoformat(date) if date else None
     except ValueError:
         _fail(f"--date {date!r} is not YYYY-MM-DD")
+    path = Path(output)
+    if path.suffix.lower() not in (".csv", ".parquet", ".pq"):
+        _fail(f"-o {output}: the estimate is written as .csv or .parquet")
     try:
-        record = _read_any_log(log)
+        record = _read_any_log(log) if checkpoint else _read_raw_log(log)
         anomaly = None
         if anomaly_map:
             from .field.anomaly import read_grid
@@ -245,32 +285,34 @@ def estimate_command(
         cfg = replace(FilterConfig(), fix_field=fix_field, fix_inclination=fix_inclination,
                       yaw_rate_bias=yaw_rate_bias, lag=lag, mag_noise_nT=mag_noise_nT,
                       attitude_noise_deg=attitude_noise_deg)
-        if change_filter:
-            _estimate_with_changes(record, filter_kind, tuple(event_time or ()), cfg,
-                                   SiteOverride(lat, lon, alt, when), field_model, anomaly,
-                                   axis_map, Path(output))
-            return
-        if kind is None:  # only the change filters have no EstimatorKind; they returned above
-            raise RuntimeError(f"--filter {filter_kind!r}: no estimator kind")
-        opts = EstimateOptions(kind=kind, config=cfg,
+        opts = EstimateOptions(kind=method, config=cfg,
                                site=SiteOverride(lat, lon, alt, when), field_model=field_model,
                                anomaly=anomaly, axis_map=axis_map,
-                               swing=pd.read_csv(swing) if swing else None)
+                               swing=pd.read_csv(swing) if swing else None,
+                               event_times_s=event_times)
         if checkpoint:
             from .checkpoint import estimate_checkpointed
 
             out = estimate_checkpointed(record, opts, checkpoint, every_s=60.0)
+            frame, summary, events = out.frame, out.summary, out.events
         else:
-            out = estimate(record, opts)
+            from .pipeline import estimate_robust
+
+            res = estimate_robust(record, opts)
+            frame, summary, events = res.frame, res.summary, res.events
     except (ValueError, KeyError, OSError) as exc:
         _fail(str(exc))
-    path = Path(output)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() in (".parquet", ".pq"):
-        out.frame.to_parquet(path, index=False)
+        frame.to_parquet(path, index=False)
     else:
-        out.frame.to_csv(path, index=False, float_format="%.9g")
-    typer.echo(json.dumps(out.summary, indent=2, default=str))
+        frame.to_csv(path, index=False, float_format="%.9g")
+    if method.follows_changes or event_times:
+        ev_path = events_path(path)
+        ev_path.write_text(json.dumps(events_to_json(events, method.value), indent=1),
+                           encoding="utf-8")
+        summary["events_file"] = str(ev_path)
+    typer.echo(json.dumps(summary, indent=2, default=str))
 
 
 @app.command("evaluate")
@@ -323,7 +365,8 @@ def observability_command(
 
     from .analysis.bounds import observability, truth_states
     from .estimation.api import EstimateOptions, estimate
-    from .estimation.ekf import FilterConfig, initial_state, smoothed_attitude
+    from .estimation.attitude import jacobian_attitude
+    from .estimation.ekf import FilterConfig, initial_state
     from .estimation.inputs import SiteOverride
 
     try:
@@ -332,9 +375,7 @@ def observability_command(
         out = estimate(record, EstimateOptions(site=site))
         inp = out.inputs
         cfg = FilterConfig()
-        dt_med = float(np.median(inp.dt_s[1:]))
-        att = smoothed_attitude(inp.pitch_rad, inp.roll_rad, cfg.jacobian_attitude_samples(dt_med),
-                                np.radians(cfg.attitude_noise_deg))
+        att = jacobian_attitude(inp.pitch_rad, inp.roll_rad, inp.dt_s, cfg)
         if record.has_truth:
             states = truth_states(record)
             source = "truth"
@@ -427,12 +468,12 @@ def faults_command(
     import numpy as np
 
     from magheading import faults as F
-    from magheading.estimation.api import EstimateOptions, EstimatorKind
+    from magheading.estimation.api import EstimateOptions, Method
     from magheading.record import RecordError
     from magheading.scenario import ScenarioError, load_scenario, simulate
 
     try:
-        kind = EstimatorKind(filter_kind)
+        kind = Method.parse(filter_kind)
         record = simulate(load_scenario(scenario), seed=seed, minutes=minutes)
     except (ScenarioError, RecordError, ValueError) as exc:
         _fail(str(exc))
@@ -459,97 +500,22 @@ def faults_command(
 
 
 # ---------------------------------------------------------------- abrupt carrier-field changes
-_CHANGE_FILTERS = ("switching", "ekf-cusum", "glr")
-
-
-def _estimate_with_changes(record, filter_kind, event_times_s, filter_config, site,  # type: ignore[no-untyped-def]
-                           field_model, anomaly, axis_map, output) -> None:
-    """``estimate --filter switching|ekf-cusum|glr`` and ``--event-time``: table + EST.events.json.
-
-    With ``--filter anchored|ekf`` and event times the known-time restoration runs on that
-    filter kind; the change filters add the given times as known events.
-    """
-    import json
-    from dataclasses import replace
-
-    from .estimation.ekf import FilterKind
-    from .estimation.switching import (
-        ChangeMethod,
-        SwitchingConfig,
-        estimate_switching,
-        events_path,
-        events_to_json,
-    )
-
-    if filter_kind in _CHANGE_FILTERS:
-        method, fkind = ChangeMethod(filter_kind), FilterKind.ANCHORED
-    elif filter_kind in ("anchored", "ekf"):
-        method, fkind = ChangeMethod.KNOWN_TIME, FilterKind(filter_kind)
-    else:
-        raise ValueError(f"--event-time cannot be combined with --filter {filter_kind}")
-    cfg = SwitchingConfig(filter=replace(filter_config, kind=fkind))
-    frame, events = estimate_switching(record, method, cfg, event_times_s=event_times_s,
-                                       site=site, field_model=field_model, anomaly=anomaly,
-                                       axis_map=axis_map)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    if output.suffix.lower() in (".parquet", ".pq"):
-        frame.to_parquet(output, index=False)
-    else:
-        frame.to_csv(output, index=False, float_format="%.9g")
-    ev_path = events_path(output)
-    ev_path.write_text(json.dumps(events_to_json(events, method), indent=1), encoding="utf-8")
-    summary = {"estimator": method.value, "filter_kind": fkind.value, "samples": len(frame),
-               "changes": len(events), "events_file": str(ev_path),
-               "disturbed_samples": int(frame["disturbed"].sum()),
-               "event_times_s": [e.time_s for e in events]}
-    typer.echo(json.dumps(summary, indent=2))
-
-
 @app.command("estimate-switching")
 def estimate_switching_command(
-    log: str = typer.Argument(..., help="Canonical flight record (CSV/Parquet/netCDF)."),
-    output: str = typer.Option(..., "-o", "--output", help="Estimate table (CSV)."),
+    log: str = typer.Argument(..., help="Flight log (canonical or a supported format)."),
+    output: str = typer.Option(..., "-o", "--output", help="Estimate table (.csv or .parquet)."),
     filter_name: str = typer.Option(
-        "switching", "--filter", help="switching | ekf-cusum | glr | known-time | none."
+        "switching", "--filter", help="switching | cusum | glr (as for estimate)."
     ),
     event_time: list[float] = typer.Option(  # noqa: B008
         None, "--event-time", help="Known change time, s (repeatable; a release signal)."
     ),
 ) -> None:
-    """Heading estimate following abrupt changes of the carrier field; writes EST.events.json."""
-    import json
-    from pathlib import Path
-
-    from magheading.estimation.switching import (
-        ChangeMethod,
-        estimate_switching,
-        events_path,
-        events_to_json,
-    )
-    from magheading.record import RecordError, read_record
-
-    try:
-        method = ChangeMethod(filter_name)
-    except ValueError:
-        _fail(f"--filter {filter_name!r}: choose one of {[m.value for m in ChangeMethod]}")
-        return
-    times = tuple(event_time or ())
-    if times and method is ChangeMethod.SWITCHING:
-        method = ChangeMethod.KNOWN_TIME
-    try:
-        rec = read_record(log)
-        frame, events = estimate_switching(rec, method, event_times_s=times)
-    except (RecordError, ValueError, OSError) as exc:
-        _fail(str(exc))
-        return
-    out = Path(output)
-    frame.to_csv(out, index=False)
-    ev_path = events_path(out)
-    ev_path.write_text(json.dumps(events_to_json(events, method), indent=1), encoding="utf-8")
-    typer.echo(f"{log} -> {out} ({len(frame)} rows), {ev_path}: {len(events)} change(s)")
-    for e in events:
-        typer.echo(f"  change at {e.time_s:.2f} s (p={e.probability:.3f}): "
-                   f"dP,dQ,dR = {e.jump['P_nT']:.0f}, {e.jump['Q_nT']:.0f}, {e.jump['R_nT']:.0f} nT")
+    """Alias of ``estimate --filter switching`` (writes EST.events.json); kept for old scripts."""
+    typer.echo(f"note: estimate-switching is `magheading estimate --filter {filter_name}`",
+               err=True)
+    _run_estimate(log, output, filter_name, tuple(event_time or ()), None, None, None, None,
+                  "auto", None, None, None, False, False, False, False, 10.0, 0.05, None)
 
 
 study_app = typer.Typer(no_args_is_help=True, help="Monte Carlo studies.")

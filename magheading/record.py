@@ -209,8 +209,10 @@ def validate_frame(df: pd.DataFrame, source: str = "record") -> ValidationReport
             if np.nanmax(np.abs(yaw)) <= np.pi + 1e-9 and span > 0.5:
                 warnings.append(f"{source}: 'ins_yaw_deg' stays within ±π while varying by "
                                 f"{span:.3g}: radians?")
-    if "pitch_deg" in df and np.nanmax(np.abs(df["pitch_deg"].to_numpy(float))) > 90.0:
-        errors.append(f"{source}: pitch_deg outside [-90, 90]")
+    if "pitch_deg" in df:
+        pitch = np.abs(df["pitch_deg"].to_numpy(float))
+        if np.isfinite(pitch).any() and np.nanmax(pitch) > 90.0:
+            errors.append(f"{source}: pitch_deg outside [-90, 90]")
     return ValidationReport(n, tuple(errors), tuple(warnings), counts)
 
 

@@ -141,10 +141,11 @@ def test_monte_carlo_run_is_the_plain_filter():
 
 
 def test_robust_pipeline_without_faults_is_the_plain_filter(flight):
-    from magheading.robust import estimate_robust
+    from magheading.pipeline import estimate_robust
 
     name, rec, inp, cfg, ref = flight
-    fr, rep = estimate_robust(rec, EstimateOptions(config=cfg))
+    res = estimate_robust(rec, EstimateOptions(config=cfg))
+    fr, rep = res.frame, res.report
     assert len(fr) == len(inp)
     assert not rep.restarts, rep.lines()
     h = np.radians(fr["heading_mag_deg"].to_numpy())

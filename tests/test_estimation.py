@@ -120,9 +120,9 @@ def test_streaming_equals_batch() -> None:
     # one engine: the streaming path equals the batch path on every row, start window included
     np.testing.assert_allclose(xs, batch.x, rtol=0, atol=1e-9)
     # save / restore gives the same continuation
-    from magheading.estimation.ekf import FilterState
-
     import json
+
+    from magheading.estimation.ekf import FilterState
 
     restored = FilterState.from_dict(json.loads(json.dumps(filt.state.to_dict())))
     np.testing.assert_array_equal(restored.P, filt.state.P)

@@ -115,7 +115,14 @@ def test_nis_run_test_band():
     bad = nis.copy()
     bad[1800:] *= 20.0
     hit = nis_run_test(bad, t, use, gate=28.0)
-    assert hit is not None and 1800 <= hit <= 1900
+    assert hit is not None and 1800 <= hit.first_row <= 1900
+    # declared causally: at the end of the second failing 10 s window, never before its data
+    assert hit.declared_row == hit.first_row + 199
+    # a window where most measurements are gated fails even when its NIS mean is low
+    gated = np.zeros(n, bool)
+    gated[2000:2300] = True
+    hit2 = nis_run_test(nis, t, use, gate=28.0, gated=gated)
+    assert hit2 is not None and hit2.first_row == 2000 and hit2.declared_row == 2199
     # isolated huge values (spikes) are clipped at the gate and do not trigger it
     spiky = nis.copy()
     spiky[::97] = 1e6
@@ -169,8 +176,9 @@ def test_carrier_step_triggers_divergence_restart(flight):
     frame, rep = estimate_robust(log.table(), DEFAULT)
     div = [r for r in rep.restarts if r.reason is DataFault.DIVERGENCE]
     # the anchored filter takes 20 gated samples, then re-anchors and partly absorbs the step,
-    # so the NIS run test (two 10-s windows) fires later than with the plain EKF: within 35 s
-    hit = [r.time_s for r in div if 150.0 <= r.time_s <= 185.0]
+    # so the NIS run test (two 10-s windows) fails later than with the plain EKF, and it is
+    # declared (causally) at the end of its confirming window: within 55 s of the step
+    hit = [r.time_s for r in div if 150.0 <= r.time_s <= 205.0]
     assert hit, rep.lines()
     err = np.abs(F.heading_error_deg(log, frame))
     t = log.original_time_s

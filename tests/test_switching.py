@@ -13,8 +13,8 @@ from scipy.stats import multivariate_normal
 from magheading.analysis.release_study import release_scenario
 from magheading.estimation.api import OUTPUT_COLUMNS
 from magheading.estimation.ekf import FilterConfig, FilterKind, initial_state
-from magheading.estimation.inputs import prepare_inputs
 from magheading.estimation.engine import Engine, Mode, Sample
+from magheading.estimation.inputs import prepare_inputs
 from magheading.estimation.kalman import MODE_ANCHORED, MODE_EKF, ekf_step
 from magheading.estimation.switching import (
     ChangeMethod,

@@ -41,8 +41,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..frames import wrap_angle
-from .batch import cumulative_offsets
 from .attitude import jacobian_attitude
+from .batch import cumulative_offsets
 from .config import FilterConfig, FilterKind
 from .ekf import run_filter
 from .engine import Engine, Mode, Sample

@@ -36,11 +36,11 @@ import pandas as pd
 
 from ..frames import dcm_body_to_nav, wrap_angle
 from .changes import (
-    Channel,
     ChangeEvent,
     ChangeMethod,
     ChangeOutputs,
     ChangeRun,
+    Channel,
     StartedFilter,
     SwitchingConfig,
     body_rate,
@@ -381,6 +381,10 @@ def events_path(estimate_path: Any) -> Any:
     return p.with_name(p.with_suffix("").name + ".events.json")
 
 
-def events_to_json(events: list[ChangeEvent], method: ChangeMethod) -> dict[str, Any]:
-    """JSON-ready dictionary of an events list (the ``EST.events.json`` content)."""
-    return {"method": ChangeMethod(method).value, "events": [e.to_dict() for e in events]}
+def events_to_json(events: list[ChangeEvent], method: ChangeMethod | str) -> dict[str, Any]:
+    """JSON-ready dictionary of an events list (the ``EST.events.json`` content).
+
+    ``method`` is the change method or the ``--filter`` name that produced the events.
+    """
+    name = method.value if isinstance(method, ChangeMethod) else str(method)
+    return {"method": name, "events": [e.to_dict() for e in events]}

@@ -1,0 +1,119 @@
+"""The robust, causal pipeline behind ``magheading estimate`` (issue "One filter engine", item 3).
+
+A corrupted flight (a 10 s NaN block, 10 µT spikes, one duplicated timestamp) through the CLI with
+default options: one row per input row, faults flagged, and after each fault the heading is back
+inside 2σ within 10 s — as good as the same flight without faults.  A divergence restart never
+rewrites a row already produced.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from magheading.cli import app
+from magheading.estimation.api import EstimateOptions
+from magheading.pipeline import estimate_robust
+from magheading.scenario import simulate
+
+MAG = ["mag_x_nT", "mag_y_nT", "mag_z_nT"]
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return simulate("seed-paper", seed=21, minutes=6)
+
+
+def _corrupt(df: pd.DataFrame, rng: np.random.Generator) -> tuple[pd.DataFrame, dict[str, float]]:
+    df = df.copy()
+    t = df["time_s"].to_numpy()
+    df.loc[(t >= 200) & (t < 210), MAG] = np.nan
+    for k in (2500, 2600, 2700):
+        df.loc[k, MAG] = df.loc[k, MAG].to_numpy() + 10000.0 * rng.choice([-1.0, 1.0], 3)
+    dup = 3000
+    df = pd.concat([df.iloc[:dup + 1], df.iloc[dup:dup + 1], df.iloc[dup + 1:]])
+    return df.reset_index(drop=True), {"nan_block": 210.0, "spikes": float(t[2700]),
+                                       "duplicate": float(t[dup])}
+
+
+def _err_sigma(frame: pd.DataFrame, truth_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    err = (frame["heading_mag_deg"].to_numpy(float) - truth_deg + 180.0) % 360.0 - 180.0
+    return err, frame["heading_mag_sigma_deg"].to_numpy(float)
+
+
+def test_corrupted_flight_through_the_cli(flight, tmp_path):
+    bad, ends = _corrupt(flight.data, np.random.default_rng(4))
+    src = tmp_path / "bad.csv"
+    bad.to_csv(src, index=False)
+    out = tmp_path / "est.csv"
+    res = CliRunner().invoke(app, ["estimate", str(src), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout[res.stdout.index("{"):])
+    assert summary["faults"]["missing_mag"] == 100
+    assert summary["faults"]["duplicate_time"] == 1
+    assert summary["faults"]["spike"] == 3
+    fr = pd.read_csv(out, keep_default_na=False, na_values=[""])
+    assert len(fr) == len(bad)
+    np.testing.assert_array_equal(fr["input_row"], np.arange(len(bad)))
+    assert fr["fault"].astype(str).str.contains("missing_mag").sum() == 100
+    assert (fr["fault"].astype(str).str.contains("duplicate_time")).sum() == 1
+
+    # reference: the same flight without faults, same pipeline
+    clean = estimate_robust(flight, EstimateOptions()).frame
+    keep = ~bad["time_s"].duplicated().to_numpy()  # the duplicate repeats its twin's row
+    t = bad["time_s"].to_numpy(float)[keep]
+    err, sig = _err_sigma(fr[keep], bad["true_heading_mag_deg"].to_numpy(float)[keep])
+    err0, sig0 = _err_sigma(clean, flight.column("true_heading_mag_deg"))
+    t0 = flight.time_s
+    for name, t_end in ends.items():
+        m = (t >= t_end + 10.0) & (t < t_end + 40.0)
+        m0 = (t0 >= t_end + 10.0) & (t0 < t_end + 40.0)
+        inside = float(np.mean(np.abs(err[m]) <= 2.0 * sig[m]))
+        inside0 = float(np.mean(np.abs(err0[m0]) <= 2.0 * sig0[m0]))
+        assert inside >= 0.85, (name, inside)
+        assert inside >= inside0 - 0.05, (name, inside, inside0)
+        # no lasting mark of the fault: the error is the clean run's within a fraction of σ
+        assert np.sqrt(np.mean((err[m] - err0[m0]) ** 2)) < 0.5 * np.mean(sig0[m0]), name
+
+
+def test_divergence_restart_never_rewrites_rows(flight):
+    """A step of the own field (a magnet attached) makes the filter diverge; the pipeline
+    restarts at the declaration, and every row before the step is what it was."""
+    df = flight.data.copy()
+    t = df["time_s"].to_numpy()
+    step_at = 240.0
+    after = t >= step_at
+    df.loc[after, MAG] = df.loc[after, MAG].to_numpy() + np.array([6000.0, -5000.0, 4000.0])
+    a = estimate_robust(flight, EstimateOptions()).frame
+    b_res = estimate_robust(df, EstimateOptions())
+    b = b_res.frame
+    n = int(np.argmax(after))
+    for c in ("heading_mag_deg", "heading_mag_sigma_deg", "P_nT", "nis"):
+        np.testing.assert_array_equal(a[c].to_numpy()[:n], b[c].to_numpy()[:n])
+    restarts = [r for r in b_res.report.restarts if r.reason.value == "divergence"]
+    assert restarts, b_res.report.lines()
+    assert restarts[0].time_s > step_at
+    # the recovered filter is back on the heading within a minute of the restart
+    err, sig = _err_sigma(b, flight.column("true_heading_mag_deg"))
+    m = t > restarts[0].time_s + 60.0
+    assert np.mean(np.abs(err[m]) <= 2.0 * sig[m]) >= 0.8
+
+
+def test_options_that_do_not_apply_are_errors(flight, tmp_path):
+    src = tmp_path / "f.csv"
+    flight.data.iloc[:600].to_csv(src, index=False)
+    out = str(tmp_path / "e.csv")
+    run = CliRunner().invoke
+    r = run(app, ["estimate", str(src), "-o", out, "--filter", "batch", "--lag"])
+    assert r.exit_code == 2 and "--lag" in r.output and "--filter batch" in r.output
+    r = run(app, ["estimate", str(src), "-o", out, "--filter", "glr", "--checkpoint",
+                  str(tmp_path / "ck")])
+    assert r.exit_code == 2 and "--checkpoint" in r.output and "glr" in r.output
+    r = run(app, ["estimate", str(src), "-o", out, "--filter", "nonsense"])
+    assert r.exit_code == 2 and "anchored" in r.output
+    r = run(app, ["estimate", str(src), "-o", out, "--filter", "EKF"])  # case-insensitive
+    assert r.exit_code == 0, r.output
