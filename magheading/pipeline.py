@@ -209,9 +209,25 @@ def _nan_frame(columns: list[str], n: int) -> pd.DataFrame:
     return pd.DataFrame({c: np.full(n, np.nan) for c in columns})
 
 
-def _segment_events(opt: Any, t0: float, t1: float, window_s: float) -> tuple[float, ...]:
-    """Known event times that fall in a segment after its start window."""
-    return tuple(x for x in opt.event_times_s if t0 + window_s < x <= t1)
+def _segment_events(opt: Any, t0: float, t1: float, window_s: float,
+                    first: bool) -> tuple[float, ...]:
+    """Known event times of a segment: all of its time span for the first segment (an event
+    inside its start window is then refused by name), after the start window of a restart."""
+    lo = t0 if first else t0 + window_s
+    return tuple(x for x in opt.event_times_s if lo <= x <= t1)
+
+
+def _check_event_times(opt: Any, t: np.ndarray, t_start: float) -> None:
+    """Refuse known event times outside the log or inside its start window (user errors,
+    named here rather than turned into a failed segment)."""
+    window = opt.config.start_window_s
+    for x in opt.event_times_s:
+        if not (np.isfinite(x) and t[0] <= x <= t[-1]):
+            raise ValueError(f"--event-time {x} s is outside the log ({t[0]:.1f}–{t[-1]:.1f} s)")
+        if x <= t_start + window:
+            raise ValueError(f"--event-time {x} s falls inside the start window (the first "
+                             f"{window:g} s of estimation, until {t_start + window:.1f} s); "
+                             "events there are not supported")
 
 
 def estimate_robust(
@@ -261,6 +277,7 @@ def estimate_robust(
             starts.append((nxt, kind))
     filtered = opt.kind.runs_engine
     plain = filtered and not (opt.kind.follows_changes or opt.event_times_s)
+    _check_event_times(opt, t, float(t[starts[0][0]]))
     pieces: list[tuple[int, pd.DataFrame]] = []
     seg_id = np.full(n, -1)
     restart_rows: list[int] = []
@@ -333,7 +350,7 @@ def estimate_robust(
                 sub = FlightRecord(data.iloc[s:e].reset_index(drop=True), dict(cleaned.meta))
                 sw = cfg.start_window_s if filtered else 0.0
                 seg_opt = replace(opt, config=cfg, event_times_s=_segment_events(
-                    opt, float(t[s]), float(t[e - 1]), sw))
+                    opt, float(t[s]), float(t[e - 1]), sw, first=not pieces))
                 dropped = set(opt.event_times_s) - set(seg_opt.event_times_s)
                 in_seg = [x for x in dropped if t[s] <= x <= t[e - 1]]
                 if in_seg:
@@ -490,5 +507,6 @@ def _summary(opt: Any, frame: pd.DataFrame, rep: FaultReport, notes: list[str],
         "notes": list(cleaned.meta.get("notes", [])) + notes + list(rep.health),
     }
     if opt.kind.follows_changes or opt.event_times_s:
-        summary["changes"] = [e.to_dict() for e in events]
+        summary["changes"] = len(events)
+        summary["change_times_s"] = [e.time_s for e in events]
     return summary

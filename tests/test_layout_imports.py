@@ -362,3 +362,14 @@ def test_checker_finds_a_module_level_cycle(tmp_path: Path) -> None:
     })
     found = cycles(scan_imports(pkg, "pkg").graph({"module"}))
     assert sorted(found, key=sorted) == [frozenset({"pkg.x", "pkg.y"}), frozenset({"pkg.z"})]
+
+
+def test_package_has_no_import_cycles_even_through_functions() -> None:
+    """The estimation refactoring removed the last cycle closed by a function-level import
+    (detectors ↔ switching); keep the whole package acyclic at run time."""
+    scan = scan_imports()
+    kinds = {"module", "function"}
+    found = cycles(scan.graph(kinds))
+    assert not found, "import cycles (module or function imports):\n" + "\n".join(
+        _describe(scan, c, kinds) for c in found
+    )

@@ -350,7 +350,8 @@ def estimate_inputs(record: FlightRecord | None, inputs: FilterInputs,
     notes = list(inputs.notes) + (list(result.notes[len(inputs.notes):]) if result else [])
     summary = estimate_summary(opt, inputs, frame, notes)
     if kind.follows_changes or opt.event_times_s:
-        summary["changes"] = [e.to_dict() for e in events]
+        summary["changes"] = len(events)
+        summary["change_times_s"] = [e.time_s for e in events]
     return EstimateOutput(frame, summary, inputs, result, events)
 
 
