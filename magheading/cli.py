@@ -705,3 +705,5 @@ def calibrate_command(
         typer.echo(f"  weak: {w}")
     typer.echo(f"  symmetric autopilot matrix drops a {cal.rotation_angle_deg:.3f} deg rotation "
                f"(level heading offset {cal.heading_offset_deg:+.3f} deg)")
+
+from .cli_card import register as _register_card; _register_card(app)  # noqa: E402, E702, I001

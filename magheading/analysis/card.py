@@ -77,11 +77,13 @@ __all__ = [
     "DeviationCard",
     "site_from_field_model",
     "site_from_record",
+    "record_date",
     "site_from_carrier",
     "carrier_from_estimate",
     "carrier_from_table",
     "carrier_from_calibration",
     "load_carrier",
+    "identify",
     "deviation_curve_with_sigma",
     "compass_reading_deg",
     "read_swing",
@@ -310,7 +312,8 @@ def site_from_field_model(lat_deg: float, lon_deg: float, alt_m: float, date: _d
                 declination_rad=float(prior.declination_rad[0]), model=name)
 
 
-def _record_date(record: FlightRecord) -> _dt.date | None:
+def record_date(record: FlightRecord) -> _dt.date | None:
+    """Date of a flight log (``time_utc`` first row, else ``start_utc``/``date`` metadata)."""
     if "time_utc" in record.data.columns:
         first = str(record.data["time_utc"].iloc[0])
         try:
@@ -347,7 +350,7 @@ def site_from_record(record: FlightRecord, *, date: _dt.date | str | None = None
         pos[col] = float(np.median(v)) if v.size else None
     if pos["lat_deg"] is None or pos["lon_deg"] is None:
         raise CardError(f"{src}: no position (lat_deg/lon_deg) in the log: give --lat and --lon")
-    when = _coerce_date(date) or _record_date(record)
+    when = _coerce_date(date) or record_date(record)
     if when is None:
         raise CardError(f"{src}: the log has no date: give --date YYYY-MM-DD")
     alt = alt_m if alt_m is not None else (pos["alt_m"] if pos["alt_m"] is not None else 0.0)
@@ -505,6 +508,44 @@ def load_carrier(path: str | Path) -> Carrier:
             raise
         raise CardError(f"{p}: cannot be read ({exc})") from None
     return carrier_from_table(frame, source=p.name)
+
+
+def identify(record: FlightRecord, event_times_s: Sequence[float] = (), *,
+             site: Any = None, field_model: str = "auto") -> tuple[Carrier, tuple[Any, ...]]:
+    """Estimate the carrier from a flight log (and the steps at known switching times).
+
+    Without event times the default (anchored) filter runs and its final full covariance is
+    used.  With event times the switching filter runs with them as known events: its final
+    table row gives the carrier (sigmas only) and its jump estimates the steps.
+
+    Parameters
+    ----------
+    record : FlightRecord
+    event_times_s : sequence of float
+        Known switching times, s (record time).
+    site : SiteOverride, optional
+        Position/date for a log without them (:class:`~.estimation.inputs.SiteOverride`).
+    field_model : str
+
+    Returns
+    -------
+    carrier : Carrier
+    steps : tuple of CarrierStep
+    """
+    from ..estimation.api import EstimateOptions, Method, estimate
+    from ..estimation.inputs import SiteOverride
+
+    times = tuple(float(t) for t in event_times_s)
+    opts = EstimateOptions(kind=Method.SWITCHING if times else Method.ANCHORED,
+                           site=site or SiteOverride(), field_model=str(field_model).lower(),
+                           event_times_s=times)
+    out = estimate(record, opts)
+    src = str(record.meta.get("source", "log"))
+    carrier = carrier_from_estimate(out)
+    carrier = Carrier(carrier.A, carrier.p_nT, carrier.covariance, carrier.covariance_kind,
+                      f"{src}: {opts.kind.value} filter, {carrier.source}",
+                      carrier.inclination_rad, carrier.total_nT, carrier.time_s)
+    return carrier, steps_from_events(out.events) if times else ()
 
 
 # ------------------------------------------------------------------ curves
