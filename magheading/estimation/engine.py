@@ -30,13 +30,14 @@ from typing import Any
 
 import numpy as np
 
-from .attitude import attitude_params
+from .attitude import attitude_params, resize_attitude_ring
 from .config import FilterConfig, FilterKind
 from .inputs import FilterInputs
 from .kalman import MODE_ANCHORED, MODE_COVARIANCE, MODE_EKF, WS_H_NU, make_workspace
 from .layout import StateLayout
 from .start import fit_start_window, initial_state
 from .stepper import (
+    CTR_ATT,
     CTR_GATED,
     CTR_GATED_RUN,
     CTR_MISSING,
@@ -152,8 +153,9 @@ class FilterState:
     counters : ndarray (5,) int64
         Gated run, steps, gated total, samples without measurement, attitude samples (the
         ``CTR_*`` positions of :mod:`.stepper`).
-    att_buf, att_ref : ndarray (M, 2), (2,)
-        Attitude smoother of the Jacobian (``M = 1`` until the first positive interval).
+    att_buf, att_sums, att_ref : ndarray (M, 2), (2, L, 2), (2,)
+        Attitude smoother of the Jacobian: ring, window sums per level, slow reference
+        (``M = 1`` until the first positive interval).
     att_sized : bool
         The ring has its final size.
     elapsed_s : float
@@ -176,6 +178,7 @@ class FilterState:
     window: np.ndarray | None = None
     prior_x: np.ndarray | None = None
     prior_P: np.ndarray | None = None
+    att_sums: np.ndarray = field(default_factory=lambda: np.zeros((2, 1, 2)))
 
     @property
     def n_steps(self) -> int:
@@ -209,7 +212,7 @@ class FilterState:
             self.counters.copy(), self.att_buf.copy(), self.att_ref.copy(), self.att_sized,
             float(self.elapsed_s), None if self.window is None else self.window.copy(),
             None if self.prior_x is None else self.prior_x.copy(),
-            None if self.prior_P is None else self.prior_P.copy())
+            None if self.prior_P is None else self.prior_P.copy(), self.att_sums.copy())
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (floats written with full precision by ``json``)."""
@@ -219,7 +222,7 @@ class FilterState:
             "att_buf": _to_list(self.att_buf), "att_ref": _to_list(self.att_ref),
             "att_sized": bool(self.att_sized), "elapsed_s": float(self.elapsed_s),
             "window": _to_list(self.window), "prior_x": _to_list(self.prior_x),
-            "prior_P": _to_list(self.prior_P),
+            "prior_P": _to_list(self.prior_P), "att_sums": _to_list(self.att_sums),
         }
 
     @classmethod
@@ -236,10 +239,12 @@ class FilterState:
                 window = window.reshape(-1, _W_COLS)
             buf = arr("att_buf")
             ref = arr("att_ref")
+            sums = arr("att_sums")
             return cls(x, P, x_lin, int(d["mode"]), np.asarray(d["counters"], np.int64),
                        np.zeros((1, 2)) if buf is None else buf.reshape(-1, 2),
                        np.zeros(2) if ref is None else ref, bool(d["att_sized"]),
-                       float(d["elapsed_s"]), window, arr("prior_x"), arr("prior_P"))
+                       float(d["elapsed_s"]), window, arr("prior_x"), arr("prior_P"),
+                       np.zeros((2, 1, 2)) if sums is None else sums.reshape(2, -1, 2))
         except (KeyError, AssertionError, ValueError, TypeError) as exc:
             raise ValueError(f"not a saved filter state: {exc!r}") from exc
 
@@ -505,13 +510,11 @@ class Engine:
             k = e
 
     def _size_attitude(self, st: FilterState, dt: float) -> None:
-        cap = self.config.jacobian_attitude_samples(dt)
-        old = st.att_buf
-        new = np.zeros((cap, 2))
-        count = int(st.counters[4])
-        for j in range(max(0, count - old.shape[0]), count):
-            new[j % cap] = old[j % old.shape[0]]
-        st.att_buf = new
+        """Give the attitude ring its final size (at the first positive interval), carrying
+        the samples it holds (their count restarts at what is kept)."""
+        st.att_buf, st.att_sums, kept = resize_attitude_ring(
+            st.att_buf, int(st.counters[CTR_ATT]), self.config.jacobian_attitude_samples(dt))
+        st.counters[CTR_ATT] = kept
         st.att_sized = True
 
     def _kernel(self, st: FilterState, z: np.ndarray, pitch: np.ndarray, roll: np.ndarray,
@@ -521,7 +524,8 @@ class Engine:
             return
         lay = self.layout
         cfg = self.config
-        run_steps(st.x, st.P, st.x_lin, st.counters, st.att_buf, st.att_ref, self.att_params,
+        run_steps(st.x, st.P, st.x_lin, st.counters, st.att_buf, st.att_sums, st.att_ref,
+                  self.att_params,
                   np.ascontiguousarray(z, dtype=float), np.ascontiguousarray(pitch, dtype=float),
                   np.ascontiguousarray(roll, dtype=float),
                   np.ascontiguousarray(rates, dtype=float), np.ascontiguousarray(dt, dtype=float),

@@ -125,7 +125,7 @@ def fit_start_window(
     x_lin = fit.theta.copy()
     ctr = np.zeros(N_COUNTERS, dtype=np.int64)
     ws, wj = make_workspace(n)
-    run_steps(x, P, x_lin, ctr, np.zeros((1, 2)), np.zeros(2), np.zeros(3),
+    run_steps(x, P, x_lin, ctr, np.zeros((1, 2)), np.zeros((2, 1, 2)), np.zeros(2), np.zeros(3),
               np.ascontiguousarray(z), np.ascontiguousarray(pitch), np.ascontiguousarray(roll),
               np.ascontiguousarray(rates), np.ascontiguousarray(dt),
               np.ascontiguousarray(inc_fit), np.zeros(N), np.zeros(N, dtype=np.bool_), False,

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import jit, jit_inline, jit_parallel, prange
+from ._jit import jit, jit_parallel, prange
 from .attitude import attitude_step
 from .kalman import MODE_ANCHORED, MODE_EKF, ekf_step_ws, make_workspace
 
@@ -53,6 +53,7 @@ def run_steps(
     x_lin: np.ndarray,
     ctr: np.ndarray,
     att_buf: np.ndarray,
+    att_sums: np.ndarray,
     att_ref: np.ndarray,
     att_params: np.ndarray,
     z: np.ndarray,
@@ -90,7 +91,7 @@ def run_steps(
         Estimate, covariance and linearization anchor (updated).
     ctr : ndarray (N_COUNTERS,) int64
         Counters (updated).
-    att_buf, att_ref : ndarray (M, 2), (2,)
+    att_buf, att_sums, att_ref : ndarray (M, 2), (2, L, 2), (2,)
         Attitude-smoother state (updated when ``compute_att``).
     att_params : ndarray (3,)
         From :func:`~.attitude.attitude_params`.
@@ -127,7 +128,8 @@ def run_steps(
     extra_R = np.zeros((3, 3))
     for k in range(N):
         nis, gated, ll = policy_step(
-            x, P, x_lin, ctr, att_buf, att_ref, att_params, z[k], pitch[k], roll[k], rates[k],
+            x, P, x_lin, ctr, att_buf, att_sums, att_ref, att_params, z[k], pitch[k], roll[k],
+            rates[k],
             dt[k], increments[k], extra_var[k], skip[k], compute_att, att[k], q_rate, mag_var,
             att_var, bias_idx, lag_idx, gate, mode, max_gated, recovery_s, ws, wj, nan_z,
             extra_R)
@@ -139,13 +141,14 @@ def run_steps(
             out_sigma[k, i] = np.sqrt(max(P[i, i], 0.0))
 
 
-@jit_inline
+@jit
 def policy_step(
     x: np.ndarray,
     P: np.ndarray,
     x_lin: np.ndarray,
     ctr: np.ndarray,
     att_buf: np.ndarray,
+    att_sums: np.ndarray,
     att_ref: np.ndarray,
     att_params: np.ndarray,
     z: np.ndarray,
@@ -179,7 +182,8 @@ def policy_step(
     ``(nis, gated, loglik)`` of :func:`~.kalman.ekf_step_ws`.
     """
     if compute_att:
-        ctr[4] = attitude_step(att_buf, ctr[4], att_ref, pitch, roll, dt, att_params, att)
+        ctr[4] = attitude_step(att_buf, att_sums, ctr[4], att_ref, pitch, roll, dt, att_params,
+                               att)
     usable = not skip
     for i in range(3):
         if not np.isfinite(z[i]):
@@ -242,6 +246,7 @@ def run_batch(
         x_lin = x.copy()
         ctr = np.zeros(N_COUNTERS, dtype=np.int64)
         buf = np.zeros((1, 2))
+        sums = np.zeros((2, 1, 2))
         ref = np.zeros(2)
         par = np.zeros(3)
         inc = np.zeros(3)
@@ -252,7 +257,7 @@ def run_batch(
         for k in range(N):
             att[0] = pitch[b, k]
             att[1] = roll[b, k]
-            policy_step(x, P, x_lin, ctr, buf, ref, par, Z[b, k], pitch[b, k], roll[b, k],
+            policy_step(x, P, x_lin, ctr, buf, sums, ref, par, Z[b, k], pitch[b, k], roll[b, k],
                         rates[b, k], dt[b, k], inc, 0.0, False, False, att, q_rate, mag_var,
                         att_var, -1, -1, gate, MODE_EKF, max_gated, 0.0, ws, wj, nan_z,
                         extra_R)
