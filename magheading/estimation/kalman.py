@@ -16,7 +16,7 @@ import numpy as np
 
 from ._jit import jit, jit_inline
 from .layout import HEADING
-from .models import measurement_model, predict_state, wrap_pi
+from .models import jit_kernel, measurement_model, predict_state, wrap_pi
 
 __all__ = [
     "joseph_update",
@@ -53,7 +53,7 @@ def joseph_update(
     return joseph_update_ws(x, P, nu, H, R, gate, update_mean, ws)
 
 
-@jit
+@jit_kernel
 def joseph_update_ws(
     x: np.ndarray,
     P: np.ndarray,
@@ -81,8 +81,8 @@ def joseph_update_ws(
     ws : ndarray (m, 4n + 2m + 2)
         Workspace (no allocation in the loop).  After the call it holds the update record:
         ``ws[:, 0:n]`` = ``H P⁻`` (prior), ``ws[:, n:2n]`` = ``Kᵀ`` (only when the update was
-        taken), ``ws[:, 4n:4n+m]`` = ``S``, ``ws[:, 4n+m:4n+2m]`` = its lower Cholesky factor
-        (see :data:`WS_HP` and neighbours).
+        taken), ``ws[:, 4n:4n+m]`` = ``S``, ``ws[:, 4n+m:4n+2m]`` = its lower Cholesky factor;
+        the other columns are scratch.
 
     Returns
     -------
@@ -96,105 +96,277 @@ def joseph_update_ws(
     """
     n = x.shape[0]
     m = nu.shape[0]
-    # explicit loops: for these sizes numba's BLAS calls cost more than the arithmetic
-    HP = ws[:, 0:n]
-    Kt = ws[:, n : 2 * n]
-    A1Ht_t = ws[:, 2 * n : 3 * n]
-    KR_t = ws[:, 3 * n : 4 * n]
-    S = ws[:, 4 * n : 4 * n + m]
-    L = ws[:, 4 * n + m : 4 * n + 2 * m]
-    y = ws[:, 4 * n + 2 * m]
-    tmp = ws[:, 4 * n + 2 * m + 1]
-    # H of the Poisson model is sparse (7 of 15 entries per row): visit the non-zeros only
+    # Explicit loops (for these sizes a BLAS call costs more than the arithmetic).  The
+    # workspace is indexed directly, with column offsets, rather than through slices: a
+    # column slice of a 2-D array has run-time strides, which keeps the compiler from
+    # vectorizing.  Inner loops run along rows (over the n states); every element still gets
+    # the same operations in the same order as in an element-by-element loop, so the results
+    # are bit-identical to that simpler form.
+    o_k = n  # Kᵀ (m, n)
+    o_d = 2 * n  # D = (HP)ᵀ − K S, stored transposed (m, n)
+    o_t = 3 * n  # scratch (m, n): L⁻¹ HP, then K R (transposed)
+    o_s = 4 * n  # S (m, m)
+    o_l = 4 * n + m  # chol(S), lower (m, m)
+    o_y = 4 * n + 2 * m  # whitened innovation (m,)
+    _innovation_covariance(P, H, R, ws)
+    if m == 3:
+        return _update_3(x, P, nu, R, gate, update_mean, ws)
+    # Cholesky S = L Lᵀ (m is tiny: explicit loop, fails cleanly when not PD)
+    for i in range(m):
+        for j in range(m):
+            ws[i, o_l + j] = 0.0
+    for i in range(m):
+        for j in range(i + 1):
+            acc = ws[i, o_s + j]
+            for k in range(j):
+                acc -= ws[i, o_l + k] * ws[j, o_l + k]
+            if i == j:
+                if acc <= 0.0:
+                    return np.nan, True, np.nan
+                ws[i, o_l + i] = np.sqrt(acc)
+            else:
+                ws[i, o_l + j] = acc / ws[j, o_l + j]
+    # whitened innovation y = L⁻¹ ν
+    nis = 0.0
+    logdet = 0.0
+    for i in range(m):
+        acc = nu[i]
+        for k in range(i):
+            acc -= ws[i, o_l + k] * ws[k, o_y]
+        ws[i, o_y] = acc / ws[i, o_l + i]
+    for i in range(m):
+        nis += ws[i, o_y] * ws[i, o_y]
+        logdet += 2.0 * np.log(ws[i, o_l + i])
+    loglik = -0.5 * (nis + logdet + m * _LOG_2PI)
+    if nis > gate:
+        return nis, True, loglik
+    # Kᵀ = L⁻ᵀ L⁻¹ HP: forward substitution for all n columns at once (into the scratch
+    # block), then backward substitution into Kᵀ
+    for i in range(m):
+        for c in range(n):
+            ws[i, o_t + c] = ws[i, c]
+        for k in range(i):
+            lik = ws[i, o_l + k]
+            for c in range(n):
+                ws[i, o_t + c] -= lik * ws[k, o_t + c]
+        lii = ws[i, o_l + i]
+        for c in range(n):
+            ws[i, o_t + c] = ws[i, o_t + c] / lii
+    for i in range(m - 1, -1, -1):
+        for c in range(n):
+            ws[i, o_k + c] = ws[i, o_t + c]
+        for k in range(i + 1, m):
+            lki = ws[k, o_l + i]
+            for c in range(n):
+                ws[i, o_k + c] -= lki * ws[k, o_k + c]
+        lii = ws[i, o_l + i]
+        for c in range(n):
+            ws[i, o_k + c] = ws[i, o_k + c] / lii
+    if update_mean:
+        for i in range(n):
+            acc = 0.0
+            for k in range(m):
+                acc += ws[k, o_k + i] * nu[k]
+            x[i] += acc
+    # Joseph form with the structure of (I − KH): A1 = (I−KH)P = P − K·HP,
+    # P' = A1 − (A1 Hᵀ) Kᵀ + K R Kᵀ, where A1 Hᵀ = (HP)ᵀ − K·(S − R) (S = HPHᵀ + R), so
+    # P' = P − K·HP − D Kᵀ with D = A1 Hᵀ − K R = (HP)ᵀ − K S (stored transposed, as the
+    # rows of the D block; K R goes to the scratch block)
+    for k in range(m):
+        for i in range(n):
+            ws[k, o_d + i] = ws[k, i]
+            ws[k, o_t + i] = 0.0
+        for l in range(m):
+            s_lk = ws[l, o_s + k] - 0.5 * (R[l, k] + R[k, l])
+            r_lk = R[l, k]
+            for i in range(n):
+                kli = ws[l, o_k + i]
+                ws[k, o_d + i] -= kli * s_lk
+                ws[k, o_t + i] += kli * r_lk
+        for i in range(n):
+            ws[k, o_d + i] = ws[k, o_d + i] - ws[k, o_t + i]
+    # lower triangle, row by row, then mirrored (the Joseph product is symmetric; this also
+    # symmetrizes)
+    for i in range(n):
+        for k in range(m):
+            ki = ws[k, o_k + i]
+            di = ws[k, o_d + i]
+            for j in range(i + 1):
+                P[i, j] -= ki * ws[k, j] + di * ws[k, o_k + j]
+    for i in range(n):
+        for j in range(i):
+            P[j, i] = P[i, j]
+    return nis, False, loglik
+
+
+@jit_inline
+def _innovation_covariance(P: np.ndarray, H: np.ndarray, R: np.ndarray, ws: np.ndarray) -> None:
+    """``H P`` into ``ws[:, 0:n]`` and ``S = H P Hᵀ + (R + Rᵀ)/2`` into ``ws[:, 4n:4n+m]``."""
+    n = P.shape[0]
+    m = H.shape[0]
+    o_s = 4 * n
+    # H of the Poisson model is sparse (7 of 15 entries per row), so
+    # only the non-zero entries contribute
     for i in range(m):
         for j in range(n):
-            HP[i, j] = 0.0
+            ws[i, j] = 0.0
         for k in range(n):
             hik = H[i, k]
             if hik != 0.0:
                 for j in range(n):
-                    HP[i, j] += hik * P[k, j]
+                    ws[i, j] += hik * P[k, j]
     for i in range(m):
         for j in range(i + 1):
             acc = 0.5 * (R[i, j] + R[j, i])
             for k in range(n):
                 hjk = H[j, k]
                 if hjk != 0.0:
-                    acc += HP[i, k] * hjk
-            S[i, j] = acc
-            S[j, i] = acc
-    # Cholesky S = L Lᵀ (m is tiny: explicit loop, fails cleanly when not PD)
-    for i in range(m):
-        for j in range(m):
-            L[i, j] = 0.0
-    for i in range(m):
-        for j in range(i + 1):
-            acc = S[i, j]
-            for k in range(j):
-                acc -= L[i, k] * L[j, k]
-            if i == j:
-                if acc <= 0.0:
-                    return np.nan, True, np.nan
-                L[i, i] = np.sqrt(acc)
-            else:
-                L[i, j] = acc / L[j, j]
+                    acc += ws[i, k] * hjk
+            ws[i, o_s + j] = acc
+            ws[j, o_s + i] = acc
+
+
+@jit_inline
+def _update_3(
+    x: np.ndarray,
+    P: np.ndarray,
+    nu: np.ndarray,
+    R: np.ndarray,
+    gate: float,
+    update_mean: bool,
+    ws: np.ndarray,
+) -> tuple[float, bool, float]:
+    """The rest of :func:`joseph_update_ws` for ``m = 3``, with ``H P`` and ``S`` in ``ws``.
+
+    The general loops written out for three measurements: the small factors (``L``, the
+    whitened innovation, the coefficients of ``D``) are scalars and each loop over the states
+    does all three rows at once.  Every element is computed with the same operations in the
+    same order as in the general loops, so both give bit-identical results.
+    """
+    n = x.shape[0]
+    o_k = n
+    o_d = 2 * n
+    o_s = 4 * n
+    o_l = 4 * n + 3
+    o_y = 4 * n + 6
+    s00 = ws[0, o_s]
+    s10 = ws[1, o_s]
+    s11 = ws[1, o_s + 1]
+    s20 = ws[2, o_s]
+    s21 = ws[2, o_s + 1]
+    s22 = ws[2, o_s + 2]
+    for i in range(3):
+        for j in range(3):
+            ws[i, o_l + j] = 0.0
+    # Cholesky S = L Lᵀ
+    if s00 <= 0.0:
+        return np.nan, True, np.nan
+    l00 = np.sqrt(s00)
+    ws[0, o_l] = l00
+    l10 = s10 / l00
+    ws[1, o_l] = l10
+    acc = s11 - l10 * l10
+    if acc <= 0.0:
+        return np.nan, True, np.nan
+    l11 = np.sqrt(acc)
+    ws[1, o_l + 1] = l11
+    l20 = s20 / l00
+    ws[2, o_l] = l20
+    l21 = (s21 - l20 * l10) / l11
+    ws[2, o_l + 1] = l21
+    acc = s22 - l20 * l20 - l21 * l21
+    if acc <= 0.0:
+        return np.nan, True, np.nan
+    l22 = np.sqrt(acc)
+    ws[2, o_l + 2] = l22
     # whitened innovation y = L⁻¹ ν
-    for i in range(m):
-        acc = nu[i]
-        for k in range(i):
-            acc -= L[i, k] * y[k]
-        y[i] = acc / L[i, i]
-    nis = 0.0
-    logdet = 0.0
-    for i in range(m):
-        nis += y[i] * y[i]
-        logdet += 2.0 * np.log(L[i, i])
-    loglik = -0.5 * (nis + logdet + m * _LOG_2PI)
+    y0 = nu[0] / l00
+    y1 = (nu[1] - l10 * y0) / l11
+    y2 = (nu[2] - l20 * y0 - l21 * y1) / l22
+    ws[0, o_y] = y0
+    ws[1, o_y] = y1
+    ws[2, o_y] = y2
+    nis = y0 * y0 + y1 * y1 + y2 * y2
+    logdet = 2.0 * np.log(l00) + 2.0 * np.log(l11) + 2.0 * np.log(l22)
+    loglik = -0.5 * (nis + logdet + 3 * _LOG_2PI)
     if nis > gate:
         return nis, True, loglik
-    # K = P Hᵀ S⁻¹ = (HP)ᵀ L⁻ᵀ L⁻¹, built as K (n, m) row by row
+    # Kᵀ = L⁻ᵀ L⁻¹ HP, column by column (forward then backward substitution)
     for c in range(n):
-        for i in range(m):
-            acc = HP[i, c]
-            for k in range(i):
-                acc -= L[i, k] * tmp[k]
-            tmp[i] = acc / L[i, i]
-        for i in range(m - 1, -1, -1):
-            acc = tmp[i]
-            for k in range(i + 1, m):
-                acc -= L[k, i] * Kt[k, c]
-            Kt[i, c] = acc / L[i, i]
+        t0 = ws[0, c] / l00
+        t1 = (ws[1, c] - l10 * t0) / l11
+        t2 = (ws[2, c] - l20 * t0 - l21 * t1) / l22
+        k2 = t2 / l22
+        k1 = (t1 - l21 * k2) / l11
+        k0 = (t0 - l10 * k1 - l20 * k2) / l00
+        ws[0, o_k + c] = k0
+        ws[1, o_k + c] = k1
+        ws[2, o_k + c] = k2
+    nu0 = nu[0]
+    nu1 = nu[1]
+    nu2 = nu[2]
     if update_mean:
         for i in range(n):
-            acc = 0.0
-            for k in range(m):
-                acc += Kt[k, i] * nu[k]
-            x[i] += acc
-    # Joseph form with the structure of (I − KH): A1 = (I−KH)P = P − K·HP,
-    # P' = A1 − (A1 Hᵀ) Kᵀ + K R Kᵀ, where A1 Hᵀ = (HP)ᵀ − K·S (S = HPHᵀ + R, symmetric)
-    # and K R Kᵀ uses KR = K·R.
+            x[i] += ws[0, o_k + i] * nu0 + ws[1, o_k + i] * nu1 + ws[2, o_k + i] * nu2
+    # D = (HP)ᵀ − K S rows (see the general loops): coefficients S − R and R
+    r00 = R[0, 0]
+    r01 = R[0, 1]
+    r02 = R[0, 2]
+    r10 = R[1, 0]
+    r11 = R[1, 1]
+    r12 = R[1, 2]
+    r20 = R[2, 0]
+    r21 = R[2, 1]
+    r22 = R[2, 2]
+    c00 = ws[0, o_s] - 0.5 * (r00 + r00)
+    c01 = ws[0, o_s + 1] - 0.5 * (r01 + r10)
+    c02 = ws[0, o_s + 2] - 0.5 * (r02 + r20)
+    c10 = ws[1, o_s] - 0.5 * (r10 + r01)
+    c11 = ws[1, o_s + 1] - 0.5 * (r11 + r11)
+    c12 = ws[1, o_s + 2] - 0.5 * (r12 + r21)
+    c20 = ws[2, o_s] - 0.5 * (r20 + r02)
+    c21 = ws[2, o_s + 1] - 0.5 * (r21 + r12)
+    c22 = ws[2, o_s + 2] - 0.5 * (r22 + r22)
     for i in range(n):
-        for k in range(m):
-            acc = HP[k, i]
-            acc2 = 0.0
-            for l in range(m):
-                acc -= Kt[l, i] * (S[l, k] - 0.5 * (R[l, k] + R[k, l]))
-                acc2 += Kt[l, i] * R[l, k]
-            # store A1Hᵀ − K R: the two terms of P' that multiply Kᵀ
-            A1Ht_t[k, i] = acc - acc2
-            KR_t[k, i] = acc2
-    # lower triangle, mirrored (the Joseph product is symmetric; this also symmetrizes)
+        k0 = ws[0, o_k + i]
+        k1 = ws[1, o_k + i]
+        k2 = ws[2, o_k + i]
+        ws[0, o_d + i] = ((ws[0, i] - k0 * c00 - k1 * c10 - k2 * c20)
+                          - (k0 * r00 + k1 * r10 + k2 * r20))
+        ws[1, o_d + i] = ((ws[1, i] - k0 * c01 - k1 * c11 - k2 * c21)
+                          - (k0 * r01 + k1 * r11 + k2 * r21))
+        ws[2, o_d + i] = ((ws[2, i] - k0 * c02 - k1 * c12 - k2 * c22)
+                          - (k0 * r02 + k1 * r12 + k2 * r22))
+    # P' = P − K·HP − D Kᵀ on the lower triangle, then mirrored
     for i in range(n):
+        a0 = ws[0, o_k + i]
+        a1 = ws[1, o_k + i]
+        a2 = ws[2, o_k + i]
+        e0 = ws[0, o_d + i]
+        e1 = ws[1, o_d + i]
+        e2 = ws[2, o_d + i]
         for j in range(i + 1):
-            acc = P[i, j]
-            for k in range(m):
-                acc -= Kt[k, i] * HP[k, j] + A1Ht_t[k, i] * Kt[k, j]
-            P[i, j] = acc
-            P[j, i] = acc
+            P[i, j] = (P[i, j] - (a0 * ws[0, j] + e0 * ws[0, o_k + j])
+                       - (a1 * ws[1, j] + e1 * ws[1, o_k + j])
+                       - (a2 * ws[2, j] + e2 * ws[2, o_k + j]))
+    for i in range(n):
+        for j in range(i):
+            P[j, i] = P[i, j]
     return nis, False, loglik
 
 
-@jit
+@jit_kernel
+def _rotation_row(x: np.ndarray, i: int, g: tuple) -> tuple[float, float, float]:
+    """Row ``i`` of ``−(I + A) Gb`` (``g`` = Gb row-major, ``A`` = coefficients in ``x[3:12]``)."""
+    s0 = (1.0 if i == 0 else 0.0) + x[3 + 3 * i]
+    s1 = (1.0 if i == 1 else 0.0) + x[4 + 3 * i]
+    s2 = (1.0 if i == 2 else 0.0) + x[5 + 3 * i]
+    return (-(s0 * g[0] + s1 * g[3] + s2 * g[6]),
+            -(s0 * g[1] + s1 * g[4] + s2 * g[7]),
+            -(s0 * g[2] + s1 * g[5] + s2 * g[8]))
+
+
+@jit_kernel
 def _project_out_heading_rotation(H: np.ndarray, x: np.ndarray, pitch: float, roll: float) -> None:
     """Remove from ``H`` the direction that steady flight cannot observe (observability constraint).
 
@@ -204,34 +376,32 @@ def _project_out_heading_rotation(H: np.ndarray, x: np.ndarray, pitch: float, ro
     steady, ``H ← H − (H N)(NᵀN)⁻¹Nᵀ`` so the filter takes no information along ``N``: noise on
     the attitude reference would otherwise create it (false observability).
     """
-    n = H.shape[1]
     ct, st = np.cos(pitch), np.sin(pitch)
     cg, sg = np.cos(roll), np.sin(roll)
-    # B = R_x(γ) R_y(ϑ)
-    B = np.empty((3, 3))
-    B[0, 0], B[0, 1], B[0, 2] = ct, 0.0, -st
-    B[1, 0], B[1, 1], B[1, 2] = sg * st, cg, sg * ct
-    B[2, 0], B[2, 1], B[2, 2] = cg * st, -sg, cg * ct
-    # Gb = B G Bᵀ with G = [[0, 1, 0], [-1, 0, 0], [0, 0, 0]]:  Gb_ij = B_i0 B_j1 − B_i1 B_j0
-    N = np.zeros(n)
-    N[HEADING] = 1.0
-    for i in range(3):
-        for j in range(3):
-            acc = 0.0
-            for k in range(3):
-                soft_ik = (1.0 if i == k else 0.0) + x[3 + 3 * i + k]
-                gkj = B[k, 0] * B[j, 1] - B[k, 1] * B[j, 0]
-                acc += soft_ik * gkj
-            N[3 + 3 * i + j] = -acc
-    nn = 0.0
-    for j in range(n):
-        nn += N[j] * N[j]
+    # first two columns of B = R_x(γ) R_y(ϑ) (the third does not enter B G Bᵀ)
+    b00, b01 = ct, 0.0
+    b10, b11 = sg * st, cg
+    b20, b21 = cg * st, -sg
+    # Gb = B G Bᵀ with G = [[0, 1, 0], [-1, 0, 0], [0, 0, 0]]:  Gb_kj = B_k0 B_j1 − B_k1 B_j0
+    g = (b00 * b01 - b01 * b00, b00 * b11 - b01 * b10, b00 * b21 - b01 * b20,
+         b10 * b01 - b11 * b00, b10 * b11 - b11 * b10, b10 * b21 - b11 * b20,
+         b20 * b01 - b21 * b00, b20 * b11 - b21 * b10, b20 * b21 - b21 * b20)
+    # N is 1 at the heading, −((I + A) Gb)_ij at the coefficient a_ij (state 3 + 3i + j) and
+    # zero elsewhere; only its non-zero entries are formed (scalars: nothing is allocated)
+    r0 = _rotation_row(x, 0, g)
+    r1 = _rotation_row(x, 1, g)
+    r2 = _rotation_row(x, 2, g)
+    na = (r0[0], r0[1], r0[2], r1[0], r1[1], r1[2], r2[0], r2[1], r2[2])
+    nn = 1.0
+    for t in range(9):
+        nn += na[t] * na[t]
     for i in range(H.shape[0]):
-        hn = 0.0
-        for j in range(n):
-            hn += H[i, j] * N[j]
-        for j in range(n):
-            H[i, j] -= hn * N[j] / nn
+        hn = H[i, HEADING]
+        for t in range(9):
+            hn += H[i, 3 + t] * na[t]
+        H[i, HEADING] -= hn / nn
+        for t in range(9):
+            H[i, 3 + t] -= hn * na[t] / nn
 
 
 @jit_inline
@@ -323,7 +493,7 @@ def make_workspace(n: int) -> tuple[np.ndarray, np.ndarray]:
     return np.zeros((3, n + 8)), np.zeros((3, 4 * n + 8))
 
 
-@jit
+@jit_kernel
 def ekf_step_ws(
     x: np.ndarray,
     P: np.ndarray,

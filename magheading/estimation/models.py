@@ -14,21 +14,52 @@ declination along the track), ``I`` and ``T`` follow the known model increments 
 plus a random walk, the coefficients are random walks.  So ``Φ`` is the identity except for the
 ``−Δt`` coupling of heading to the rate bias.
 
-All functions here are scalar numpy code compiled by numba when available (see ``_jit``); they
-write into caller-provided arrays to avoid allocation in the inner loop.
+All functions here are scalar numpy code compiled by numba when available (see ``_jit`` and
+:func:`jit_kernel`); they write into caller-provided arrays to avoid allocation in the inner
+loop.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 
-from ._jit import jit
+from ._jit import numba
 from .layout import FIELD, HEADING, INCLINATION
 
-__all__ = ["measurement_model", "predict_state"]
+__all__ = ["measurement_model", "predict_state", "jit_kernel"]
+
+# ``_nrt`` is a compiler option of numba's CPU target; should a numba version not know it, the
+# kernels are compiled like ``jit`` (slower, same results)
+_NO_REFCOUNT: dict[str, bool] = {}
+if numba is not None:  # pragma: no branch
+    try:
+        from numba.core.cpu import CPUTargetOptions
+
+        if hasattr(CPUTargetOptions, "_nrt"):
+            _NO_REFCOUNT["_nrt"] = False
+    except ImportError:  # pragma: no cover
+        pass
 
 
-@jit
+def jit_kernel(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Compile a function of the inner loop that allocates nothing (identity without numba).
+
+    Like :func:`~._jit.jit` (cached, no ``fastmath``: the same arithmetic), but without
+    numba's reference counting of arrays (``_nrt=False``).  Such a function only reads and
+    writes the arrays it is given, so the counts are not needed, while keeping them costs an
+    atomic increment and decrement per array argument and per view at every call: about a
+    quarter of the time of the 15-state step.  Callers with reference counting call it as
+    usual; it must not create arrays (numba refuses to compile that without the runtime).
+    """
+    if numba is not None:
+        return numba.njit(cache=True, **_NO_REFCOUNT)(func)
+    return func
+
+
+@jit_kernel
 def _rz_u(ux: float, uz: float, c: float, s: float, order: int) -> tuple[float, float, float]:
     """``R_z(ψ)`` (or its first/second derivative) applied to ``u = [ux, 0, uz]``."""
     if order == 0:
@@ -38,7 +69,7 @@ def _rz_u(ux: float, uz: float, c: float, s: float, order: int) -> tuple[float, 
     return -c * ux, s * ux, 0.0
 
 
-@jit
+@jit_kernel
 def _rxy(
     vx: float, vy: float, vz: float, ct: float, st: float, cg: float, sg: float,
     d_pitch: bool, d_roll: bool,
@@ -57,7 +88,7 @@ def _rxy(
     return ax, cg * ay + sg * az, -sg * ay + cg * az
 
 
-@jit
+@jit_kernel
 def _c_u(
     ux: float, uz: float, cp: float, sp: float, ct: float, st: float, cg: float, sg: float,
     d_psi: int, d_pitch: bool, d_roll: bool,
@@ -67,7 +98,7 @@ def _c_u(
     return _rxy(vx, vy, vz, ct, st, cg, sg, d_pitch, d_roll)
 
 
-@jit
+@jit_kernel
 def _m_u(
     ux: float, uz: float, cp: float, sp: float, ct: float, st: float, cg: float, sg: float,
     d_psi: int, tau: float, rate_psi: float, rate_pitch: float, rate_roll: float,
@@ -84,7 +115,7 @@ def _m_u(
     return wx, wy, wz
 
 
-@jit
+@jit_kernel
 def _soft(x: np.ndarray, wx: float, wy: float, wz: float, out: np.ndarray, col: int) -> None:
     """``(I + A) w`` written into column ``col`` of ``out`` (3, n)."""
     out[0, col] = wx + x[3] * wx + x[4] * wy + x[5] * wz
@@ -92,7 +123,7 @@ def _soft(x: np.ndarray, wx: float, wy: float, wz: float, out: np.ndarray, col: 
     out[2, col] = wz + x[9] * wx + x[10] * wy + x[11] * wz
 
 
-@jit
+@jit_kernel
 def measurement_model(
     x: np.ndarray,
     pitch: float,
@@ -184,7 +215,7 @@ def measurement_model(
             _soft(x, tau * px, tau * py, tau * pz, H_out, bias_idx)
 
 
-@jit
+@jit_kernel
 def wrap_pi(a: float) -> float:
     """Wrap an angle to (−π, π] (scalar, cheap for angles within a few turns)."""
     two_pi = 2.0 * np.pi
@@ -197,7 +228,7 @@ def wrap_pi(a: float) -> float:
     return a
 
 
-@jit
+@jit_kernel
 def predict_state(
     x: np.ndarray,
     P: np.ndarray,
