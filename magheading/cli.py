@@ -707,3 +707,4 @@ def calibrate_command(
                f"(level heading offset {cal.heading_offset_deg:+.3f} deg)")
 
 from .cli_card import register as _register_card; _register_card(app)  # noqa: E402, E702, I001
+from .cli_live import register as _register_live; _register_live(app)  # noqa: E402, E702, I001

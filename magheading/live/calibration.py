@@ -262,3 +262,43 @@ class CalibrationPusher:
         if self.result.ok:
             vals.update(self.result.read_back)
         return calibration_undo_from_parameters(self.autopilot, vals, self.index)
+
+
+def push_parameters_now(conn: Any, target: tuple[int, int], autopilot: Autopilot,
+                        values: dict[str, float], rollback_path: str | Path, *,
+                        timeout_s: float = 1.0, retries: int = 3,
+                        clock: Callable[[], float] = time.monotonic) -> PushResult:
+    """Write parameters now (e.g. a rollback file), with read-back and their own rollback file.
+
+    The current values are read first and saved to ``rollback_path``; the call returns when the
+    push has been verified or rolled back.
+
+    Raises
+    ------
+    ValueError
+        A parameter the autopilot does not answer for (nothing is written then).
+    """
+    from .source import read_parameters
+
+    current = read_parameters(conn, target, list(values), timeout_s=timeout_s, retries=retries,
+                              clock=clock)
+    missing = sorted(set(values) - set(current))
+    if missing:
+        raise ValueError(f"the autopilot does not answer for {missing}: nothing written")
+    index = 1 if Autopilot(autopilot) is Autopilot.ARDUPILOT else 0
+    pusher = CalibrationPusher(conn, target, autopilot, index,
+                               PushSettings(Path(rollback_path), timeout_s=timeout_s,
+                                            retries=retries), clock)
+    pusher.start(values, current)
+    while pusher.active:
+        msg = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.05)
+        if msg is not None:
+            pid = msg.param_id
+            name = (pid.decode("ascii", "replace") if isinstance(pid, bytes) else str(pid))
+            pusher.on_param_value(name.rstrip("\x00"), float(msg.param_value))
+        pusher.tick()
+    assert pusher.result is not None
+    return pusher.result
+
+
+__all__.append("push_parameters_now")

@@ -172,8 +172,8 @@ def _nis_bound(n: int, alpha: float, factor: float, dof: int = 3) -> float:
     return max(float(chi2.ppf(1.0 - alpha, dof * n)) / n, factor * dof)
 
 
-def assess_health(rule: HealthRule, info: UpdateInfo, state: FilterState, nis_window: float,
-                  gated_share: float, updates: int) -> Health:
+def assess_health(rule: HealthRule, info: UpdateInfo, state: FilterState, warmup: bool,
+                  nis_window: float, gated_share: float, updates: int) -> Health:
     """The health rule (the single place that decides whether the estimate may go out).
 
     Parameters
@@ -184,11 +184,14 @@ def assess_health(rule: HealthRule, info: UpdateInfo, state: FilterState, nis_wi
         combined here).
     state : FilterState
         After the sample.
+    warmup : bool
+        The row was produced inside the anchored filter's start window (its output is the
+        plain EKF's, even at the window's last sample, after which the state is the fit).
     nis_window, gated_share, updates
         Window statistics (:class:`HealthMonitor`).
     """
     why: list[str] = []
-    if state.in_start_window and not rule.allow_start_window:
+    if (warmup or state.in_start_window) and not rule.allow_start_window:
         why.append("start window")
     sig = float(info.sigma[HEADING])
     if not (np.all(np.isfinite(info.x)) and math.isfinite(sig)):
@@ -219,7 +222,8 @@ class HealthMonitor:
         self._sum = 0.0
         self._gated = 0
 
-    def update(self, t_s: float, info: UpdateInfo, state: FilterState) -> Health:
+    def update(self, t_s: float, info: UpdateInfo, state: FilterState,
+               warmup: bool = False) -> Health:
         if info.used:
             v = min(float(info.nis), self.gate)
             self._win.append((t_s, v, bool(info.gated)))
@@ -233,7 +237,7 @@ class HealthMonitor:
         n = len(self._win)
         mean = self._sum / n if n else math.nan
         share = self._gated / n if n else 0.0
-        return assess_health(self.rule, info, state, mean, share, n)
+        return assess_health(self.rule, info, state, warmup, mean, share, n)
 
     def to_dict(self) -> dict[str, Any]:
         return {"window": [list(w) for w in self._win]}
@@ -570,7 +574,7 @@ class LiveEstimator:
         warm = self.state.in_start_window
         info = self.engine.advance(self.state, sample)
         t_s = row.time_boot_s - self.t0_boot
-        health = self.health.update(t_s, info, self.state)
+        health = self.health.update(t_s, info, self.state, warm)
         x, s = info.x, info.sigma
         dec = prior[0]
         psi = float(x[HEADING])

@@ -290,6 +290,15 @@ def run_live(settings: LiveSettings, *, stop: threading.Event | None = None,
                 elif pusher.phase is PushPhase.IDLE:
                     healthy_since = _push_due(pusher, settings.push, upd, healthy_since, params,
                                               asm, note)
+        if pusher is not None and pusher.active:  # finish (or roll back) a push under way
+            end = clock() + 3.0 * pusher.settings.retries * pusher.settings.timeout_s + 1.0
+            while pusher.active and clock() < end:
+                m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.05)
+                if m is not None and m.get_srcSystem() == sysid:
+                    pusher.on_param_value(_param_id(m), float(m.param_value))
+                pusher.tick()
+            if pusher.result is not None:
+                note("push", pusher.result.message)
         summary = LiveSummary(
             autopilot, mag_msg, est.rows, est.resumed_rows, dict(asm.counts),
             {} if sink is None else dict(sink.counts), route_problems, acks,
