@@ -31,7 +31,7 @@ lint: $(STAMP)
 	$(BIN)/mypy magheading
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench_ekf.py
+	$(BIN)/python benchmarks/bench_ekf.py | $(BIN)/python benchmarks/bench_live.py --merge
 
 clean:
 	rm -rf $(VENV) demo_output .pytest_cache
