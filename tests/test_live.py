@@ -209,8 +209,10 @@ def _rows(record: FlightRecord, offset_s: float = 5.0) -> list[InputRow]:
 
 def test_log_resume_after_crash_with_torn_line_is_exact(flight, tmp_path):
     """Rows written before a crash stay; a torn line is cut; outputs equal one straight run."""
-    rec = FlightRecord(flight.data.iloc[:1500].reset_index(drop=True), dict(flight.meta))
-    rows = _rows(rec)
+    d = flight.data.iloc[:1500].reset_index(drop=True).copy()
+    for c in ("lat_deg", "lon_deg", "alt_m"):  # one position: one field-model call
+        d[c] = d[c].iloc[0]
+    rows = _rows(FlightRecord(d, dict(flight.meta)))
     straight = tmp_path / "straight.csv"
     with LiveEstimator(straight, settings=LoopSettings(checkpoint_s=7.0)) as le:
         ref = [le.process(r).x.copy() for r in rows]

@@ -494,19 +494,23 @@ def read_parameters(conn: Any, target: tuple[int, int], names: list[str], *,
                     clock: Callable[[], float] = time.monotonic) -> dict[str, float]:
     """Read parameters with PARAM_REQUEST_READ; returns the ones that answered.
 
-    Other messages arriving meanwhile are dropped (this runs before streaming starts).
+    All missing names are requested at once, then answers are collected for ``timeout_s``;
+    ``retries`` rounds.  Other messages arriving meanwhile are dropped (this runs before
+    streaming starts).
     """
     found: dict[str, float] = {}
-    for name in names:
-        for _ in range(retries):
-            conn.mav.param_request_read_send(target[0], target[1], name.encode("ascii"), -1)
-            end = clock() + timeout_s
-            while clock() < end and name not in found:
-                msg = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=timeout_s)
-                if msg is not None and _param_id(msg) == name:
-                    found[name] = float(msg.param_value)
-            if name in found:
-                break
+    wanted = set(names)
+    for _ in range(retries):
+        for name in names:
+            if name not in found:
+                conn.mav.param_request_read_send(target[0], target[1], name.encode("ascii"), -1)
+        end = clock() + timeout_s
+        while clock() < end and len(found) < len(wanted):
+            msg = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.1)
+            if msg is not None and _param_id(msg) in wanted:
+                found[_param_id(msg)] = float(msg.param_value)
+        if len(found) == len(wanted):
+            break
     return found
 
 
