@@ -132,10 +132,10 @@ def card_command(
         input_is_log = suffix != ".json" and not (suffix in _TABLE_SUFFIXES
                                                   and _is_estimate_table(src))
         if input_is_log:
-            record = record or _read_log(source)
-            times = times or _log_event_times(record)
-            carrier, steps = C.identify(record, times, site=override, field_model=model)
-            times = ()  # already used
+            flight = _read_log(source)
+            record = record or flight  # --log, when given, names the site
+            times = times or _log_event_times(flight)
+            carrier, steps = C.identify(flight, times, site=override, field_model=model)
         else:
             carrier = C.load_carrier(src)
         # site

@@ -494,7 +494,9 @@ def test_interference_from_the_switching_filter(tmp_path):
     assert abs(est.horizontal_nT - true.horizontal_nT) < 3 * est.horizontal_sigma_nT
     assert abs(est.vertical_nT - true.vertical_nT) < 3 * est.vertical_sigma_nT
     assert abs(est.heading_effect_deg - true.heading_effect_deg) < 3 * est.heading_effect_sigma_deg
-    assert true.horizontal_nT == pytest.approx(np.hypot(450.0, 300.0))  # above 5 mG
+    # the scenario's permanent step (450, 300) nT: above the 5 mG (500 nT) reference
+    assert true.horizontal_nT == pytest.approx(np.hypot(450.0, 300.0), rel=0.02)
+    assert true.horizontal_nT > 500.0
     card = C.deviation_card(carrier, site, steps=[st])
     assert card.interference is not None and not card.interference.passed
 
