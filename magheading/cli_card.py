@@ -195,7 +195,7 @@ def _print_summary(card: Any, path: Path) -> None:
     for c in card.limits:
         unit = "deg" if c.unit == "deg" else c.unit
         typer.echo(f"  {'pass' if c.passed else 'FAIL'}  {c.name} [{c.reference}]: "
-                   f"{c.value_deg:.3g} <= {c.limit_deg:g} {unit}")
+                   f"{c.value_deg:.3g} {unit} (limit {c.limit_deg:g})")
     if card.swing is not None:
         sw = card.swing
         typer.echo(f"  swing {sw.fit.swing.source}: chi2 {sw.chi2:.2f} on {sw.z.size} points, "

@@ -364,7 +364,7 @@ def site_from_carrier(carrier: Carrier, date: _dt.date | str | None = None) -> S
                         "give the site (--lat --lon --alt --date, or --log FLIGHT)")
     return Site(inclination_rad=carrier.inclination_rad, total_nT=carrier.total_nT,
                 source=SiteSource.ESTIMATE, date=_coerce_date(date),
-                model="estimate (inclination and field of the filter)")
+                model="the filter's own inclination and field")
 
 
 _ORDER_15 = np.r_[np.arange(3, 15), 1, 2]  # filter layout [ψ, I, T, a…k, P, Q, R] -> ours
