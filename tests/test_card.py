@@ -467,8 +467,9 @@ def test_interference_of_known_steps(inflight):
     assert len(names) == 3
     js = card.to_dict()["interference"]
     assert js["steps"][0]["horizontal_nT"] == pytest.approx(600.0)
-    assert next(d for d in card.to_dict()["limits"]
-                if d["name"].endswith("horizontal step") and "radar" in d["name"])["unit"] == "nT"
+    entry = next(d for d in card.to_dict()["limits"]
+                 if d["name"].endswith("horizontal") and "radar" in d["name"])
+    assert entry["unit"] == "nT" and entry["limit_nT"] == 500.0 and entry["pass"] is False
 
 
 def test_interference_from_the_switching_filter(tmp_path):

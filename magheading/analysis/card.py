@@ -1097,7 +1097,8 @@ def steps_from_events(events: Sequence[Any]) -> tuple[CarrierStep, ...]:
             sig = np.array([float(d["jump_sigma"][c]) for c in _COEF_COLUMNS])
         except (KeyError, TypeError, ValueError) as exc:
             raise CardError(f"event {j}: missing or bad jump entry ({exc})") from None
-        out.append(CarrierStep(t, jump, sig, str(d.get("label", d.get("method", "")))))
+        label = d.get("label") or (f"{d['method']} filter" if d.get("method") else "")
+        out.append(CarrierStep(t, jump, sig, str(label)))
     return tuple(out)
 
 
@@ -1234,7 +1235,9 @@ def interference(steps: Sequence[CarrierStep], carrier: Carrier, site: Site,
                                 float(effect[ie]), es, float(opt.headings_deg[ie]),
                                 bool(passed), bool(abs(effect[ie]) + k * es > opt.load_placard_deg)))
     basis = (f"largest over level headings at I {np.degrees(inc):.2f}°, T {tot:.0f} nT; pass "
-             f"when step + {k:g}σ is within the limit; jump sigmas only (no correlations)")
+             f"when step + {k:g}σ is within the limit; the filter gives jump sigmas only, so "
+             "correlations are ignored (the common-scale direction of a, e, k then inflates the "
+             "vertical σ)")
     return Interference(tuple(checks), opt.horizontal_step_limit_nT, opt.vertical_step_limit_nT,
                         opt.load_placard_deg, basis)
 
@@ -1730,16 +1733,17 @@ def deviation_card(
     if steps:
         interf = interference(steps, carrier, site, opt)
         for c in interf.checks:
-            what = c.step.label or "load"
-            limits.append(_check(f"switched {what} at {c.step.time_s:.1f} s: horizontal step",
-                                 "interference reference 5 mG", opt.horizontal_step_limit_nT,
+            what = f"carrier-field step at {c.step.time_s:.1f} s" + (
+                f" ({c.step.label})" if c.step.label else "")
+            limits.append(_check(f"{what}: horizontal", "interference reference 5 mG",
+                                 opt.horizontal_step_limit_nT,
                                  c.horizontal_nT + k * c.horizontal_sigma_nT,
                                  f"largest horizontal field step + {k:g}σ", unit="nT"))
-            limits.append(_check(f"switched {what} at {c.step.time_s:.1f} s: vertical step",
-                                 "interference reference 8 mG", opt.vertical_step_limit_nT,
+            limits.append(_check(f"{what}: vertical", "interference reference 8 mG",
+                                 opt.vertical_step_limit_nT,
                                  c.vertical_nT + k * c.vertical_sigma_nT,
                                  f"largest vertical field step + {k:g}σ", unit="nT"))
-            limits.append(_check(f"switched {what} at {c.step.time_s:.1f} s: heading effect",
+            limits.append(_check(f"{what}: heading effect",
                                  "14 CFR 23.1547 (> 10°: on the placard)",
                                  opt.load_placard_deg,
                                  abs(c.heading_effect_deg) + k * c.heading_effect_sigma_deg,
