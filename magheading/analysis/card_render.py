@@ -160,10 +160,14 @@ def _e(v: Any) -> str:
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]], left: int = 1,
-           cls: str = "") -> str:
-    th = "".join(f"<th class='{'l' if i < left else ''}'>{_e(h)}</th>"
-                 for i, h in enumerate(header))
-    body = "".join("<tr>" + "".join(f"<td class='{'l' if i < left else ''}'>{c}</td>"
+           cls: str = "", last_left: bool = False) -> str:
+    n = len(header)
+
+    def align(i: int) -> str:
+        return "l" if i < left or (last_left and i == n - 1) else ""
+
+    th = "".join(f"<th class='{align(i)}'>{_e(h)}</th>" for i, h in enumerate(header))
+    body = "".join("<tr>" + "".join(f"<td class='{align(i)}'>{c}</td>"
                                     for i, c in enumerate(r)) + "</tr>" for r in rows)
     c = f" class='{cls}'" if cls else ""
     return f"<table{c}><thead><tr>{th}</tr></thead><tbody>{body}</tbody></table>"
@@ -229,7 +233,7 @@ def render_html(card: DeviationCard) -> str:
         lrows.append([_e(lc.name), _e(lc.reference), lim, val, _verdict(lc.passed),
                       _e(lc.basis)])
     parts.append(_table(["check", "reference", "limit", "value", "verdict", "basis"], lrows,
-                        left=2))
+                        left=2, last_left=True))
     if card.swing is not None:
         s = card.swing
         f = s.fit
