@@ -1273,6 +1273,29 @@ class PreviousCard:
     terms_sigma_deg: NDArray[np.float64]
 
 
+def _previous_parts(d: Mapping[str, Any], name: str
+                    ) -> tuple[Site | None, _dt.date | None, Carrier | None]:
+    s = d.get("site") or {}
+    date = _coerce_date(s.get("date")) if s.get("date") else None
+    site = None
+    if s.get("inclination_deg") is not None and s.get("field_nT") is not None:
+        site = Site(float(np.radians(s["inclination_deg"])), float(s["field_nT"]),
+                    SiteSource(s.get("source", "given")), s.get("lat_deg"), s.get("lon_deg"),
+                    s.get("alt_m"), date, None, str(s.get("model", "")))
+    carrier = None
+    poi = d.get("poisson")
+    if isinstance(poi, Mapping) and "A" in poi and "p_nT" in poi:
+        cov = np.asarray(poi.get("covariance", np.zeros((_N, _N))), float)
+        if cov.shape != (_N, _N):
+            raise CardError(f"poisson.covariance must be {_N}×{_N}")
+        carrier = Carrier(np.asarray(poi["A"], float), np.asarray(poi["p_nT"], float), cov,
+                          CovarianceKind(poi.get("covariance_kind", "full")),
+                          source=f"{name}: {poi.get('source', '')}",
+                          inclination_rad=(site.inclination_rad if site else None),
+                          total_nT=(site.total_nT if site else None))
+    return site, date, carrier
+
+
 def read_previous(path: str | Path) -> PreviousCard:
     """Read an earlier ``card.json`` (this module's :data:`SCHEMA`)."""
     p = Path(path)
@@ -1293,24 +1316,12 @@ def read_previous(path: str | Path) -> PreviousCard:
         tsig = np.array([float(d.get(f"{t}_sigma_deg", 0.0)) for t in _TERMS])
     except (KeyError, TypeError, ValueError) as exc:
         raise CardError(f"{p}: bad curve or A–E entries ({exc})") from None
-    s = d.get("site") or {}
-    site = None
-    date = _coerce_date(s.get("date")) if s.get("date") else None
-    if s.get("inclination_deg") is not None and s.get("field_nT") is not None:
-        site = Site(float(np.radians(s["inclination_deg"])), float(s["field_nT"]),
-                    SiteSource(s.get("source", "given")), s.get("lat_deg"), s.get("lon_deg"),
-                    s.get("alt_m"), date, None, str(s.get("model", "")))
-    carrier = None
-    poi = d.get("poisson")
-    if isinstance(poi, Mapping) and "A" in poi and "p_nT" in poi:
-        cov = np.asarray(poi.get("covariance", np.zeros((_N, _N))), float)
-        if cov.shape != (_N, _N):
-            raise CardError(f"{p}: poisson.covariance must be {_N}×{_N}")
-        carrier = Carrier(np.asarray(poi["A"], float), np.asarray(poi["p_nT"], float), cov,
-                          CovarianceKind(poi.get("covariance_kind", "full")),
-                          source=f"{p.name}: {poi.get('source', '')}",
-                          inclination_rad=(site.inclination_rad if site else None),
-                          total_nT=(site.total_nT if site else None))
+    try:
+        site, date, carrier = _previous_parts(d, p.name)
+    except CardError as exc:
+        raise CardError(f"{p}: {exc}") from None
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CardError(f"{p}: bad 'site' or 'poisson' entry ({exc})") from None
     return PreviousCard(p.name, date, site, carrier, h, dev, sig, terms, tsig)
 
 
