@@ -136,8 +136,9 @@ def _site_rows(card: DeviationCard) -> list[tuple[str, str]]:
 
 
 def _limit_value(c: Any) -> tuple[str, str]:
-    unit = "°" if c.unit == "deg" else f" {c.unit}"
-    return f"{c.limit_deg:.4g}{unit}", f"{c.value_deg:.3g}{unit}"
+    if c.unit == "deg":
+        return f"{c.limit_deg:.4g}°", f"{c.value_deg:.3g}°"
+    return f"{c.limit_deg:.0f} {c.unit}", f"{c.value_deg:.0f} {c.unit}"
 
 
 # ------------------------------------------------------------------ HTML
