@@ -193,9 +193,9 @@ def _print_summary(card: Any, path: Path) -> None:
     typer.echo(f"  largest deviation {float(abs(card.deviation_deg).max()):.2f} deg; after "
                f"in-flight compensation within ±{card.residual_max_deg:.3f} deg")
     for c in card.limits:
-        unit = "deg" if c.unit == "deg" else c.unit
+        value = f"{c.value_deg:.3g} deg" if c.unit == "deg" else f"{c.value_deg:.0f} {c.unit}"
         typer.echo(f"  {'pass' if c.passed else 'FAIL'}  {c.name} [{c.reference}]: "
-                   f"{c.value_deg:.3g} {unit} (limit {c.limit_deg:g})")
+                   f"{value} (limit {c.limit_deg:g})")
     if card.swing is not None:
         sw = card.swing
         typer.echo(f"  swing {sw.fit.swing.source}: chi2 {sw.chi2:.2f} on {sw.z.size} points, "
