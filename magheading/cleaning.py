@@ -5,7 +5,17 @@ estimators: it repairs what can be repaired (time order, duplicates, unusable sa
 what it did in a :class:`FaultReport` (events with INPUT row positions, the input → cleaned
 row map, the rows where an estimator must restart) and raises
 :class:`~magheading.record.RecordError` for what cannot be repaired.
-:func:`magheading.robust.estimate_robust` runs the filters on its output.
+:func:`magheading.pipeline.estimate_robust` runs the filters on its output.
+
+Causality
+---------
+Every decision about a row — dropped or kept, its time, flagged or not, its filled heading rate,
+a restart there — uses that row and earlier rows only, as a live logger would have to: cleaning
+a log cut after row ``n`` gives rows ``0 … n-1`` exactly what cleaning the whole log gives them.
+So a fault is flagged from the row at which it can be recognised, not from where it began:
+the earlier rows of a frozen, stuck or railed run were used as they came (the filter's
+innovation gate sees them), and no row already produced is rewritten.  The time scale of a row
+(*the step* below) is the median of the (up to 100) time steps before it.
 
 Decisions (documented once here)
 --------------------------------
@@ -13,36 +23,51 @@ Decisions (documented once here)
   read as missing (NaN) and handled below; an infinite pitch does not make the log "out of
   range".
 * **Non-finite timestamps** and **duplicated timestamps** (same time as the previous kept row):
-  the row is dropped; its output row repeats the estimate of the kept row at that time.
-* **Time going backwards**: if the time stays below the last kept time for at least
-  ``reset_min_samples`` rows, it is a *clock reset*: the rest of the log is re-based so that the
-  reset step equals the median step, and the estimator is restarted there.  A shorter excursion
-  is a burst of *out-of-order* rows: they are dropped (output = estimate of the previous row).
-* **Gaps** (a step above ``gap_factor`` × median step and ``min_gap_s``): kept as real time (a
+  the row is dropped; its output row repeats the estimate of the kept row before it.
+* **Time going backwards** (below the last kept time): the row is dropped as *out of order*
+  (output = estimate of the previous kept row) until ``reset_min_samples`` consecutive rows have
+  stayed below the last kept time; at that row a *clock reset* is declared: it and the rest of
+  the log are re-based so that the reset step equals the step, and the estimator restarts
+  there.  The rows of the excursion before the declaration stay dropped (out of order).
+* **Gaps** (a step above ``gap_factor`` × the step and ``min_gap_s``): kept as real time (a
   dropout), and the estimator is restarted after it (a forward time jump cannot be told from a
   dropout, and either leaves the heading propagation unverified).
-* **Irregular steps** (outside 0.5–1.5 × median): counted only.
-* **Missing magnetometer samples** (NaN/inf), **missing attitude** (pitch or roll NaN/inf, also
-  at the start or the end of the log, and also on rows whose magnetometer sample is missing:
-  both kinds are flagged), **saturation** (an axis at or beyond ``saturation_limit_nT``, or
-  holding, for ``rail_min_samples``, one value within 10 % of its largest magnitude that the
-  neighbouring samples never exceed), **a stuck or dead axis** (one axis exactly constant for
-  ``stuck_min_s`` while the others move, or all three constant) and **frozen attitude** (pitch
-  and roll exactly constant for ``frozen_min_s``): the magnetometer sample becomes NaN, which the
-  filter treats as prediction only, so an estimator starts at the first row where both the
-  magnetometer and the attitude are usable (:attr:`FaultReport.first_usable`).  A constant run
-  that opens the log includes its first row (there is no earlier good sample).  The heading
-  rate of a frozen INS is not trusted either: the estimator restarts after a freeze and after
-  a measurement outage longer than ``outage_restart_s``.
+* **Irregular steps** (outside 0.5–1.5 × the step): counted only.
+* **Missing magnetometer samples** (NaN/inf) and **missing attitude** (pitch or roll NaN/inf,
+  also at the start or the end of the log, and also on rows whose magnetometer sample is
+  missing: both kinds are flagged): per row.
+* **Saturation**: an axis at or beyond ``saturation_limit_nT`` (per row), or a *rail*: an axis
+  holding exactly one value for ``rail_min_samples`` rows, flagged from the row where the value
+  has been held that many rows to the end of the hold, when at that row the value is within
+  10 % of the largest magnitude of the axis so far (rows up to it, spikes left out) and the
+  ``rail_min_samples`` samples before the hold exist, are finite and do not exceed it (a hold
+  that opens the log or follows a hole shows no extreme).  A dead axis held at 0 is no rail.
+* **A stuck or dead axis** (one axis exactly constant while the others move, or all three
+  constant): flagged from the row at which the value has been held for ``stuck_min_s`` to the
+  end of the hold (also when the hold opens the log: its first rows are used).  A glitch of at most 3 samples does not end a recognised fault: when the
+  axis comes back to exactly the held value, the flag resumes at once (the glitch rows
+  themselves were used as they came; a large one is a spike).
+* **Frozen attitude** (pitch and roll exactly constant): flagged from the row at which both have
+  been held for ``frozen_min_s`` to the end of the freeze.  The estimator restarts at the row
+  after a freeze (the heading rate of a frozen INS is not trusted either).
+* Every flagged magnetometer sample becomes NaN, which the filter treats as prediction only, so
+  an estimator starts at the first row where both the magnetometer and the attitude are usable
+  (:attr:`FaultReport.first_usable`).  The estimator restarts at the row after a measurement
+  outage (unusable rows other than a freeze) of at least ``outage_restart_s``.
 * **Missing heading rate** (the rate source only: ``yaw_rate_dps`` when present, else
-  ``ins_yaw_deg``): ``yaw_rate_dps`` is filled from the increments of ``ins_yaw_deg`` where both
-  neighbouring INS yaws exist, else linearly interpolated in time between the neighbouring rates,
-  else (before the first or after the last rate) held at 0; a missing ``ins_yaw_deg`` is
-  interpolated along the shortest turn between its neighbours (the heading change across the
-  hole is spread over it) and held before the first / after the last value (rate 0).  A NaN
-  ``ins_yaw_deg`` beside a ``yaw_rate_dps`` column is left alone (the filters do not read it).
-* **Spikes** (an axis more than ``spike_threshold_nT`` from its 5-sample running median): counted
-  and left to the filter's innovation gate (its gated count is reported beside).
+  ``ins_yaw_deg``): ``yaw_rate_dps`` is filled from the increment of ``ins_yaw_deg`` into the
+  row where that row's and the previous INS yaw exist, else held at the last rate of an earlier
+  row (rows ≥ 1), else (before any rate) set to 0.  A missing ``ins_yaw_deg`` after the first
+  value holds the last value (rate 0 through the hole), and the first value after the hole
+  carries the whole heading change across it (along the shortest turn); before the first value
+  it holds that value (its only effect is an increment of 0 into every row up to the first
+  value).  A NaN ``ins_yaw_deg`` beside a ``yaw_rate_dps`` column is left alone (the filters do
+  not read it).
+* **Spikes** (a usable sample with an axis more than ``spike_threshold_nT`` from the median of
+  the sensor's last 5 samples of that axis, the row's own included, at least 3 of them
+  finite): counted and left to the filter's innovation gate (its gated count is reported
+  beside).  A one- or two-sample spike is caught and its neighbours are not; after a step of
+  the field larger than the threshold the first two rows of the new level are counted too.
 * Structural problems (missing columns, text in numeric columns, units) are not repairable: they
   raise :class:`~magheading.record.RecordError` naming the problem.  A log in which no row has
   both a usable magnetometer sample and attitude is cleaned and reported (all rows flagged);
@@ -52,6 +77,7 @@ Decisions (documented once here)
 from __future__ import annotations
 
 import enum
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -74,6 +100,10 @@ _MAG = ["mag_x_nT", "mag_y_nT", "mag_z_nT"]
 _ATT = ["pitch_deg", "roll_deg"]
 #: Sensor columns whose infinite values are read as missing.
 _SENSOR_COLUMNS = (*_MAG, *_ATT, "yaw_rate_dps", "ins_yaw_deg")
+#: Time steps behind the step of a row (their median).
+_STEP_WINDOW = 100
+#: Samples of a glitch after which a stuck axis that returns to its held value is still stuck.
+_MAX_GLITCH = 3
 
 
 class DataFault(enum.StrEnum):
@@ -114,7 +144,7 @@ class CleanConfig:
 
     gap_factor: float = 3.0
     min_gap_s: float = 0.5
-    reset_min_samples: int = 5
+    reset_min_samples: int = 3
     saturation_limit_nT: float | None = None
     rail_min_samples: int = 3
     stuck_min_s: float = 3.0
@@ -295,27 +325,77 @@ def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(starts.tolist(), ends.tolist(), strict=True))
 
 
-def _constant_runs(v: np.ndarray, min_len: int) -> np.ndarray:
-    """Mask of samples inside runs of exactly repeated values at least ``min_len`` long
-    (the first sample of a run is the last good one and is not flagged, unless the run opens
-    the series: then nothing shows that sample was good)."""
-    same = np.r_[False, np.diff(v) == 0.0]
-    out = np.zeros(v.size, bool)
-    for a, b in true_runs(same):
-        if b - a + 2 >= min_len:
-            out[a - 1 if a == 1 else a: b + 1] = True
-    return out
+def _trailing_step(t: np.ndarray) -> np.ndarray:
+    """The step of each row: median of the (up to ``_STEP_WINDOW``) steps before it; rows 0
+    and 1 take the first step (``t`` has at least two rows)."""
+    dt = np.diff(t)
+    med = pd.Series(dt).rolling(_STEP_WINDOW, min_periods=1).median().to_numpy()
+    return np.r_[dt[0], dt[0], med[:-1]]
 
 
-def _bridge_breaks(mask: np.ndarray, v: np.ndarray, max_break: int = 3) -> np.ndarray:
-    """Join runs of ``mask`` separated by at most ``max_break`` samples when the value on both
-    sides is the same (a spike or a glitch on a stuck axis does not end the fault)."""
-    out = mask.copy()
-    runs = true_runs(mask)
-    for (_, b0), (a1, _) in zip(runs[:-1], runs[1:], strict=True):
-        if 0 < a1 - b0 - 1 <= max_break and v[b0] == v[a1]:
-            out[b0 + 1: a1] = True
-    return out
+def _rows_for(duration_s: float, step: np.ndarray, extra: int = 1) -> np.ndarray:
+    """Rows spanning ``duration_s`` at each row's step (at least 2)."""
+    return np.maximum(2, np.rint(duration_s / step).astype(int) + extra)
+
+
+def _held(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each row, how many consecutive rows up to it hold exactly its value (0 where not
+    finite) and the first row of that hold."""
+    idx = np.arange(v.size)
+    with np.errstate(invalid="ignore"):
+        new = np.r_[True, ~(np.diff(v) == 0.0)]
+    first = np.maximum.accumulate(np.where(new, idx, 0))
+    return np.where(np.isfinite(v), idx - first + 1, 0), first
+
+
+def _held_for(v: np.ndarray, min_rows: np.ndarray) -> np.ndarray:
+    """Rows at which ``v`` has held one value for at least ``min_rows`` rows (a row's own
+    threshold), and every later row of the same hold (causal: nothing after a row is read)."""
+    count, first = _held(v)
+    hit = count >= min_rows
+    if not hit.any():
+        return hit
+    return pd.Series(hit).groupby(first).cummax().to_numpy(bool)
+
+
+def _resume_after_glitch(flag: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """A flagged hold that breaks for at most ``_MAX_GLITCH`` samples and comes back to exactly
+    the held value is flagged again from the returning row on (to the end of that hold)."""
+    out = flag.copy()
+    _, first = _held(v)
+    n = v.size
+    i = 0
+    while True:
+        ends = np.flatnonzero(out[i:] & ~np.r_[out[i + 1:], False])
+        if ends.size == 0:
+            return out
+        i = i + int(ends[0])  # last row of a flagged block
+        for j in range(i + 2, min(i + 2 + _MAX_GLITCH, n)):
+            if v[j] == v[i]:
+                out[j:][first[j:] == j] = True
+                break
+        i += 1
+        if i >= n:
+            return out
+
+
+def _rail(v: np.ndarray, min_rows: int, spike: np.ndarray) -> np.ndarray:
+    """Rows of ``v`` at a rail (see the module notes), decided at the row where the value has
+    been held ``min_rows`` rows from what that row and the earlier ones show (the largest
+    magnitude so far leaves out the ``spike`` rows)."""
+    count, first = _held(v)
+    mag = np.abs(v)
+    top = np.maximum.accumulate(np.where(np.isfinite(mag) & ~spike, mag, 0.0))
+    ok_hold = np.zeros(v.size, bool)  # indexed by the first row of a hold
+    for d in np.flatnonzero(count == min_rows):
+        a = int(first[d])
+        before = mag[max(a - min_rows, 0): a]
+        # (a dead axis held at 0 is no rail: it is left to the stuck-axis check; a hold with
+        # fewer than min_rows finite samples before it shows no extreme)
+        if (mag[d] > 0 and mag[d] >= 0.9 * top[d] and before.size == min_rows
+                and np.all(before <= mag[d])):
+            ok_hold[a] = True
+    return (count >= min_rows) & ok_hold[first]
 
 
 def _finite(v: np.ndarray) -> np.ndarray:
@@ -344,18 +424,19 @@ def _infinite_to_nan(df: pd.DataFrame) -> pd.DataFrame:
 
 def _fill_rate(rate: np.ndarray, t: np.ndarray, ins_yaw: np.ndarray | None,
                ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Fill missing ``yaw_rate_dps`` samples (row 0 is never read: set to 0, not flagged).
+    """Fill missing ``yaw_rate_dps`` samples causally (row 0 is never read: set to 0 when
+    missing, not flagged).
 
     Returns the filled rate and the flagged rows per way of filling."""
     out = rate.copy()
     miss = ~np.isfinite(out)
     miss[0] = False
     out[0] = out[0] if np.isfinite(out[0]) else 0.0
-    how = {"ins": np.zeros(out.size, bool), "interp": np.zeros(out.size, bool),
+    how = {"ins": np.zeros(out.size, bool), "hold": np.zeros(out.size, bool),
            "zero": np.zeros(out.size, bool)}
     if not miss.any():
         return out, how
-    if ins_yaw is not None:
+    if ins_yaw is not None:  # the increment into the row: this row's and the previous INS yaw
         step = np.r_[np.nan, (np.diff(ins_yaw) + 180.0) % 360.0 - 180.0]
         with np.errstate(invalid="ignore", divide="ignore"):
             from_ins = step / np.r_[np.nan, np.diff(t)]
@@ -363,29 +444,42 @@ def _fill_rate(rate: np.ndarray, t: np.ndarray, ins_yaw: np.ndarray | None,
         out[use] = from_ins[use]
         how["ins"] = use
     left = miss & ~how["ins"]
-    ok = np.flatnonzero(np.isfinite(rate) & (np.arange(rate.size) > 0))
-    if ok.size:
-        inside = left & (t > t[ok[0]]) & (t < t[ok[-1]])
-        out[inside] = np.interp(t[inside], t[ok], rate[ok])
-        how["interp"] = inside
-    how["zero"] = left & ~how["interp"]
+    idx = np.arange(out.size)
+    src = np.maximum.accumulate(np.where(left, 0, idx))  # last earlier row with a rate
+    how["hold"] = left & (src > 0)
+    how["zero"] = left & (src == 0)
+    out[how["hold"]] = out[src[how["hold"]]]
     out[how["zero"]] = 0.0
     return out, how
 
 
-def _fill_ins_yaw(yaw: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Fill missing ``ins_yaw_deg`` samples: interpolated along the shortest turn between the
-    neighbouring values, held before the first and after the last.  Returns the filled yaw and
-    the interpolated and held rows."""
+def _fill_ins_yaw(yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fill missing ``ins_yaw_deg`` samples causally: held at the last value (the first value
+    after a hole carries the change across it), before the first value held at that value (an
+    increment of 0 into every row up to it).  Returns the filled yaw, the rows held after the
+    first value and those before it."""
     miss = ~np.isfinite(yaw)
     out = yaw.copy()
     ok = np.flatnonzero(~miss)
     if not miss.any() or ok.size == 0:
         return out, np.zeros(yaw.size, bool), miss
-    unwrapped = np.degrees(np.unwrap(np.radians(yaw[ok])))
-    out[miss] = np.interp(t[miss], t[ok], unwrapped) % 360.0
-    inside = miss & (t > t[ok[0]]) & (t < t[ok[-1]])
-    return out, inside, miss & ~inside
+    idx = np.arange(yaw.size)
+    src = np.maximum.accumulate(np.where(miss, -1, idx))
+    after = miss & (src >= 0)
+    out[after] = yaw[src[after]]
+    before = miss & (src < 0)
+    out[before] = yaw[ok[0]]
+    return out, after, before
+
+
+def _reset_step(steps: deque[float], below_t: np.ndarray, cfg: CleanConfig) -> float:
+    """Step given to a clock reset: the median of the latest kept steps (else of the steps
+    inside the excursion, else ``min_gap_s``)."""
+    if steps:
+        return float(np.median(np.asarray(steps)))
+    inner = np.diff(below_t)
+    inner = inner[inner > 0]
+    return float(np.median(inner)) if inner.size else cfg.min_gap_s
 
 
 def clean_record(
@@ -435,40 +529,47 @@ def clean_record(
         for a, b in true_runs(np.isin(np.arange(n_in), rows)):
             rep.events.append(FaultEvent(kind, a, b, b - a + 1, float(t_in[a]), action))
 
-    # --- timestamps ---------------------------------------------------------------------------
+    # --- timestamps (each row is decided when it arrives, from the rows kept before it) -----
     finite_t = np.isfinite(t_in)
     add(DataFault.NAN_TIME, np.flatnonzero(~finite_t), "row dropped")
     pos_dt = np.diff(t_in[finite_t])
-    pos_dt = pos_dt[pos_dt > 0]
-    if pos_dt.size == 0:
+    if not (pos_dt > 0).any():
         raise RecordError(f"{src}: fewer than two distinct finite timestamps")
-    med = float(np.median(pos_dt))
     t = t_in.copy()
     keep = np.zeros(n_in, bool)
-    dup, ooo, resets = [], [], []
+    dup: list[int] = []
+    ooo: list[int] = []
+    resets: list[int] = []
     last = -np.inf
     offset = 0.0
-    cand = np.flatnonzero(finite_t)
-    for j, i in enumerate(cand):
+    steps: deque[float] = deque(maxlen=_STEP_WINDOW)  # the latest steps between kept rows
+    below: list[int] = []  # rows of the current excursion below the last kept time
+    for i in np.flatnonzero(finite_t):
         ti = t_in[i] + offset
         if ti > last:
+            if np.isfinite(last):
+                steps.append(ti - last)
             keep[i], t[i], last = True, ti, ti
-            continue
-        if ti == last:
-            dup.append(i)
-            continue
-        ahead = cand[j + 1: j + 1 + cfg.reset_min_samples]
-        if ahead.size >= cfg.reset_min_samples and np.all(t_in[ahead] + offset < last):
-            offset += last + med - ti
-            ti = t_in[i] + offset
-            keep[i], t[i], last = True, ti, ti
-            resets.append(i)
+            below = []
+        elif ti == last:
+            dup.append(int(i))
         else:
-            ooo.append(i)
+            below.append(int(i))
+            if len(below) < cfg.reset_min_samples:
+                ooo.append(int(i))
+                continue
+            # the time has stayed below the last kept time long enough: a clock reset
+            step = _reset_step(steps, t_in[below], cfg)
+            offset += last + step - ti
+            ti = t_in[i] + offset
+            steps.append(ti - last)
+            keep[i], t[i], last = True, ti, ti
+            resets.append(int(i))
+            below = []
     add(DataFault.DUPLICATE_TIME, np.array(dup, int), "row dropped (same time as previous)")
     add(DataFault.OUT_OF_ORDER, np.array(ooo, int), "row dropped (time went backwards)")
     add(DataFault.TIME_RESET, np.array(resets, int),
-        "clock reset: later time re-based, estimator restarted")
+        "clock reset: time re-based from here, estimator restarted")
     kept = np.flatnonzero(keep)
     if kept.size < 2:
         raise RecordError(f"{src}: fewer than two usable timestamps")
@@ -480,10 +581,12 @@ def clean_record(
     df = df0.iloc[kept].reset_index(drop=True).copy()
     df["time_s"] = t[kept]
     tc = t[kept]
-    dt = np.diff(tc)
-    gap = np.r_[False, dt > max(cfg.gap_factor * med, cfg.min_gap_s)]
+    step_at = _trailing_step(tc)
+    dt = np.r_[np.nan, np.diff(tc)]
+    with np.errstate(invalid="ignore"):
+        gap = dt > np.maximum(cfg.gap_factor * step_at, cfg.min_gap_s)
+        irregular = ((dt < 0.5 * step_at) | (dt > 1.5 * step_at)) & ~gap
     add(DataFault.GAP, kept[gap], "gap kept as time; estimator restarted after it")
-    irregular = np.r_[False, ((dt < 0.5 * med) | (dt > 1.5 * med))] & ~gap
     add(DataFault.IRREGULAR_RATE, kept[irregular], "counted (filter uses the actual step)")
     boundaries: list[tuple[int, DataFault]] = [(int(i), DataFault.GAP)
                                                for i in np.flatnonzero(gap)]
@@ -494,15 +597,15 @@ def clean_record(
     if "yaw_rate_dps" in df:
         rate, how = _fill_rate(df["yaw_rate_dps"].to_numpy(float), tc, ins)
         add(DataFault.MISSING_RATE, kept[how["ins"]], "heading rate from ins_yaw_deg increments")
-        add(DataFault.MISSING_RATE, kept[how["interp"]],
-            "heading rate interpolated between its neighbours")
-        add(DataFault.MISSING_RATE, kept[how["zero"]], "heading rate held at 0")
+        add(DataFault.MISSING_RATE, kept[how["hold"]], "heading rate held at its last value")
+        add(DataFault.MISSING_RATE, kept[how["zero"]], "heading rate 0 (no earlier rate)")
         df["yaw_rate_dps"] = rate
     elif ins is not None:
-        yaw, inside, held = _fill_ins_yaw(ins, tc)
-        add(DataFault.MISSING_RATE, kept[inside],
-            "ins_yaw_deg interpolated (heading change spread over the hole)")
-        add(DataFault.MISSING_RATE, kept[held], "ins_yaw_deg held (heading rate 0)")
+        yaw, after, before = _fill_ins_yaw(ins)
+        add(DataFault.MISSING_RATE, kept[after], "ins_yaw_deg held (heading rate 0; the change "
+            "across the hole is applied at its end)")
+        add(DataFault.MISSING_RATE, kept[before],
+            "ins_yaw_deg held at its first value (heading rate 0)")
         df["ins_yaw_deg"] = yaw
 
     # --- magnetometer and attitude ---------------------------------------------------------------
@@ -515,43 +618,34 @@ def clean_record(
     miss_att = ~np.all(np.isfinite(pr), axis=1)
     add(DataFault.MISSING_ATTITUDE, kept[miss_att], "magnetometer sample unused: prediction only")
     unusable |= miss_att
+    # spikes: an axis far from the median of its last 5 samples (of the sensor's output)
+    med5 = pd.DataFrame(mag).rolling(5, min_periods=3).median().to_numpy()
+    with np.errstate(invalid="ignore"):
+        spike_axes = np.abs(mag - med5) > cfg.spike_threshold_nT
     sat = np.zeros(len(df), bool)
     for j in range(3):
         v = mag[:, j]
         with np.errstate(invalid="ignore"):
             if cfg.saturation_limit_nT is not None:
                 sat |= np.abs(v) >= cfg.saturation_limit_nT
-            if not np.isfinite(v).any():
-                continue
-            top = float(np.nanmax(np.abs(v)))
-            const = _constant_runs(v, cfg.rail_min_samples)
-            for a, b in true_runs(const):
-                # a rail: one value near the axis's extreme that its neighbours never exceed
-                lo, hi = max(a - 1 - (b - a + 1), 0), min(b + 1 + (b - a + 1), v.size)
-                around = np.abs(np.r_[v[lo: max(a - 1, 0)], v[b + 1: hi]])
-                around = around[np.isfinite(around)]
-                # (a dead axis held at 0 is no rail: it is left to the stuck-axis check)
-                if abs(v[b]) > 0 and abs(v[b]) >= 0.9 * top and (
-                        around.size == 0 or around.max() <= abs(v[b])):
-                    sat[max(a - 1, 0): b + 1] = True
+        sat |= _rail(v, cfg.rail_min_samples, spike_axes[:, j])
     sat &= ~miss
     add(DataFault.SATURATION, kept[sat], "sample at the rail: prediction only")
     unusable |= sat
-    m_stuck = max(2, int(round(cfg.stuck_min_s / med)) + 1)
-    stuck = np.zeros(len(df), bool)
-    const_axes = np.column_stack([_bridge_breaks(_constant_runs(mag[:, j], m_stuck), mag[:, j])
+    m_stuck = _rows_for(cfg.stuck_min_s, step_at)
+    const_axes = np.column_stack([_resume_after_glitch(_held_for(mag[:, j], m_stuck), mag[:, j])
                                   for j in range(3)])
-    moving = ~np.all(np.r_[[[False] * 3], np.diff(mag, axis=0) == 0.0], axis=1)
-    for j in range(3):
-        stuck |= const_axes[:, j] & ~sat & ~miss
+    with np.errstate(invalid="ignore"):
+        moving = ~np.all(np.r_[[[False] * 3], np.diff(mag, axis=0) == 0.0], axis=1)
+    stuck = np.any(const_axes, axis=1) & ~sat & ~miss
     stuck &= moving | np.all(const_axes, axis=1)
     for a, b in true_runs(stuck):
         axes = [_MAG[j] for j in range(3) if const_axes[a: b + 1, j].any()]
         add(DataFault.STUCK_AXIS, kept[a: b + 1],
             f"axis constant ({', '.join(axes)}): prediction only")
     unusable |= stuck
-    m_frozen = max(2, int(round(cfg.frozen_min_s / med)) + 1)
-    frozen = _constant_runs(pr[:, 0], m_frozen) & _constant_runs(pr[:, 1], m_frozen)
+    m_frozen = _rows_for(cfg.frozen_min_s, step_at)
+    frozen = _held_for(pr[:, 0], m_frozen) & _held_for(pr[:, 1], m_frozen)
     add(DataFault.FROZEN_ATTITUDE, kept[frozen],
         "attitude frozen: prediction only, estimator restarted after it")
     unusable |= frozen
@@ -559,14 +653,11 @@ def clean_record(
         if b + 1 < len(df):
             boundaries.append((b + 1, DataFault.FROZEN_ATTITUDE))
     mag[unusable] = np.nan
-    m_out = max(2, int(round(cfg.outage_restart_s / med)))
+    m_out = _rows_for(cfg.outage_restart_s, step_at, extra=0)
     for a, b in true_runs(unusable & ~frozen):
-        if b - a + 1 >= m_out and b + 1 < len(df):
+        if b + 1 < len(df) and b - a + 1 >= m_out[b + 1]:
             boundaries.append((b + 1, DataFault.MISSING_MAG))
-    # spikes: far from the running median (left to the filter's gate)
-    med5 = pd.DataFrame(mag).rolling(5, center=True, min_periods=3).median().to_numpy()
-    with np.errstate(invalid="ignore"):
-        spike = np.any(np.abs(mag - med5) > cfg.spike_threshold_nT, axis=1)
+    spike = np.any(spike_axes, axis=1) & ~unusable  # usable samples only
     add(DataFault.SPIKE, kept[spike], "left to the innovation gate")
     df[_MAG] = mag
     rep.events.sort(key=lambda e: (e.first_row, e.kind.value))

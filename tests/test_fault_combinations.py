@@ -108,14 +108,18 @@ def test_many_random_combinations(flight, seed):
         assert s.recovery_s <= limit, (s.fault.kind, s.recovery_s)
 
 
-def test_spike_on_a_stuck_axis_does_not_split_the_fault(flight):
+def test_spike_on_a_stuck_axis_does_not_restart_the_detection(flight):
     log = F.inject_stuck_axis(flight, 120.0, 20.0, axis=2)
     df = log.table()
-    row = log.faults[0].rows[100]
+    rows = log.faults[0].rows
+    row = rows[100]
     df.loc[row, "mag_z_nT"] += 9000.0
     _, rep = clean_record(df)
-    stuck = [e for e in rep.events if e.kind is DataFault.STUCK_AXIS]
-    assert len(stuck) == 1 and stuck[0].first_row <= row <= stuck[0].last_row
+    # causal: the spike row is used as it comes (a spike, for the gate); when the axis comes
+    # back to the held value the stuck flag resumes at once, without a new 3-s recognition
+    want = [r for r in range(rows[0] + 30, rows[-1] + 1) if r != row]
+    np.testing.assert_array_equal(rep.rows_of(DataFault.STUCK_AXIS), want)
+    assert row in rep.rows_of(DataFault.SPIKE)
 
 
 def test_interruptions_keep_the_filter_state(flight):

@@ -15,6 +15,7 @@ from magheading import faults as F
 from magheading.estimation.api import EstimateOptions, EstimatorKind
 from magheading.record import RecordError
 from magheading.robust import (
+    CleanConfig,
     DataFault,
     clean_record,
     covariance_healthy,
@@ -57,10 +58,15 @@ def test_duplicates_and_out_of_order_rows_are_dropped_and_mapped(flight):
 def test_clock_reset_is_rebased_not_dropped(flight):
     log = F.inject_time_jump(flight, at_s=100.0, offset_s=-70.0)
     cleaned, rep = clean_record(log.table())
-    assert len(cleaned) == len(flight)
+    # causal: the reset is declared at the reset_min_samples-th row below the last kept time;
+    # the rows before the declaration were dropped as out of order when they came
+    m = CleanConfig().reset_min_samples
+    row = log.faults[0].rows[0]
+    assert len(cleaned) == len(flight) - (m - 1)
+    assert rep.rows_of(DataFault.OUT_OF_ORDER).tolist() == list(range(row, row + m - 1))
     dt = np.diff(cleaned.time_s)
     assert np.all(dt > 0) and np.allclose(dt, np.median(dt), rtol=1e-6, atol=1e-6)
-    assert rep.rows_of(DataFault.TIME_RESET).tolist() == [log.faults[0].rows[0]]
+    assert rep.rows_of(DataFault.TIME_RESET).tolist() == [row + m - 1]
     assert any(k is DataFault.TIME_RESET for _, k in rep.boundaries)
 
 
@@ -80,8 +86,13 @@ def test_sensor_faults_are_found_where_injected(flight, kind):
     cleaned, rep = clean_record(log.table())
     injected = set(log.faults[0].rows)
     found = set(rep.rows_of(want).tolist())
-    # the first sample of a held value is genuine: allow missing it, nothing else
-    assert len(injected - found) <= len(_runs_starts(injected)) + 0
+    # causal: a held value is flagged from the row where it has been held long enough to be
+    # recognised (3 s stuck, 2 s frozen, 3 rows at a rail, at 10 Hz); only those first rows of
+    # each injected run may be missed, nothing else
+    delay = {"stuck": 30, "saturation": 2, "frozen": 20, "missing": 0}[kind]
+    starts = _runs_starts(injected)
+    missed = injected - found
+    assert all(r - max(s for s in starts if s <= r) < delay for r in missed), sorted(missed)
     assert len(found - injected) <= 2
     assert not np.isfinite(cleaned.mag_nT[sorted(found)]).any()
 
