@@ -88,7 +88,7 @@ def test_fixed_linearization_equals_batch_information_form(short_inputs, bias):
                           ("time_s", "dt_s", "mag_nT", "pitch_rad", "roll_rad", "rates_rad_s",
                            "increments")})
     cfg = FilterConfig(gate_probability=1.0, jacobian_attitude_window_s=0.0, yaw_rate_bias=bias,
-                       steady_tilt_deg=0.0,  # no steady-flight projection: linear-Gaussian
+                       steady_tilt_deg=0.0, adaptive_noise=False,  # linear-Gaussian case
                        heading_rw_deg_rts=0.5, induced_rw_rts=1e-3, permanent_rw_nT_rts=5.0)
     x0, P0 = initial_state(sub, cfg)
     res = smooth(sub, cfg, SmootherOptions(linearization=Linearization.FIXED,

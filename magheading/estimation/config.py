@@ -39,7 +39,16 @@ class FilterConfig:
     The initial heading is taken from the first ``init_samples`` usable magnetometer samples;
     the default 1 keeps every output causal (a larger value makes the first rows depend on the
     samples after them).  The Jacobian's attitude smoother sizes its window from the first
-    positive sampling interval (``jacobian_attitude_window_s`` of samples).
+    positive sampling interval (``jacobian_attitude_window_s`` of samples).  The start-window
+    fit uses at most ``window_fit_max_samples`` samples (decimated at higher rates).
+
+    Adaptive magnetometer noise (``adaptive_noise``; ``None``: on for the anchored filter, off
+    for the paper's EKF, which keeps its fixed R): the per-axis noise variance is estimated
+    online from the innovations (variational Bayes, inverse-gamma posterior per axis) with
+    ``mag_noise_nT`` as the prior mean, ``noise_prior_strength`` its weight in samples, and
+    forgetting towards that prior with time constant ``noise_time_constant_s``; an innovation
+    counts at most ``noise_innovation_cap`` times its variance.  The same defaults then serve a
+    1-nT fluxgate and a 500-nT MEMS magnetometer.
     """
 
     kind: FilterKind = FilterKind.ANCHORED
@@ -71,7 +80,12 @@ class FilterConfig:
     start_window_s: float = 120.0
     init_samples: int = 1
     jacobian_attitude_window_s: float = 40.0
+    adaptive_noise: bool | None = None
+    noise_time_constant_s: float = 30.0
+    noise_prior_strength: float = 2.0
+    noise_innovation_cap: float = 25.0
     window_knot_spacing_s: float = 5.0
+    window_fit_max_samples: int = 2000
     steady_tilt_deg: float = 2.0
     steady_reference_s: float = 30.0
 
@@ -86,6 +100,12 @@ class FilterConfig:
             raise ValueError("FilterConfig.gate_probability must be in (0, 1]")
         if self.start_window_s <= 0:
             raise ValueError("FilterConfig.start_window_s must be > 0")
+        if not (self.noise_time_constant_s > 0 and self.noise_prior_strength > 0
+                and self.noise_innovation_cap > 1):
+            raise ValueError("FilterConfig: noise_time_constant_s > 0, noise_prior_strength > 0"
+                             " and noise_innovation_cap > 1")
+        if self.window_fit_max_samples < 10:
+            raise ValueError("FilterConfig.window_fit_max_samples must be >= 10")
         if self.init_samples < 1 or self.max_consecutive_gated < 1:
             raise ValueError("FilterConfig.init_samples and max_consecutive_gated must be >= 1")
         if not self.gated_recovery_s >= 0:
@@ -98,6 +118,20 @@ class FilterConfig:
         if not dt_s > 0:
             return 1
         return max(1, int(round(self.jacobian_attitude_window_s / dt_s)))
+
+    @property
+    def noise_adaptive(self) -> bool:
+        """Whether the magnetometer noise is estimated online (see ``adaptive_noise``)."""
+        if self.adaptive_noise is None:
+            return self.kind is FilterKind.ANCHORED
+        return bool(self.adaptive_noise)
+
+    @property
+    def noise_params(self) -> np.ndarray:
+        """``[on, tau_s, alpha0, beta0, cap]`` of the stepper's noise adaptation."""
+        a0 = self.noise_prior_strength
+        return np.array([1.0 if self.noise_adaptive else 0.0, self.noise_time_constant_s, a0,
+                         a0 * self.mag_noise_nT**2, self.noise_innovation_cap])
 
     @property
     def layout(self) -> StateLayout:

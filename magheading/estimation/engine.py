@@ -164,6 +164,8 @@ class FilterState:
         Start-window samples while the anchored filter collects them, else None.
     prior_x, prior_P : ndarray or None
         Prior at the first sample (needed by the start-window fit), else None.
+    noise_ab : ndarray (2, 3)
+        Posterior (α, β) of the per-axis magnetometer noise variance (β/α, nT²).
     """
 
     x: np.ndarray
@@ -179,6 +181,7 @@ class FilterState:
     prior_x: np.ndarray | None = None
     prior_P: np.ndarray | None = None
     att_sums: np.ndarray = field(default_factory=lambda: np.zeros((2, 1, 2)))
+    noise_ab: np.ndarray = field(default_factory=lambda: np.ones((2, 3)))
 
     @property
     def n_steps(self) -> int:
@@ -206,13 +209,19 @@ class FilterState:
     def sigma(self) -> np.ndarray:
         return np.sqrt(np.maximum(np.diag(self.P), 0.0))
 
+    @property
+    def mag_noise_nT(self) -> np.ndarray:
+        """Current magnetometer noise σ per axis (adaptive filters), nT."""
+        return np.sqrt(self.noise_ab[1] / self.noise_ab[0])
+
     def copy(self) -> FilterState:
         return FilterState(
             self.x.copy(), self.P.copy(), self.x_lin.copy(), int(self.mode),
             self.counters.copy(), self.att_buf.copy(), self.att_ref.copy(), self.att_sized,
             float(self.elapsed_s), None if self.window is None else self.window.copy(),
             None if self.prior_x is None else self.prior_x.copy(),
-            None if self.prior_P is None else self.prior_P.copy(), self.att_sums.copy())
+            None if self.prior_P is None else self.prior_P.copy(), self.att_sums.copy(),
+            self.noise_ab.copy())
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (floats written with full precision by ``json``)."""
@@ -223,6 +232,7 @@ class FilterState:
             "att_sized": bool(self.att_sized), "elapsed_s": float(self.elapsed_s),
             "window": _to_list(self.window), "prior_x": _to_list(self.prior_x),
             "prior_P": _to_list(self.prior_P), "att_sums": _to_list(self.att_sums),
+            "noise_ab": _to_list(self.noise_ab),
         }
 
     @classmethod
@@ -240,11 +250,13 @@ class FilterState:
             buf = arr("att_buf")
             ref = arr("att_ref")
             sums = arr("att_sums")
+            nab = arr("noise_ab")
             return cls(x, P, x_lin, int(d["mode"]), np.asarray(d["counters"], np.int64),
                        np.zeros((1, 2)) if buf is None else buf.reshape(-1, 2),
                        np.zeros(2) if ref is None else ref, bool(d["att_sized"]),
                        float(d["elapsed_s"]), window, arr("prior_x"), arr("prior_P"),
-                       np.zeros((2, 1, 2)) if sums is None else sums.reshape(2, -1, 2))
+                       np.zeros((2, 1, 2)) if sums is None else sums.reshape(2, -1, 2),
+                       np.ones((2, 3)) if nab is None else nab.reshape(2, 3))
         except (KeyError, AssertionError, ValueError, TypeError) as exc:
             raise ValueError(f"not a saved filter state: {exc!r}") from exc
 
@@ -256,7 +268,8 @@ class RunOutput:
     ``x``, ``sigma`` (N, n): estimate and √diag P after each sample; ``nis``, ``loglik`` (N,)
     (NaN without a measurement); ``gated`` (N,) bool (rejected or no measurement);
     ``warmup`` (N,) bool (inside the anchored filter's start window); ``att`` (N, 5): the
-    attitude input of the Jacobian used (zeros for the paper's EKF, which does not use it).
+    attitude input of the Jacobian used (zeros for the paper's EKF, which does not use it);
+    ``noise`` (N, 3): the magnetometer noise σ per axis used at each update, nT.
     """
 
     x: np.ndarray
@@ -266,12 +279,13 @@ class RunOutput:
     loglik: np.ndarray
     warmup: np.ndarray
     att: np.ndarray
+    noise: np.ndarray
 
     @classmethod
     def empty(cls, N: int, n: int) -> RunOutput:
         return cls(np.empty((N, n)), np.empty((N, n)), np.full(N, np.nan),
                    np.zeros(N, dtype=np.bool_), np.full(N, np.nan), np.zeros(N, bool),
-                   np.zeros((N, 5)))
+                   np.zeros((N, 5)), np.zeros((N, 3)))
 
 
 class Engine:
@@ -293,6 +307,7 @@ class Engine:
         self.att_var = cfg.att_var
         self.gate = float(cfg.gate)
         self.att_params = attitude_params(cfg)
+        self.noise_params = cfg.noise_params
         self._ws, self._wj = make_workspace(self.layout.size)
 
     # ------------------------------------------------------------------ states
@@ -318,6 +333,8 @@ class Engine:
         collect = mode is None and self.config.kind is FilterKind.ANCHORED
         st = FilterState(x0.copy(), P0.copy(), x0.copy(),
                          MODE_EKF if mode is None else int(mode))
+        a0 = float(self.noise_params[2])
+        st.noise_ab = np.array([[a0] * 3, [float(self.noise_params[3])] * 3])
         if collect:
             st.window = np.zeros((0, _W_COLS))
             st.prior_x, st.prior_P = x0.copy(), P0.copy()
@@ -525,7 +542,7 @@ class Engine:
         lay = self.layout
         cfg = self.config
         run_steps(st.x, st.P, st.x_lin, st.counters, st.att_buf, st.att_sums, st.att_ref,
-                  self.att_params,
+                  self.att_params, st.noise_ab, self.noise_params,
                   np.ascontiguousarray(z, dtype=float), np.ascontiguousarray(pitch, dtype=float),
                   np.ascontiguousarray(roll, dtype=float),
                   np.ascontiguousarray(rates, dtype=float), np.ascontiguousarray(dt, dtype=float),
@@ -533,7 +550,7 @@ class Engine:
                   self.q_rate, self.mag_var, self.att_var, lay.bias_index, lay.lag_index,
                   self.gate, int(st.mode), int(cfg.max_consecutive_gated),
                   float(cfg.gated_recovery_s), self._ws, self._wj, out.x[a:b], out.sigma[a:b],
-                  out.nis[a:b], out.gated[a:b], out.loglik[a:b])
+                  out.nis[a:b], out.gated[a:b], out.loglik[a:b], out.noise[a:b])
 
     def _anchor(self, st: FilterState) -> None:
         """End of the start window: fit it and continue anchored (the state after the window's
@@ -544,7 +561,8 @@ class Engine:
             self.config, st.prior_x, st.prior_P, np.ascontiguousarray(w[:, _W_Z]),
             np.ascontiguousarray(w[:, _W_PITCH]), np.ascontiguousarray(w[:, _W_ROLL]),
             np.ascontiguousarray(w[:, _W_ATT]), np.ascontiguousarray(w[:, _W_RATES]),
-            np.ascontiguousarray(w[:, _W_DT]), np.ascontiguousarray(w[:, _W_INC]))
+            np.ascontiguousarray(w[:, _W_DT]), np.ascontiguousarray(w[:, _W_INC]),
+            st.mag_noise_nT if self.config.noise_adaptive else None)
         st.x, st.P, st.x_lin = x, P, x.copy()
         st.mode = MODE_ANCHORED
         st.window = None

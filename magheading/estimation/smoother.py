@@ -44,7 +44,7 @@ from ..frames import wrap_angle
 from .attitude import jacobian_attitude
 from .batch import cumulative_offsets
 from .config import FilterConfig, FilterKind
-from .ekf import run_filter
+from .ekf import FilterResult, run_filter
 from .engine import Engine, Mode, Sample
 from .inputs import FilterInputs
 from .layout import FIELD, HEADING, INCLINATION, StateLayout
@@ -414,14 +414,15 @@ def prior_path(inputs: FilterInputs, x0: np.ndarray, bias_idx: int = -1) -> np.n
     return path
 
 
-def initial_path(inputs: FilterInputs, config: FilterConfig) -> np.ndarray:
+def initial_path(inputs: FilterInputs, config: FilterConfig,
+                 filtered: FilterResult | None = None) -> np.ndarray:
     """First linearization path of the relinearized smoother, (N, n).
 
-    The default anchored filter (:func:`~.ekf.run_filter`), whose start-window outputs (the
-    plain EKF's, unreliable) are replaced by its first anchored state carried backwards with the
-    known inputs.
+    The default anchored filter (:func:`~.ekf.run_filter`, or its result ``filtered``), whose
+    start-window outputs (the plain EKF's, unreliable) are replaced by its first anchored state
+    carried backwards with the known inputs.
     """
-    fr = run_filter(inputs, replace(config, kind=FilterKind.ANCHORED))
+    fr = filtered or run_filter(inputs, replace(config, kind=FilterKind.ANCHORED))
     path = fr.x.copy()
     settled = np.flatnonzero(~fr.warmup)
     if settled.size == 0:  # log shorter than the start window: the EKF's final state
@@ -482,6 +483,13 @@ def smooth(
     att_jac = jacobian_attitude(inputs.pitch_rad, inputs.roll_rad, inputs.dt_s, config)
     args = (att_jac, opt.checkpoint_every)
     notes: list[str] = list(inputs.notes)
+    filtered: FilterResult | None = None
+    if config.noise_adaptive:
+        # the smoother holds R fixed: at the noise the adaptive forward filter ended with
+        filtered = run_filter(inputs, replace(config, kind=FilterKind.ANCHORED))
+        noise = float(np.sqrt(np.mean(filtered.final_state.mag_noise_nT ** 2)))
+        config = replace(config, adaptive_noise=False, mag_noise_nT=noise)
+        notes.append(f"magnetometer noise held at {noise:.3g} nT (estimated by the filter)")
     if opt.linearization is Linearization.FIXED:
         lin = prior_path(inputs, x0, config.layout.bias_index)
         res = _one_pass(inputs, config, x0, P0, lin, *args, opt.keep_covariance)
@@ -491,7 +499,7 @@ def smooth(
         res = _one_pass(inputs, config, x0, P0, None, *args, opt.keep_covariance)
         return replace(res, notes=tuple(notes))
     if path is None:
-        lin = initial_path(inputs, config)
+        lin = initial_path(inputs, config, filtered)
         notes.append(f"relinearized smoother: anchored-filter path + {opt.passes} pass(es)")
     else:
         lin = np.asarray(path, float)

@@ -86,6 +86,7 @@ def fit_start_window(
     rates: np.ndarray,
     dt: np.ndarray,
     inc: np.ndarray,
+    mag_noise_nT: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fit the start window; covariance of the window from the Jacobians along the fit.
 
@@ -95,6 +96,11 @@ def fit_start_window(
     Kalman recursion (prior, process noise, Joseph updates) with the Jacobians along the fitted
     path, so all information in it comes from one linearization point.
 
+    The fit uses at most ``window_fit_max_samples`` samples (evenly decimated, the last one
+    always kept, noise variances scaled by the decimation step so the information stays that of
+    the whole window): its cost does not grow with the sampling rate.  The covariance pass runs
+    over every sample.
+
     Parameters
     ----------
     config : FilterConfig
@@ -102,6 +108,9 @@ def fit_start_window(
         Prior at the window's first sample.
     z, pitch, roll, att_jac, rates, dt, inc
         The window's samples (as :func:`~.stepper.run_steps` takes them; ``dt[0] = 0``).
+    mag_noise_nT : ndarray (3,), optional
+        Magnetometer noise σ per axis estimated over the window (adaptive filters); default
+        ``config.mag_noise_nT``.  The fit uses their root mean square.
 
     Returns
     -------
@@ -112,26 +121,36 @@ def fit_start_window(
     cum, tk = cumulative_offsets(rates, dt, inc, 0)
     q = config.q_rate
     walk = np.array([q[HEADING], q[INCLINATION], q[FIELD]])
-    fit = fit_window(x0, P0, z, pitch, roll, np.ascontiguousarray(att_jac), rates, cum, tk,
-                     config.mag_noise_nT**2, config.att_var, lay.bias_index, lay.lag_index,
-                     knot_spacing_s=config.window_knot_spacing_s, walk_rates=walk)
     n = x0.size
     N = z.shape[0]
+    mag_var = (config.mag_noise_nT**2 if mag_noise_nT is None
+               else float(np.mean(np.asarray(mag_noise_nT, float) ** 2)))
+    step = max(1, int(np.ceil(N / max(config.window_fit_max_samples, 2))))
+    idx = np.unique(np.r_[np.arange(0, N, step), N - 1])
+    fit = fit_window(x0, P0, np.ascontiguousarray(z[idx]), np.ascontiguousarray(pitch[idx]),
+                     np.ascontiguousarray(roll[idx]), np.ascontiguousarray(att_jac[idx]),
+                     np.ascontiguousarray(rates[idx]), np.ascontiguousarray(cum[idx]),
+                     np.ascontiguousarray(tk[idx]), mag_var * step,
+                     config.att_var * step, lay.bias_index, lay.lag_index,
+                     knot_spacing_s=config.window_knot_spacing_s, walk_rates=walk)
+    # the walk offsets are piecewise linear in time: interpolate them to every sample
+    offsets = np.column_stack([np.interp(tk, tk[idx], fit.offsets[:, c]) for c in range(3)])
     # covariance along the fitted path: known increments plus the fitted offsets
     inc_fit = np.array(inc, dtype=float, copy=True)
-    inc_fit[1:] += np.diff(fit.offsets, axis=0)
+    inc_fit[1:] += np.diff(offsets, axis=0)
     x = fit.theta.copy()
     P = P0.copy()
     x_lin = fit.theta.copy()
     ctr = np.zeros(N_COUNTERS, dtype=np.int64)
     ws, wj = make_workspace(n)
     run_steps(x, P, x_lin, ctr, np.zeros((1, 2)), np.zeros((2, 1, 2)), np.zeros(2), np.zeros(3),
+              np.ones((2, 3)), np.zeros(5),
               np.ascontiguousarray(z), np.ascontiguousarray(pitch), np.ascontiguousarray(roll),
               np.ascontiguousarray(rates), np.ascontiguousarray(dt),
               np.ascontiguousarray(inc_fit), np.zeros(N), np.zeros(N, dtype=np.bool_), False,
-              np.ascontiguousarray(att_jac), config.q_rate, config.mag_noise_nT**2,
+              np.ascontiguousarray(att_jac), config.q_rate, mag_var,
               config.att_var, lay.bias_index, lay.lag_index, config.gate, MODE_COVARIANCE,
               1 << 30, 0.0, ws, wj, np.empty((N, n)), np.empty((N, n)), np.empty(N),
-              np.zeros(N, dtype=np.bool_), np.empty(N))
-    x_end = fit.state_at(N - 1, cum, tk, lay.bias_index)
+              np.zeros(N, dtype=np.bool_), np.empty(N), np.empty((N, 3)))
+    x_end = fit.state_at(len(idx) - 1, cum[idx], tk[idx], lay.bias_index)
     return x_end, P

@@ -56,6 +56,8 @@ def run_steps(
     att_sums: np.ndarray,
     att_ref: np.ndarray,
     att_params: np.ndarray,
+    noise_ab: np.ndarray,
+    noise_par: np.ndarray,
     z: np.ndarray,
     pitch: np.ndarray,
     roll: np.ndarray,
@@ -82,6 +84,7 @@ def run_steps(
     out_nis: np.ndarray,
     out_gated: np.ndarray,
     out_loglik: np.ndarray,
+    out_noise: np.ndarray,
 ) -> None:
     """Advance a filter over N samples in place (see the module docstring for the policy).
 
@@ -95,6 +98,12 @@ def run_steps(
         Attitude-smoother state (updated when ``compute_att``).
     att_params : ndarray (3,)
         From :func:`~.attitude.attitude_params`.
+    noise_ab : ndarray (2, 3)
+        Inverse-gamma shape α and scale β of the adaptive magnetometer noise variance per axis
+        (updated); the variance used is β/α.
+    noise_par : ndarray (5,)
+        ``[on, tau_s, alpha0, beta0, cap]`` of :func:`adapt_noise` (``on = 0``: the fixed
+        ``mag_var`` is used and ``noise_ab`` is left alone).
     z : ndarray (N, 3)
         Magnetometer, nT (NaN: prediction only).
     pitch, roll, dt : ndarray (N,)
@@ -120,7 +129,9 @@ def run_steps(
     out_x, out_sigma : ndarray (N, n)
     out_nis, out_loglik : ndarray (N,)
     out_gated : ndarray (N,) bool
-        Per-sample outputs (after the update).
+    out_noise : ndarray (N, 3)
+        Per-sample outputs (after the update); ``out_noise``: the magnetometer noise σ per axis
+        used in the update, nT.
     """
     N = z.shape[0]
     n = x.shape[0]
@@ -128,11 +139,10 @@ def run_steps(
     extra_R = np.zeros((3, 3))
     for k in range(N):
         nis, gated, ll = policy_step(
-            x, P, x_lin, ctr, att_buf, att_sums, att_ref, att_params, z[k], pitch[k], roll[k],
-            rates[k],
-            dt[k], increments[k], extra_var[k], skip[k], compute_att, att[k], q_rate, mag_var,
-            att_var, bias_idx, lag_idx, gate, mode, max_gated, recovery_s, ws, wj, nan_z,
-            extra_R)
+            x, P, x_lin, ctr, att_buf, att_sums, att_ref, att_params, noise_ab, noise_par,
+            z[k], pitch[k], roll[k], rates[k], dt[k], increments[k], extra_var[k], skip[k],
+            compute_att, att[k], q_rate, mag_var, att_var, bias_idx, lag_idx, gate, mode,
+            max_gated, recovery_s, ws, wj, nan_z, extra_R, out_noise[k])
         out_nis[k] = nis
         out_gated[k] = gated
         out_loglik[k] = ll
@@ -151,6 +161,8 @@ def policy_step(
     att_sums: np.ndarray,
     att_ref: np.ndarray,
     att_params: np.ndarray,
+    noise_ab: np.ndarray,
+    noise_par: np.ndarray,
     z: np.ndarray,
     pitch: float,
     roll: float,
@@ -174,12 +186,14 @@ def policy_step(
     wj: np.ndarray,
     nan_z: np.ndarray,
     extra_R: np.ndarray,
+    noise_out: np.ndarray,
 ) -> tuple[float, bool, float]:
     """One sample of :func:`run_steps` (the policy of the module docstring), in place.
 
     ``z``, ``rates``, ``increments`` (3,) and ``att`` (5,) are this sample's rows; ``nan_z``
-    (3,) NaN and ``extra_R`` (3, 3) zero off the diagonal are scratch.  Returns
-    ``(nis, gated, loglik)`` of :func:`~.kalman.ekf_step_ws`.
+    (3,) NaN and ``extra_R`` (3, 3) zero off the diagonal are scratch; ``noise_out`` (3,)
+    receives the noise σ used.  Returns ``(nis, gated, loglik)`` of
+    :func:`~.kalman.ekf_step_ws`.
     """
     if compute_att:
         ctr[4] = attitude_step(att_buf, att_sums, ctr[4], att_ref, pitch, roll, dt, att_params,
@@ -195,12 +209,25 @@ def policy_step(
             for i in range(3):
                 P[i, i] += q_rate[i] * recovery_s
                 x_lin[i] = x[i]
-    for i in range(3):
-        extra_R[i, i] = extra_var
+    adaptive = noise_par[0] > 0.5
+    if adaptive:
+        forget_noise(noise_ab, noise_par, dt)
+        for i in range(3):
+            r = noise_ab[1, i] / noise_ab[0, i]
+            extra_R[i, i] = extra_var + r
+            noise_out[i] = np.sqrt(r)
+        mv = 0.0
+    else:
+        for i in range(3):
+            extra_R[i, i] = extra_var
+            noise_out[i] = np.sqrt(mag_var)
+        mv = mag_var
     zk = z if usable else nan_z
     nis, gated, ll = ekf_step_ws(x, P, x_lin, zk, pitch, roll, att, rates, dt, increments,
-                                 q_rate, mag_var, att_var, extra_R, bias_idx, lag_idx, g, mode,
+                                 q_rate, mv, att_var, extra_R, bias_idx, lag_idx, g, mode,
                                  ws, wj)
+    if adaptive and np.isfinite(nis):
+        adapt_noise(noise_ab, noise_par, ws, wj, x.shape[0])
     ctr[1] += 1
     if gated and np.isfinite(nis):
         ctr[0] += 1
@@ -210,6 +237,45 @@ def policy_step(
     else:
         ctr[3] += 1
     return nis, gated, ll
+
+
+@jit
+def forget_noise(noise_ab: np.ndarray, noise_par: np.ndarray, dt: float) -> None:
+    """Forgetting of the noise posterior over ``dt``, towards the prior:
+    ``α ← ρα + (1−ρ)α₀``, ``β ← ρβ + (1−ρ)β₀`` with ``ρ = exp(−dt/τ)``."""
+    if dt <= 0.0:
+        return
+    rho = np.exp(-dt / noise_par[1])
+    for i in range(3):
+        noise_ab[0, i] = rho * noise_ab[0, i] + (1.0 - rho) * noise_par[2]
+        noise_ab[1, i] = rho * noise_ab[1, i] + (1.0 - rho) * noise_par[3]
+
+
+@jit
+def adapt_noise(noise_ab: np.ndarray, noise_par: np.ndarray, ws: np.ndarray, wj: np.ndarray,
+                n: int) -> None:
+    """Variational update of the per-axis magnetometer noise from this sample's innovation.
+
+    Each axis's noise variance r has an inverse-gamma posterior (α, β) (Särkkä and Nummenmaa's
+    variational-Bayes adaptive filter, diagonal R).  With the innovation ν_i and its variance
+    S_ii = (H P⁻ Hᵀ)_ii + r + (the fixed attitude part), the expected square of the sensor-noise
+    part of ν_i is ``r − r²/S + (r/S)² ν²`` (the EM step of a variance component: unbiased at
+    the true r), and ``α += ½``, ``β += ½ · that``.  ν² is capped at ``cap · S`` so one outlier
+    moves r by a bounded factor; gated innovations count too, which lets a filter whose noise
+    is far too small recover instead of gating forever.
+    """
+    cap = noise_par[4]
+    for i in range(3):
+        S = wj[i, 4 * n + i]
+        nu = ws[i, n + 6]
+        r = noise_ab[1, i] / noise_ab[0, i]
+        if not (S > 0.0):
+            continue
+        e2 = min(nu * nu, cap * S)
+        q = r / S
+        ev = r - r * q + q * q * e2
+        noise_ab[0, i] += 0.5
+        noise_ab[1, i] += 0.5 * ev
 
 
 @jit_parallel
@@ -247,6 +313,9 @@ def run_batch(
         ctr = np.zeros(N_COUNTERS, dtype=np.int64)
         buf = np.zeros((1, 2))
         sums = np.zeros((2, 1, 2))
+        noise_ab = np.ones((2, 3))
+        noise_par = np.zeros(5)
+        noise_out = np.zeros(3)
         ref = np.zeros(2)
         par = np.zeros(3)
         inc = np.zeros(3)
@@ -257,9 +326,9 @@ def run_batch(
         for k in range(N):
             att[0] = pitch[b, k]
             att[1] = roll[b, k]
-            policy_step(x, P, x_lin, ctr, buf, sums, ref, par, Z[b, k], pitch[b, k], roll[b, k],
-                        rates[b, k], dt[b, k], inc, 0.0, False, False, att, q_rate, mag_var,
-                        att_var, -1, -1, gate, MODE_EKF, max_gated, 0.0, ws, wj, nan_z,
-                        extra_R)
+            policy_step(x, P, x_lin, ctr, buf, sums, ref, par, noise_ab, noise_par, Z[b, k],
+                        pitch[b, k], roll[b, k], rates[b, k], dt[b, k], inc, 0.0, False, False,
+                        att, q_rate, mag_var, att_var, -1, -1, gate, MODE_EKF, max_gated, 0.0,
+                        ws, wj, nan_z, extra_R, noise_out)
             out_heading[b, k] = x[0]
             out_heading_sigma[b, k] = np.sqrt(max(P[0, 0], 0.0))
