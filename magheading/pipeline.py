@@ -33,11 +33,18 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .analysis.health import HealthConfig, covariance_healthy, nis_run_test
+from .analysis.health import (
+    Health,
+    HealthConfig,
+    RowHealthConfig,
+    covariance_healthy,
+    nis_run_test,
+    row_health,
+)
 from .cleaning import CleanConfig, DataFault, FaultEvent, FaultReport, clean_record, true_runs
 from .record import COEFF_NAMES, FlightRecord, RecordError
 
-__all__ = ["Restart", "PipelineResult", "estimate_robust"]
+__all__ = ["Restart", "PipelineResult", "estimate_robust", "health_verdict"]
 
 _MAG = ["mag_x_nT", "mag_y_nT", "mag_z_nT"]
 
@@ -59,8 +66,11 @@ class PipelineResult:
 
     ``frame``: the estimator's output columns for every INPUT row (same order) plus
     ``input_row``, ``input_time_s``, ``segment``, ``restart`` (first row after a restart),
-    ``used`` (the row's own measurement reached the estimator) and ``fault`` (comma-separated
-    :class:`~magheading.cleaning.DataFault` values, empty when none).  ``summary``: counts and
+    ``used`` (the row's own measurement reached the estimator), ``fault`` (comma-separated
+    :class:`~magheading.cleaning.DataFault` values, empty when none), ``health`` (ok /
+    degraded / lost, :func:`~magheading.analysis.health.row_health`) and ``sigma_inflation``
+    (the factor already applied to every σ column when the innovations say the model does not
+    fit).  ``summary``: counts and
     final values (JSON-ready).  ``events``: carrier-field changes declared or given.
     """
 
@@ -417,14 +427,39 @@ def estimate_robust(
         seg_id[s:e] = len(pieces) - 1
         k += 1
     rep.restarts.extend(restarts)
-    out_frame = _assemble(pieces, n, t, t_in, rep, seg_id, restart_rows, good)
+    out_frame = _assemble(pieces, n, t, t_in, rep, seg_id, restart_rows, good,
+                          base_cfg.gate if filtered else None)
     summary = _summary(opt, out_frame, rep, notes, events, cleaned, field_model)
     return PipelineResult(out_frame, summary, rep, events)
 
 
+def _sigma_columns(frame: pd.DataFrame) -> list[str]:
+    return [c for c in frame.columns if c.endswith("_sigma") or c.endswith("_sigma_deg")
+            or c.endswith("_sigma_nT")]
+
+
+def _add_health(full: pd.DataFrame, gate: float | None) -> None:
+    """``health`` and ``sigma_inflation`` columns on the cleaned rows (in time order, causal
+    trailing window; :func:`~magheading.analysis.health.row_health`), σ columns inflated."""
+    h = full["heading_mag_deg"].to_numpy(float)
+    if gate is None or "nis" not in full:  # fixed-coefficient baselines: no innovations
+        full["health"] = np.where(np.isfinite(h), Health.OK.value, Health.LOST.value)
+        full["sigma_inflation"] = 1.0
+        return
+    rh = row_health(full["time_s"].to_numpy(float), full["nis"].to_numpy(float),
+                    full["gated"].to_numpy(bool), full["warmup"].to_numpy(bool), gate,
+                    RowHealthConfig())
+    health = rh.health.copy()
+    health[~np.isfinite(h)] = Health.LOST.value
+    full["health"] = health
+    full["sigma_inflation"] = rh.sigma_inflation
+    for c in _sigma_columns(full):
+        full[c] = full[c].to_numpy(float) * rh.sigma_inflation
+
+
 def _assemble(pieces: list[tuple[int, pd.DataFrame]], n: int, t: np.ndarray, t_in: np.ndarray,
               rep: FaultReport, seg_id: np.ndarray, restart_rows: list[int],
-              good: np.ndarray) -> pd.DataFrame:
+              good: np.ndarray, gate: float | None) -> pd.DataFrame:
     """One output row per input row, in input order, with the bookkeeping columns."""
     parts = [fr.set_axis(np.arange(s, s + len(fr))) for s, fr in pieces]
     full = pd.concat(parts).reindex(np.arange(n))
@@ -432,12 +467,15 @@ def _assemble(pieces: list[tuple[int, pd.DataFrame]], n: int, t: np.ndarray, t_i
     for c in ("gated", "warmup", "disturbed"):
         if c in full:
             full[c] = full[c].astype("boolean").fillna(False).astype(bool)
+    _add_health(full, gate)
     rmap = rep.row_map
     valid = rmap >= 0
     out_frame = full.iloc[np.where(valid, rmap, 0)].reset_index(drop=True)
     if (~valid).any():
         for c in out_frame.columns:
-            if out_frame[c].dtype == bool:
+            if c == "health":
+                out_frame.loc[~valid, c] = Health.LOST.value
+            elif out_frame[c].dtype == bool:
                 out_frame.loc[~valid, c] = False
             else:
                 out_frame[c] = out_frame[c].astype(float)
@@ -506,7 +544,27 @@ def _summary(opt: Any, frame: pd.DataFrame, rep: FaultReport, notes: list[str],
                       "continued": r.continued} for r in rep.restarts],
         "notes": list(cleaned.meta.get("notes", [])) + notes + list(rep.health),
     }
+    health = frame["health"].to_numpy(object)
+    counts = {h.value: int(np.sum(health == h.value)) for h in Health}
+    summary["health"] = counts
+    summary["health_verdict"] = health_verdict(frame)
     if opt.kind.follows_changes or opt.event_times_s:
         summary["changes"] = len(events)
         summary["change_times_s"] = [e.time_s for e in events]
     return summary
+
+
+def health_verdict(frame: pd.DataFrame) -> str:
+    """One word for a whole estimate: ``lost`` when more than 20 % of the rows after the first
+    start window are lost, ``degraded`` when more than 20 % of them are not ok, else ``ok``."""
+    health = frame["health"].to_numpy(object)
+    warm = frame["warmup"].to_numpy(bool) if "warmup" in frame else np.zeros(len(frame), bool)
+    settled = np.flatnonzero(~warm)
+    rows = health[settled[0]:] if settled.size else health
+    if rows.size == 0:
+        return Health.LOST.value
+    if np.mean(rows == Health.LOST.value) > 0.2:
+        return Health.LOST.value
+    if np.mean(rows != Health.OK.value) > 0.2:
+        return Health.DEGRADED.value
+    return Health.OK.value

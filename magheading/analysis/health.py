@@ -8,16 +8,21 @@ which more than ``max_gated_share`` of the measurements were rejected by the gat
 divergence.  (The gate share matters: a filter that forces updates after a run of gated ones can
 pull its NIS back down by bending the heading while the model no longer fits.)  The test is causal: the declaration is made at the last sample of the confirming
 window, when the data that prove it have arrived.
+
+Per row (:func:`row_health`): a trailing window of the innovations gives the ``health`` column
+(ok / degraded / lost) and a σ inflation factor when the NIS says the model does not fit.
 """
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.stats import chi2
 
-__all__ = ["HealthConfig", "Divergence", "nis_run_test", "covariance_healthy"]
+__all__ = ["HealthConfig", "Divergence", "nis_run_test", "covariance_healthy", "Health",
+           "RowHealthConfig", "RowHealth", "row_health"]
 
 
 @dataclass(frozen=True)
@@ -123,3 +128,102 @@ def covariance_healthy(P: np.ndarray, rtol: float = 1e-8) -> tuple[bool, str]:
     except np.linalg.LinAlgError:
         return False, "covariance not positive definite"
     return True, "ok"
+
+
+class Health(enum.StrEnum):
+    """Per-row health of an estimate (the ``health`` column)."""
+
+    OK = "ok"  # innovations inside their χ² band, few updates gated
+    DEGRADED = "degraded"  # start window, NIS above its band (σ inflated) or many updates gated
+    LOST = "lost"  # no measurement taken for a whole window, or most of them gated
+
+
+@dataclass(frozen=True)
+class RowHealthConfig:
+    """Trailing-window rule of :func:`row_health` (documented defaults).
+
+    Over the last ``window_s`` (causal): the mean gate-clipped NIS of the taken updates against
+    the upper ``1 − alpha`` point of χ²(m·n)/n, and the share of usable measurements rejected by
+    the gate.  ``degraded`` above the NIS bound or with a gated share above ``degraded_share``;
+    ``lost`` with a gated share above ``lost_share`` or no update taken in the window.  Inside
+    the start window rows are at best ``degraded`` (plain-EKF outputs).  When the NIS is above
+    its bound, σ is inflated by ``sqrt(mean NIS / m)``: what the innovations say.
+    """
+
+    window_s: float = 10.0
+    alpha: float = 1e-3
+    degraded_share: float = 0.2
+    lost_share: float = 0.5
+    min_samples: int = 5
+
+    def __post_init__(self) -> None:
+        if not (self.window_s > 0 and 0 < self.alpha < 1
+                and 0 < self.degraded_share <= self.lost_share <= 1 and self.min_samples >= 1):
+            raise ValueError("RowHealthConfig: window_s > 0, 0 < alpha < 1, "
+                             "0 < degraded_share <= lost_share <= 1, min_samples >= 1")
+
+
+@dataclass(frozen=True)
+class RowHealth:
+    """Output of :func:`row_health`: per-row verdict, σ inflation factor, window statistics."""
+
+    health: np.ndarray  # (N,) object array of Health values
+    sigma_inflation: np.ndarray  # (N,) ≥ 1
+    window_nis: np.ndarray  # (N,) mean clipped NIS of taken updates over the window (NaN: none)
+    window_gated_share: np.ndarray  # (N,)
+
+    def counts(self) -> dict[str, int]:
+        return {h.value: int(np.sum(self.health == h.value)) for h in Health}
+
+
+def row_health(
+    time_s: np.ndarray, nis: np.ndarray, gated: np.ndarray, warmup: np.ndarray,
+    gate: float, config: RowHealthConfig | None = None, dof: int = 3,
+) -> RowHealth:
+    """Causal per-row health from the trailing window of innovations (see
+    :class:`RowHealthConfig`).
+
+    Parameters
+    ----------
+    time_s : ndarray (N,)
+        Increasing times, s.
+    nis : ndarray (N,)
+        NIS per row (NaN where no measurement reached the update).
+    gated : ndarray (N,) bool
+        Update rejected (by the gate, or no measurement).
+    warmup : ndarray (N,) bool
+        Rows of the start window.
+    gate : float
+        NIS gate (clip level).
+    """
+    cfg = config or RowHealthConfig()
+    t = np.asarray(time_s, float)
+    nis = np.asarray(nis, float)
+    gated = np.asarray(gated, bool)
+    measured = np.isfinite(nis)
+    taken = measured & ~gated
+    rejected = measured & gated
+    clipped = np.where(taken, np.minimum(nis, gate if np.isfinite(gate) else np.inf), 0.0)
+    c_nis = np.r_[0.0, np.cumsum(clipped)]
+    c_taken = np.r_[0, np.cumsum(taken)]
+    c_meas = np.r_[0, np.cumsum(measured)]
+    c_rej = np.r_[0, np.cumsum(rejected)]
+    start = np.searchsorted(t, t - cfg.window_s, side="right")
+    end = np.arange(1, t.size + 1)
+    n_taken = c_taken[end] - c_taken[start]
+    n_meas = c_meas[end] - c_meas[start]
+    n_rej = c_rej[end] - c_rej[start]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_nis = np.where(n_taken > 0, (c_nis[end] - c_nis[start]) / np.maximum(n_taken, 1),
+                            np.nan)
+        share = np.where(n_meas > 0, n_rej / np.maximum(n_meas, 1), 1.0)
+    k = np.maximum(n_taken, 1)
+    bound = chi2.ppf(1.0 - cfg.alpha, dof * k) / k
+    high = (n_taken >= cfg.min_samples) & (mean_nis > bound)
+    inflation = np.where(high, np.sqrt(np.maximum(mean_nis / dof, 1.0)), 1.0)
+    health = np.full(t.size, Health.OK.value, dtype=object)
+    degraded = high | (share > cfg.degraded_share) | np.asarray(warmup, bool)
+    lost = (share > cfg.lost_share) | (n_taken == 0)
+    health[degraded] = Health.DEGRADED.value
+    health[lost] = Health.LOST.value
+    return RowHealth(health, inflation, mean_nis, share)
