@@ -16,6 +16,12 @@ app = typer.Typer(
 )
 
 
+#: Exit code of a command that finished and wrote its output, but whose result is unreliable
+#: (``estimate``: health verdict degraded or lost).  2 is an error (nothing or a partial
+#: result written), 0 a reliable result.
+EXIT_UNRELIABLE = 3
+
+
 def _fail(message: str, code: int = 2) -> NoReturn:
     """Print an error message to stderr and exit with ``code``."""
     typer.echo(f"error: {message}", err=True)
@@ -78,6 +84,7 @@ def simulate_command(
     output: str = typer.Option(..., "-o", "--output", help="Output file: .csv, .parquet or .nc."),
     seed: int | None = typer.Option(None, "--seed", help="Override the scenario's seed."),
     minutes: float | None = typer.Option(None, "--minutes", help="Simulate only the first M minutes."),
+    map_out: str = typer.Option(None, "--map-out", help="Also write the anomaly grid flown over (with its vector components) to GRID.nc, for estimate --anomaly-map."),
 ) -> None:
     """Simulate a flight record from a scenario and write it."""
     import numpy as np
@@ -88,7 +95,14 @@ def simulate_command(
     try:
         scn = load_scenario(scenario)
         record, truth = simulate_with_truth(scn, seed=seed, minutes=minutes)
+        if map_out and truth.anomaly_grid is None:
+            _fail(f"--map-out: scenario {scn.name} flies over no anomaly map "
+                  "([anomaly] kind = \"none\")")
         path = write_record(record, output)
+        if map_out:
+            from magheading.field.anomaly import write_grid
+
+            write_grid(truth.anomaly_grid, map_out)
     except (ScenarioError, RecordError) as exc:
         _fail(str(exc))
         return
@@ -111,6 +125,12 @@ def simulate_command(
         f"D {d['true_declination_deg'].mean():.3f} deg "
         f"(range {d['true_declination_deg'].min():.3f} … {d['true_declination_deg'].max():.3f})"
     )
+    for term in record.meta.get("generator", {}).get("terms", []):
+        typer.echo(f"  {term}")
+    if map_out:
+        g = truth.anomaly_grid
+        typer.echo(f"  anomaly grid {g.name!r} at {g.alt_m:.0f} m ({g.shape[0]}×{g.shape[1]}, "
+                   f"with vector components) -> {map_out}")
 
 
 @app.command("validate")
@@ -313,6 +333,13 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
                            encoding="utf-8")
         summary["events_file"] = str(ev_path)
     typer.echo(json.dumps(summary, indent=2, default=str))
+    verdict = summary.get("health_verdict", "ok")
+    if verdict != "ok":
+        counts = summary.get("health", {})
+        typer.echo(f"warning: the estimate finished but is {verdict} (rows ok/degraded/lost: "
+                   f"{counts.get('ok', 0)}/{counts.get('degraded', 0)}/{counts.get('lost', 0)}; "
+                   f"see the health column); exit code {EXIT_UNRELIABLE}", err=True)
+        raise typer.Exit(EXIT_UNRELIABLE)
 
 
 @app.command("evaluate")
@@ -408,11 +435,14 @@ def montecarlo_command(
     workers: int = typer.Option(None, "--workers", help="Dask LocalCluster with K workers."),
     scheduler: str = typer.Option(None, "--scheduler", help="Address of a Dask scheduler."),
     store_every_s: float = typer.Option(1.0, "--store-every-s", help="Stored time spacing, s."),
-    pcrb: bool = typer.Option(False, "--pcrb", help="Also store the PCRB along run 0."),
+    pcrb: bool = typer.Option(False, "--pcrb", help="Also store the PCRB along every run's truth."),
+    truth: str = typer.Option("redraw", "--truth", help="redraw (default: coefficients, initial heading, map, INS errors, trajectory jitter per run) | noise-only (one truth, new noise)."),
 ) -> None:
     """Monte Carlo campaign: seeded runs of a scenario through a filter, saved as netCDF.
 
-    Finished runs are kept in OUTPUT.parts/; rerunning the same command resumes.
+    By default every run redraws the truth (Monte Carlo over the truth); --truth noise-only
+    keeps one truth.  Finished runs are kept in OUTPUT.parts/; rerunning the same command
+    resumes.
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
@@ -425,7 +455,7 @@ def montecarlo_command(
     engine = Engine.DASK if (workers is not None or scheduler is not None) else Engine.LOCAL
     try:
         spec = CampaignSpec(scenario, runs=runs, seed=seed, filter=filter_kind,
-                            minutes=minutes, store_every_s=store_every_s)
+                            minutes=minutes, store_every_s=store_every_s, truth=truth)
         with Progress("[progress.description]{task.description}", BarColumn(),
                       MofNCompleteColumn(), TimeRemainingColumn()) as bar:
             task = bar.add_task(f"{scenario} ({engine.value})", total=runs)
@@ -436,7 +466,20 @@ def montecarlo_command(
         _fail(str(exc))
         return
     typer.echo(f"{output}: {ds.sizes['run']} runs × {ds.sizes['time']} times × "
-               f"{ds.sizes['state']} states ({spec.filter}, seed {ds.attrs['seed']})")
+               f"{ds.sizes['state']} states ({spec.filter}, seed {ds.attrs['seed']}, "
+               f"truth {spec.truth})")
+    if "pcrb" in ds:
+        import math
+
+        from magheading.analysis.consistency import pcrb_check
+
+        full = pcrb_check(ds)
+        chk = full["heading_mag"]
+        typer.echo(f"heading after {full['after_s']:.0f} s: pooled RMSE "
+                   f"{math.degrees(chk['rmse']):.4g}°, pooled PCRB "
+                   f"{math.degrees(chk['pcrb']):.4g}°, ratio {chk['ratio']:.3g}")
+        if chk["warning"]:
+            typer.echo(f"WARNING: {chk['warning']}", err=True)
 
 
 @app.command("report")

@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from magheading.cli import app
+from magheading.cli import EXIT_UNRELIABLE, app
 from magheading.estimation.api import EstimateOptions
 from magheading.pipeline import estimate_robust
 from magheading.scenario import simulate
@@ -25,7 +25,8 @@ MAG = ["mag_x_nT", "mag_y_nT", "mag_z_nT"]
 
 @pytest.fixture(scope="module")
 def flight():
-    return simulate("seed-paper", seed=21, minutes=6)
+    # the fault machinery is tested on the ideal-sensor flight (issue 12: seed-paper is realistic)
+    return simulate("textbook", seed=21, minutes=6)
 
 
 def _corrupt(df: pd.DataFrame, rng: np.random.Generator) -> tuple[pd.DataFrame, dict[str, float]]:
@@ -116,4 +117,25 @@ def test_options_that_do_not_apply_are_errors(flight, tmp_path):
     r = run(app, ["estimate", str(src), "-o", out, "--filter", "nonsense"])
     assert r.exit_code == 2 and "anchored" in r.output
     r = run(app, ["estimate", str(src), "-o", out, "--filter", "EKF"])  # case-insensitive
-    assert r.exit_code == 0, r.output
+    assert r.exit_code in (0, EXIT_UNRELIABLE), r.output
+    assert json.loads(r.stdout[r.stdout.index("{"):r.stdout.rindex("}") + 1])["estimator"] == "ekf"
+
+
+def test_unreliable_result_exits_3_with_a_warning(flight, tmp_path):
+    """A finished estimate whose health verdict is not ok exits with the documented code and
+    says why on stderr; the table is still written."""
+    df = flight.data.copy()
+    t = df["time_s"].to_numpy()
+    # the magnetometer drops out for 20 s of every 30 after the start: most rows dead-reckon
+    dead = (t > 150.0) & ((t % 30.0) < 20.0)
+    df.loc[dead, MAG] = np.nan
+    src = tmp_path / "bad.csv"
+    df.to_csv(src, index=False)
+    out = tmp_path / "e.csv"
+    r = CliRunner().invoke(app, ["estimate", str(src), "-o", str(out)])
+    summary = json.loads(r.stdout[r.stdout.index("{"):r.stdout.rindex("}") + 1])
+    if summary["health_verdict"] == "ok":  # the test must be able to fail: say what happened
+        raise AssertionError(f"a hopeless log was judged ok: {summary['health']}")
+    assert r.exit_code == EXIT_UNRELIABLE
+    assert "warning" in r.stderr and summary["health_verdict"] in r.stderr
+    assert out.exists() and len(pd.read_csv(out)) == len(df)
