@@ -2,23 +2,29 @@
 
 The field at the magnetometer, in body axes, is (conventions in :mod:`magheading`)
 
-``r(t) = (I₃ + A(t)) · H(t) + p(t) + E · dH/dt + Σ s_j(t)``
+``r(t) = (I₃ + A(t)) · H(t) + p(t) + E · dH/dt + Σ s_j(t) + Σ g_m · u_m(t)``
 
 * ``A`` (3×3, dimensionless) and ``p`` (3,, nT) are the induced and permanent Poisson terms.  They
   are piecewise constant: every :class:`ChangeEvent` (payload release, equipment switched on)
   adds a jump ``ΔA``, ``Δp`` from its time on.
 * ``E`` (3×3, s) is the eddy-current term of the Tolles–Lawson model, proportional to the rate of
-  change of the body-axis Earth field; ``dH/dt`` is taken by finite differences on the sample
-  times (:func:`numpy.gradient`, second order inside, first order at the ends).
-* ``s_j`` are non-stationary sources (currents switched on and off, see
-  :class:`InterferenceSource`): a constant field while on, plus white noise of their own.
+  change of the body-axis Earth field; ``dH/dt`` is given by the caller (the simulator
+  differentiates the attitude analytically) or, when not given, taken by finite differences on
+  the sample times (:func:`numpy.gradient`, second order inside, first order at the ends).
+* ``s_j`` are switched loads (lights, radios, de-icing; :class:`InterferenceSource`): a
+  constant field while on — a step at each switching time — plus white noise of their own.
+* ``g_m · u_m(t)`` are currents that follow the manoeuvres (servo and actuator currents,
+  :class:`ManoeuvreCurrent`): a fixed field direction and gain ``g_m`` (nT per unit) times a
+  first-order-lagged manoeuvre signal ``u_m`` (absolute roll or pitch rate, bank, load factor).
 
 The twelve coefficients are listed in :data:`COEFF_ORDER` (``a … k`` row by row, then ``P Q R``).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -30,6 +36,8 @@ __all__ = [
     "ChangeEvent",
     "EddyCurrentModel",
     "InterferenceSource",
+    "CurrentSignal",
+    "ManoeuvreCurrent",
     "CarrierModel",
     "random_coefficients",
 ]
@@ -174,12 +182,33 @@ class EddyCurrentModel:
             _frozen_array(self.coefficients_s, (3, 3), "eddy coefficients_s"),
         )
 
-    def field_nT(self, time_s: ArrayLike, field_body_nT: ArrayLike) -> NDArray[np.float64]:
-        """Eddy field (N, 3) nT for body fields ``H`` (N, 3) nT sampled at ``time_s`` (N,)."""
+    def field_nT(self, time_s: ArrayLike, field_body_nT: ArrayLike,
+                 rate_body_nT_s: ArrayLike | None = None) -> NDArray[np.float64]:
+        """Eddy field ``E · dH/dt``.
+
+        Parameters
+        ----------
+        time_s : array_like, shape (N,)
+            Sample times, s.
+        field_body_nT : array_like, shape (N, 3)
+            Earth field in body axes ``H``, nT.
+        rate_body_nT_s : array_like, shape (N, 3), optional
+            ``dH/dt``, nT/s; finite differences of ``H`` on ``time_s`` when not given.
+
+        Returns
+        -------
+        ndarray, shape (N, 3)
+            nT.
+        """
         t = _times(time_s)
         h = _body_vectors(field_body_nT, "field_body_nT")
         if h.shape[0] != t.size:
             raise CarrierError(f"field_body_nT has {h.shape[0]} rows but time_s has {t.size}")
+        if rate_body_nT_s is not None:
+            dh = _body_vectors(rate_body_nT_s, "rate_body_nT_s")
+            if dh.shape != h.shape:
+                raise CarrierError(f"rate_body_nT_s: expected shape {h.shape}, got {dh.shape}")
+            return dh @ self.coefficients_s.T
         if t.size < 2:
             return np.zeros_like(h)
         dh = np.gradient(h, t, axis=0)
@@ -232,6 +261,69 @@ class InterferenceSource:
         return (t >= self.on_s) & (t < self.off_s)
 
 
+class CurrentSignal(StrEnum):
+    """Manoeuvre signals a :class:`ManoeuvreCurrent` can follow (unit of its gain per unit)."""
+
+    ABS_ROLL_RATE = "abs_roll_rate"
+    """``|dγ/dt|``, deg/s (aileron servo current)."""
+    ABS_PITCH_RATE = "abs_pitch_rate"
+    """``|dϑ/dt|``, deg/s (elevator servo current)."""
+    BANK = "bank"
+    """Roll angle ``γ``, deg, signed (trim and rudder currents in turns)."""
+    LOAD_FACTOR = "load_factor"
+    """Excess load factor ``n − 1`` with ``n = cos ϑ / cos γ + V ϑ̇ / g``, dimensionless."""
+
+
+@dataclass(frozen=True)
+class ManoeuvreCurrent:
+    """An on-board current that follows the manoeuvres: field ``gain_nT · lag(u(t))``.
+
+    Attributes
+    ----------
+    signal : CurrentSignal
+        What the current follows.
+    gain_nT : ndarray, shape (3,)
+        Field at the magnetometer per unit of the signal, body axes, nT (per deg/s, per deg or
+        per unit of load factor).
+    tau_s : float
+        Time constant of the current following the signal, s (0: instantaneous).
+    """
+
+    signal: CurrentSignal
+    gain_nT: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    tau_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "signal", CurrentSignal(self.signal))
+        except ValueError:
+            raise CarrierError(f"current signal {self.signal!r}: choose one of "
+                               f"{', '.join(c.value for c in CurrentSignal)}") from None
+        object.__setattr__(self, "gain_nT", _frozen_array(self.gain_nT, (3,), "current gain_nT"))
+        if not (np.isfinite(self.tau_s) and self.tau_s >= 0):
+            raise CarrierError(f"current tau_s: must be >= 0, got {self.tau_s}")
+        object.__setattr__(self, "tau_s", float(self.tau_s))
+
+    def signal_values(self, time_s: ArrayLike,
+                      signals: Mapping[str, ArrayLike]) -> NDArray[np.float64]:
+        """The lagged signal ``lag(u)`` (N,) from the raw signals (keys: :class:`CurrentSignal`)."""
+        from .sensors import first_order_lag
+
+        t = _times(time_s)
+        if self.signal.value not in signals:
+            raise CarrierError(f"current follows '{self.signal.value}' but no such signal was "
+                               f"given (have {sorted(signals)})")
+        u = np.asarray(signals[self.signal.value], dtype=float)
+        if u.shape != t.shape:
+            raise CarrierError(f"signal '{self.signal.value}': expected shape {t.shape}, "
+                               f"got {u.shape}")
+        return first_order_lag(t, u, self.tau_s) if self.tau_s > 0 and t.size > 1 else u.copy()
+
+    def field_nT(self, time_s: ArrayLike, signals: Mapping[str, ArrayLike]) -> NDArray[np.float64]:
+        """Field of the current, (N, 3) nT."""
+        return np.outer(self.signal_values(time_s, signals), self.gain_nT)
+
+
 @dataclass(frozen=True)
 class CarrierModel:
     """The complete carrier field: Poisson terms with change events, eddy currents, interference.
@@ -246,16 +338,20 @@ class CarrierModel:
         Eddy-current term.
     interference : tuple of InterferenceSource
         Switched sources.
+    currents : tuple of ManoeuvreCurrent
+        Currents that follow the manoeuvres.
     """
 
     initial: PoissonCoefficients = field(default_factory=PoissonCoefficients.zero)
     events: tuple[ChangeEvent, ...] = ()
     eddy: EddyCurrentModel | None = None
     interference: tuple[InterferenceSource, ...] = ()
+    currents: tuple[ManoeuvreCurrent, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "events", tuple(sorted(self.events, key=lambda e: e.time_s)))
         object.__setattr__(self, "interference", tuple(self.interference))
+        object.__setattr__(self, "currents", tuple(self.currents))
 
     def event_count(self, time_s: ArrayLike) -> NDArray[np.int64]:
         """Number of change events passed (``t >= event.time_s``) at each time; shape (N,)."""
@@ -288,7 +384,9 @@ class CarrierModel:
         return np.stack(a_levels)[idx], np.stack(p_levels)[idx]
 
     def field_at_sensor(
-        self, time_s: ArrayLike, field_body_nT: ArrayLike, rng: np.random.Generator
+        self, time_s: ArrayLike, field_body_nT: ArrayLike, rng: np.random.Generator, *,
+        rate_body_nT_s: ArrayLike | None = None,
+        signals: Mapping[str, ArrayLike] | None = None,
     ) -> tuple[NDArray, NDArray, NDArray]:
         """Field at the magnetometer.
 
@@ -300,6 +398,10 @@ class CarrierModel:
             Earth field in body axes ``H``, nT.
         rng : numpy.random.Generator
             Source of the interference noise (used only for sources with noise).
+        rate_body_nT_s : array_like, shape (N, 3), optional
+            ``dH/dt`` for the eddy term, nT/s (finite differences when not given).
+        signals : mapping of str to array_like (N,), optional
+            Manoeuvre signals for the currents (keys: :class:`CurrentSignal` values).
 
         Returns
         -------
@@ -317,12 +419,17 @@ class CarrierModel:
         a, p = self.coefficients_at(t)
         r = h + np.einsum("nij,nj->ni", a, h) + p
         if self.eddy is not None:
-            r = r + self.eddy.field_nT(t, h)
+            r = r + self.eddy.field_nT(t, h, rate_body_nT_s)
         for src in self.interference:
             on = src.active(t)
             r[on] += src.field_nT
             if src.noise_sigma_nT > 0:
                 r[on] += rng.normal(0.0, src.noise_sigma_nT, size=(int(on.sum()), 3))
+        if self.currents:
+            if signals is None:
+                raise CarrierError("the carrier has manoeuvre currents: pass signals=")
+            for cur in self.currents:
+                r = r + cur.field_nT(t, signals)
         return r, a, p
 
 

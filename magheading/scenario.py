@@ -33,22 +33,46 @@ angles are in degrees, as everywhere at the I/O boundary):
     Either ``A`` (3×3 list, dimensionless) and ``p_nT`` (3 list, nT) — each defaults to zeros —
     or ``random = {induced_sigma = 0.03, permanent_sigma_nT = 2000}`` (drawn from the scenario
     seed).  ``[[carrier.events]]``: ``time_s`` and ``delta_A`` / ``delta_p_nT`` (zeros) or
-    ``random = {induced_sigma, permanent_sigma_nT}``.  ``[carrier.eddy]``: ``coefficients_s``
-    (3×3, s).  ``[[carrier.interference]]``: ``on_s``, ``off_s``, ``field_nT`` (3 list),
-    ``noise_sigma_nT`` (0).
+    ``random = {induced_sigma, permanent_sigma_nT}``.  Absent by default (every scenario
+    decides what its carrier carries):
+
+    * ``[carrier.eddy]``: Tolles–Lawson eddy currents ``E · dH/dt`` with ``coefficients_s``
+      (3×3, s) and ``sigma_s`` (0: each run adds N(0, sigma_s²) to every coefficient);
+    * ``[[carrier.interference]]``: switched loads (steps at ``on_s`` and ``off_s``),
+      ``field_nT`` (3 list, zeros), ``field_sigma_nT`` (0: per-run spread of each component),
+      ``noise_sigma_nT`` (0: extra white noise while on);
+    * ``[[carrier.currents]]``: currents following the manoeuvres (servos, actuators),
+      ``signal`` (``abs_roll_rate`` deg/s | ``abs_pitch_rate`` deg/s | ``bank`` deg |
+      ``load_factor``, required), ``gain_nT`` (3 list: nT per unit, zeros), ``gain_sigma_nT``
+      (0: per-run spread), ``tau_s`` (0.5: lag of the current behind the signal).
 ``[fluxgate]``
-    The keyword arguments of :class:`magheading.sensors.FluxgateModel` (defaults there); any
-    ``*_rad`` parameter is given in degrees as ``*_deg``.
+    ``preset`` (``"aircraft"`` by default, or ``"ideal"``; :data:`magheading.sensors.FLUXGATE_PRESETS`)
+    and any keyword argument of :class:`magheading.sensors.FluxgateModel`, which overrides the
+    preset's value; any ``*_rad`` parameter is given in degrees as ``*_deg``.  The
+    ``aircraft`` preset is realistic: 40 ± 10 ms magnetometer delay against the attitude with
+    4 ms jitter, 0.1 ± 0.02 s sensor time constant, temperature drift of bias and scale
+    (10 K warm-up over 15 min, −2 K/km), 3 nT of 1/f noise, 10 nT white, 2 nT quantization.
+    ``ideal`` is 10 nT of white noise and nothing else.
 ``[ins]``
-    The keyword arguments of :class:`magheading.sensors.AttitudeReferenceModel` (defaults
-    there), likewise ``*_deg`` for ``*_rad``.
+    ``preset`` (``"tactical"`` by default, ``"navigation-grade"``, ``"mems"`` or ``"ideal"``;
+    :data:`magheading.sensors.INS_PRESETS`, datasheet classes cited there) and any keyword
+    argument of :class:`magheading.sensors.AttitudeReferenceModel`, likewise overriding the
+    preset, ``*_deg`` for ``*_rad``.  ``ideal`` is 0.05° of white attitude noise and a perfect
+    heading rate (the ``textbook`` scenario).
+
+Every realistic term the simulator used is written into the record's metadata under
+``"generator"`` (drawn values included), so a file documents what it contains and the bound
+(:func:`magheading.analysis.bounds.pcrb`) can use exactly the generator's noise model.
 
 Random streams
 --------------
-One scenario seed feeds ``numpy.random.SeedSequence(seed).spawn(8)``; the streams are assigned
-once and for all (:data:`STREAMS`), so adding a noise source to one part never reshuffles the
-others: trajectory (reserved), anomaly map, temporal variation, carrier coefficients,
-carrier interference noise, fluxgate, INS, spare.
+One scenario seed feeds ``numpy.random.SeedSequence(seed).spawn(len(STREAMS))``; the streams
+are assigned once and for all (:data:`STREAMS`, append only), so adding a noise source to one
+part never reshuffles the others: trajectory (truth variation of campaigns), anomaly map,
+temporal variation, carrier coefficients (then the carrier's per-run spreads), carrier
+interference noise, fluxgate (white, Gauss–Markov), INS (white, attitude Gauss–Markov), spare,
+fluxgate timing (run-to-run delay and lag, jitter), fluxgate slow terms (1/f), INS slow terms
+(heading-rate noise and bias, Schuler, turn-on biases).
 
 Simulation
 ----------
@@ -74,8 +98,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from magheading.carrier import (
     CarrierModel,
     ChangeEvent,
+    CurrentSignal,
     EddyCurrentModel,
     InterferenceSource,
+    ManoeuvreCurrent,
     PoissonCoefficients,
     random_coefficients,
 )
@@ -92,6 +118,11 @@ __all__ = [
     "scenario_from_dict",
     "simulate",
     "simulate_with_truth",
+    "stream",
+    "idealized",
+    "TruthVariation",
+    "vary_scenario",
+    "generator_metadata",
 ]
 
 #: Order of the random streams spawned from the scenario seed (never reorder; append only).
@@ -104,7 +135,15 @@ STREAMS: tuple[str, ...] = (
     "fluxgate",
     "ins",
     "spare",
+    "fluxgate_timing",
+    "fluxgate_slow",
+    "ins_slow",
 )
+
+#: Preset used when a scenario's ``[ins]`` table names none (realistic by default).
+DEFAULT_INS_PRESET = "tactical"
+#: Preset used when a scenario's ``[fluxgate]`` table names none (realistic by default).
+DEFAULT_FLUXGATE_PRESET = "aircraft"
 
 
 class ScenarioError(ValueError):
@@ -214,7 +253,9 @@ class EventSection(_Section):
 
 
 class EddySection(_Section):
-    coefficients_s: list[list[float]]
+    coefficients_s: list[list[float]] = Field(
+        default_factory=lambda: [[0.0] * 3 for _ in range(3)])
+    sigma_s: float = Field(0.0, ge=0.0)
 
     @field_validator("coefficients_s")
     @classmethod
@@ -226,12 +267,25 @@ class InterferenceSection(_Section):
     on_s: float
     off_s: float
     field_nT: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    field_sigma_nT: float = Field(0.0, ge=0.0)
     noise_sigma_nT: float = Field(0.0, ge=0.0)
 
     @field_validator("field_nT")
     @classmethod
     def _f(cls, v: Any) -> Any:
         return _vector3(v, "field_nT")
+
+
+class CurrentSection(_Section):
+    signal: Literal["abs_roll_rate", "abs_pitch_rate", "bank", "load_factor"]
+    gain_nT: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    gain_sigma_nT: float = Field(0.0, ge=0.0)
+    tau_s: float = Field(0.5, ge=0.0)
+
+    @field_validator("gain_nT")
+    @classmethod
+    def _g(cls, v: Any) -> Any:
+        return _vector3(v, "gain_nT")
 
 
 class CarrierSection(_Section):
@@ -241,6 +295,7 @@ class CarrierSection(_Section):
     events: list[EventSection] = Field(default_factory=list)
     eddy: EddySection | None = None
     interference: list[InterferenceSection] = Field(default_factory=list)
+    currents: list[CurrentSection] = Field(default_factory=list)
 
     @field_validator("A")
     @classmethod
@@ -364,8 +419,18 @@ def _kwargs_for(cls: type, table: Mapping[str, Any], section: str, label: str) -
     return out
 
 
-def _build(cls: type, table: Mapping[str, Any], section: str, label: str) -> Any:
-    kw = _kwargs_for(cls, table, section, label)
+def _build(cls: type, table: Mapping[str, Any], section: str, label: str,
+           presets: Mapping[str, Mapping[str, Any]] | None = None,
+           default_preset: str | None = None) -> Any:
+    base: dict[str, Any] = {}
+    if presets is not None:
+        table = dict(table)
+        preset = table.pop("preset", default_preset)
+        if not isinstance(preset, str) or preset not in presets:
+            raise ScenarioError(f"{label}: key '{section}.preset': unknown preset {preset!r} "
+                                f"(choose one of {', '.join(presets)})")
+        base = dict(presets[preset])
+    kw = {**base, **_kwargs_for(cls, table, section, label)}
     try:
         return cls(**kw)
     except (ValueError, TypeError) as exc:
@@ -387,7 +452,12 @@ def scenario_from_dict(data: Mapping[str, Any], source: str | Path | None = None
     ScenarioError
         Naming the file, the key and the problem.
     """
-    from magheading.sensors import AttitudeReferenceModel, FluxgateModel
+    from magheading.sensors import (
+        FLUXGATE_PRESETS,
+        INS_PRESETS,
+        AttitudeReferenceModel,
+        FluxgateModel,
+    )
     from magheading.trajectory import FlightPlan, TrajectoryError, segment_from_dict
 
     label = _label(source)
@@ -415,8 +485,9 @@ def scenario_from_dict(data: Mapping[str, Any], source: str | Path | None = None
         )
     except TrajectoryError as exc:
         raise ScenarioError(f"{label}: [plan] {exc}") from None
-    fluxgate = _build(FluxgateModel, spec.fluxgate, "fluxgate", label)
-    ins = _build(AttitudeReferenceModel, spec.ins, "ins", label)
+    fluxgate = _build(FluxgateModel, spec.fluxgate, "fluxgate", label, FLUXGATE_PRESETS,
+                      DEFAULT_FLUXGATE_PRESET)
+    ins = _build(AttitudeReferenceModel, spec.ins, "ins", label, INS_PRESETS, DEFAULT_INS_PRESET)
     temporal = None
     if spec.temporal is not None:
         from magheading.field.temporal import TemporalVariationConfig
@@ -455,6 +526,26 @@ def scenario_from_dict(data: Mapping[str, Any], source: str | Path | None = None
         source=Path(source) if source is not None else None,
         anomaly_path=anomaly_path,
     )
+
+
+def idealized(scenario: Scenario | str | Path) -> Scenario:
+    """The textbook version of a scenario: the same flight, carrier and map with ideal sensors.
+
+    ``[ins]`` and ``[fluxgate]`` get ``preset = "ideal"`` (their explicit keys are kept, so a
+    scenario's own white-noise levels stay), and the carrier's eddy currents, switched loads and
+    manoeuvre currents are removed.  ``idealized("seed-paper")`` flies like ``textbook``.  For
+    tests of ideal-world properties (round trips, exact identities, code equivalences).
+    """
+    scn = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    data = scn.spec.model_dump(mode="python")
+    data["ins"] = {**data.get("ins", {}), "preset": "ideal"}
+    data["fluxgate"] = {**data.get("fluxgate", {}), "preset": "ideal"}
+    car = data["carrier"]
+    car["eddy"] = None
+    car["interference"] = []
+    car["currents"] = []
+    data["scenario"]["name"] = f"{scn.name}-ideal"
+    return scenario_from_dict(data, source=scn.source)
 
 
 def _bundled_dir() -> Any:
@@ -529,6 +620,13 @@ class SimulationTruth:
         The carrier model used (random draws resolved).
     saturated : ndarray of bool, shape (N, 3) or (N,)
         Fluxgate saturation flags.
+    mag_time_s : ndarray, shape (N,)
+        Instants at which the magnetometer sampled the field (row time minus delay and jitter).
+    fluxgate : magheading.sensors.FluxgateModel or None
+        The fluxgate model of the run (run-to-run delay and lag drawn).
+    anomaly_grid : magheading.field.anomaly.AnomalyGrid or None
+        The crustal anomaly map flown over (with vector components, at the lowest flight
+        altitude or its survey altitude if higher); ``None`` for ``kind = "none"``.
     """
 
     trajectory: Any
@@ -544,11 +642,157 @@ class SimulationTruth:
     event_count: np.ndarray
     carrier: CarrierModel
     saturated: np.ndarray
+    mag_time_s: np.ndarray | None = None
+    fluxgate: Any = None
+    anomaly_grid: Any = None
 
 
 def _streams(seed: int) -> dict[str, np.random.Generator]:
     children = np.random.SeedSequence(seed).spawn(len(STREAMS))
     return {name: np.random.default_rng(s) for name, s in zip(STREAMS, children, strict=True)}
+
+
+def stream(seed: int, name: str) -> np.random.Generator:
+    """The random stream ``name`` (one of :data:`STREAMS`) of a simulation seed."""
+    if name not in STREAMS:
+        raise ScenarioError(f"unknown stream {name!r} (streams: {', '.join(STREAMS)})")
+    return _streams(int(seed))[name]
+
+
+@dataclass(frozen=True)
+class TruthVariation:
+    """How a Monte Carlo run redraws the truth of a scenario (:func:`vary_scenario`).
+
+    Parameters
+    ----------
+    heading_uniform : bool
+        Initial true heading uniform on [0°, 360°).
+    speed_sigma : float
+        Relative σ of the airspeed (clipped at ±3σ).
+    bank_sigma_deg : float
+        σ added to every bank angle, deg (result clipped to [5°, 60°]).
+    amplitude_sigma : float
+        Relative σ of S-turn heading amplitudes and manoeuvre amplitudes.
+    duration_sigma : float
+        Relative σ of straight, climb and compensation-leg durations.  The last straight of
+        the plan absorbs the change, so every run has the scenario's duration (one time grid).
+    position_sigma_deg : float
+        σ of the start latitude and longitude, deg.
+    induced_sigma, permanent_sigma_nT : float
+        Prior of the carrier coefficients drawn per run (dimensionless, nT); a scenario that
+        already draws its coefficients keeps its own prior.
+    """
+
+    heading_uniform: bool = True
+    speed_sigma: float = 0.05
+    bank_sigma_deg: float = 3.0
+    amplitude_sigma: float = 0.1
+    duration_sigma: float = 0.1
+    position_sigma_deg: float = 0.05
+    induced_sigma: float = 0.03
+    permanent_sigma_nT: float = 2000.0
+
+    def __post_init__(self) -> None:
+        for name in ("speed_sigma", "bank_sigma_deg", "amplitude_sigma", "duration_sigma",
+                     "position_sigma_deg", "induced_sigma", "permanent_sigma_nT"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ScenarioError(f"TruthVariation.{name}: must be a number >= 0, got {v!r}")
+        if self.speed_sigma >= 0.3:
+            raise ScenarioError(f"TruthVariation.speed_sigma: must be < 0.3, got "
+                                f"{self.speed_sigma}")
+
+
+def vary_scenario(scn: Scenario, rng: np.random.Generator,
+                  variation: TruthVariation | None = None) -> Scenario:
+    """A scenario with its truth redrawn for one Monte Carlo run (see :class:`TruthVariation`).
+
+    The flight plan is jittered (initial heading, speed, banks, amplitudes, durations, start
+    position) with the total duration kept, and the carrier coefficients are drawn from a prior
+    (``[carrier] random``).  Everything else (sensors, map kind, events, eddy, interference) is
+    kept; their random parts are drawn by the simulation seed as always.
+
+    Parameters
+    ----------
+    scn : Scenario
+    rng : numpy.random.Generator
+        Stream of the variation (campaigns use the run seed's ``trajectory`` stream).
+    variation : TruthVariation, optional
+        Defaults to ``TruthVariation()``.
+
+    Returns
+    -------
+    Scenario
+        Validated like any scenario; same source (relative map paths keep working).  Its plan
+        lasts at least as long as the original; simulate it with ``minutes`` = the original
+        duration to get the same time grid in every run.
+    """
+    from magheading.trajectory import plan_duration_s
+
+    var = variation or TruthVariation()
+    data = scn.spec.model_dump(mode="python")
+    plan = data["plan"]
+
+    def rel(sig: float) -> float:
+        return float(np.clip(1.0 + sig * rng.standard_normal(), 1.0 - 3 * sig, 1.0 + 3 * sig))
+
+    if var.heading_uniform:
+        plan["start_heading_true_deg"] = float(rng.uniform(0.0, 360.0))
+    plan["speed_mps"] = float(plan["speed_mps"]) * rel(var.speed_sigma)
+    plan["start_lat_deg"] = float(np.clip(plan["start_lat_deg"] + var.position_sigma_deg
+                                          * rng.standard_normal(), -88.0, 88.0))
+    plan["start_lon_deg"] = float(plan["start_lon_deg"]
+                                  + var.position_sigma_deg * rng.standard_normal())
+    segs = [dict(sg) for sg in plan["segments"]]
+    last_straight = max((i for i, sg in enumerate(segs)
+                         if str(sg.get("type", "")).lower() == "straight"), default=None)
+    for i, sg in enumerate(segs):
+        kind = str(sg.get("type", "")).lower()
+        for key in ("bank_deg", "turn_bank_deg"):
+            if key in sg or (key == "bank_deg" and kind in ("turn", "orbit360", "s_turns")):
+                base = float(sg.get(key, 30.0 if kind != "turn" else 25.0))
+                sg[key] = float(np.clip(base + var.bank_sigma_deg * rng.standard_normal(),
+                                        5.0, 60.0))
+        for key in ("heading_amplitude_deg", "amplitude_deg", "pitch_amplitude_deg",
+                    "roll_amplitude_deg", "yaw_amplitude_deg"):
+            if key in sg and float(sg[key]) > 0:
+                sg[key] = float(sg[key]) * rel(var.amplitude_sigma)
+        if i != last_straight and kind in ("straight", "climb") and "duration_s" in sg:
+            factor = rel(var.duration_sigma)
+            sg["duration_s"] = float(sg["duration_s"]) * factor
+            # a climb keeps its height change (same vertical speed × duration would change it)
+            if kind == "climb":
+                sg["vertical_speed_mps"] = float(sg["vertical_speed_mps"]) / factor
+        if kind == "compensation_box" and "leg_s" in sg:
+            sg["leg_s"] = float(sg["leg_s"]) * max(1.0, rel(var.duration_sigma))
+    plan["segments"] = segs
+    c = data["carrier"]
+    if c.get("random") is None:
+        c["A"] = None
+        c["p_nT"] = None
+        c["random"] = {"induced_sigma": var.induced_sigma,
+                       "permanent_sigma_nT": var.permanent_sigma_nT}
+    nominal = plan_duration_s(scn.plan)
+
+    def build(d: dict[str, Any]) -> Scenario:
+        return scenario_from_dict(d, source=scn.source)
+
+    out = build(data)
+    if last_straight is not None:
+        # the last straight absorbs the duration change so every run has one time grid
+        diff = nominal - plan_duration_s(out.plan)
+        seg = segs[last_straight]
+        new = float(seg["duration_s"]) + diff
+        if new > 1.0:
+            seg["duration_s"] = new
+            out = build(data)
+    got = plan_duration_s(out.plan)
+    if got < nominal - 1e-6:
+        # no straight could absorb it: end with a straight of the missing time (a longer plan
+        # is cut to the nominal duration by the caller's ``minutes``)
+        segs.append({"type": "straight", "duration_s": nominal - got})
+        out = build(data)
+    return out
 
 
 def _carrier_model(c: CarrierSection, rng: np.random.Generator) -> CarrierModel:
@@ -580,12 +824,26 @@ def _carrier_model(c: CarrierSection, rng: np.random.Generator) -> CarrierModel:
                     np.zeros(3) if ev.delta_p_nT is None else np.array(ev.delta_p_nT),
                 )
             )
-    eddy = EddyCurrentModel(np.array(c.eddy.coefficients_s)) if c.eddy is not None else None
-    interference = tuple(
-        InterferenceSource(s.on_s, s.off_s, np.array(s.field_nT), s.noise_sigma_nT)
-        for s in c.interference
-    )
-    return CarrierModel(initial, tuple(events), eddy, interference)
+    # per-run spreads, drawn after the coefficients (so those draws stay what they were)
+    eddy = None
+    if c.eddy is not None:
+        e = np.array(c.eddy.coefficients_s)
+        if c.eddy.sigma_s > 0:
+            e = e + rng.normal(0.0, c.eddy.sigma_s, size=(3, 3))
+        eddy = EddyCurrentModel(e)
+    interference = []
+    for src in c.interference:
+        f = np.array(src.field_nT)
+        if src.field_sigma_nT > 0:
+            f = f + rng.normal(0.0, src.field_sigma_nT, size=3)
+        interference.append(InterferenceSource(src.on_s, src.off_s, f, src.noise_sigma_nT))
+    currents = []
+    for cur in c.currents:
+        g = np.array(cur.gain_nT)
+        if cur.gain_sigma_nT > 0:
+            g = g + rng.normal(0.0, cur.gain_sigma_nT, size=3)
+        currents.append(ManoeuvreCurrent(CurrentSignal(cur.signal), g, cur.tau_s))
+    return CarrierModel(initial, tuple(events), eddy, tuple(interference), tuple(currents))
 
 
 def _truncate(traj: Any, minutes: float | None) -> Any:
@@ -721,11 +979,13 @@ class Simulator:
                             years[0], self._model).vector_ned_nT
             self._main_dir0 = m0 / np.linalg.norm(m0)
         self._anomaly_fixed: np.ndarray | None = None
+        self._grid_fixed: Any = None
         if isinstance(scn.spec.anomaly, NoAnomaly):
             self._anomaly_fixed = np.zeros((t.size, 3))
         elif isinstance(scn.spec.anomaly, FileAnomaly) or self.anomaly_seed is not None:
             seed = 0 if self.anomaly_seed is None else self.anomaly_seed
-            self._anomaly_fixed = self._anomaly_samples(_streams(seed)["anomaly"])
+            self._grid_fixed, self._anomaly_fixed = self._anomaly_samples(
+                _streams(seed)["anomaly"])
         self._temporal_fixed: np.ndarray | None = None
         if scn.temporal is None:
             self._temporal_fixed = np.zeros((t.size, 3))
@@ -733,15 +993,15 @@ class Simulator:
             self._temporal_fixed = self._temporal(None)
         self._versions = _versions()
 
-    def _anomaly_samples(self, rng: np.random.Generator) -> np.ndarray:
+    def _anomaly_samples(self, rng: np.random.Generator) -> tuple[Any, np.ndarray]:
         scn, traj = self.scenario, self._traj
         assert self._main_dir0 is not None
         anomaly = scn.spec.anomaly
         if isinstance(anomaly, NoAnomaly):
             raise RuntimeError("scenario has no anomaly section: there is no grid to sample")
         grid = _anomaly_grid(scn, self._traj_full, self._main_dir0, rng)
-        return np.asarray(grid.sample_ned(traj.lat_deg, traj.lon_deg, traj.alt_m,
-                                          outside=anomaly.outside), dtype=float)
+        return grid, np.asarray(grid.sample_ned(traj.lat_deg, traj.lon_deg, traj.alt_m,
+                                                outside=anomaly.outside), dtype=float)
 
     def _temporal(self, rng: np.random.Generator | None) -> np.ndarray:
         from magheading.field.temporal import temporal_variation_ned
@@ -753,6 +1013,55 @@ class Simulator:
 
     def __len__(self) -> int:
         return int(self._traj.time_s.size)
+
+    def _sensor_geometry(self, t_mag: np.ndarray, b_ned: np.ndarray, h_rows: np.ndarray, *,
+                         rate: bool, signals: bool) -> dict[str, Any]:
+        """Body-axis Earth field at the magnetometer's sampling instants (and what follows it).
+
+        ``h`` (N, 3) nT: ``C_bn(attitude(t_mag)) · B(t_mag)`` with the attitude in closed form
+        (:func:`magheading.trajectory.attitude_at`) and ``B`` interpolated linearly between
+        rows; equal to ``h_rows`` when the instants are the row times.  ``rate`` (N, 3) nT/s:
+        ``dH/dt`` by a ±1 ms central difference of that closed form (error ~1e-6 relative).
+        ``signals``: the manoeuvre signals of :class:`magheading.carrier.CurrentSignal`.
+        """
+        from magheading.frames import dcm_nav_to_body
+        from magheading.trajectory import G0_MPS2, attitude_at
+
+        t = self._traj.time_s
+        plan = self.scenario.plan
+
+        def field_at(tt: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+            att: tuple[np.ndarray, ...] = attitude_at(plan, tt)
+            b = np.column_stack([np.interp(tt, t, b_ned[:, c]) for c in range(3)])
+            return np.einsum("nij,nj->ni", dcm_nav_to_body(*att), b), att
+
+        out: dict[str, Any] = {}
+        att0: tuple[np.ndarray, ...]
+        same = t_mag.shape == t.shape and np.array_equal(t_mag, t)
+        if same:
+            out["h"] = h_rows
+            att0 = (self._traj.heading_rad, self._traj.pitch_rad, self._traj.roll_rad)
+        else:
+            out["h"], att0 = field_at(t_mag)
+        if not (rate or signals):
+            return out
+        eps = 1e-3
+        h_hi, att_hi = field_at(t_mag + eps)
+        h_lo, att_lo = field_at(t_mag - eps)
+        if rate:
+            out["rate"] = (h_hi - h_lo) / (2.0 * eps)
+        if signals:
+            roll_rate = (att_hi[2] - att_lo[2]) / (2.0 * eps)
+            pitch_rate = (att_hi[1] - att_lo[1]) / (2.0 * eps)
+            pitch, roll = att0[1], att0[2]
+            load = (np.cos(pitch) / np.cos(roll) + plan.speed_mps * pitch_rate / G0_MPS2 - 1.0)
+            out["signals"] = {
+                CurrentSignal.ABS_ROLL_RATE.value: np.abs(np.degrees(roll_rate)),
+                CurrentSignal.ABS_PITCH_RATE.value: np.abs(np.degrees(pitch_rate)),
+                CurrentSignal.BANK.value: np.degrees(roll),
+                CurrentSignal.LOAD_FACTOR.value: load,
+            }
+        return out
 
     def simulate(self, seed: int | None = None) -> FlightRecord:
         """Flight record of one seed (the scenario's seed when ``None``)."""
@@ -769,8 +1078,10 @@ class Simulator:
         t = traj.time_s
         n = t.size
         main_ned = self._main_ned
-        anom_ned = (self._anomaly_fixed if self._anomaly_fixed is not None
-                    else self._anomaly_samples(rngs["anomaly"]))
+        if self._anomaly_fixed is not None:
+            grid, anom_ned = self._grid_fixed, self._anomaly_fixed
+        else:
+            grid, anom_ned = self._anomaly_samples(rngs["anomaly"])
         temp_ned = (self._temporal_fixed if self._temporal_fixed is not None
                     else self._temporal(rngs["temporal"]))
         b_ned = main_ned + anom_ned + temp_ned
@@ -783,17 +1094,30 @@ class Simulator:
         h_body = np.einsum("nij,nj->ni", c_bn, b_ned)
 
         carrier = _carrier_model(scn.spec.carrier, rngs["carrier"])
-        r, a_car, p_car = carrier.field_at_sensor(t, h_body, rngs["interference"])
+        fluxgate = scn.fluxgate.drawn(rngs["fluxgate_timing"])
+        t_mag = fluxgate.sample_times(t, rngs["fluxgate_timing"])
+        geo = self._sensor_geometry(t_mag, b_ned, h_body,
+                                    rate=carrier.eddy is not None,
+                                    signals=bool(carrier.currents))
+        r, a_car, p_car = carrier.field_at_sensor(t_mag, geo["h"], rngs["interference"],
+                                                  rate_body_nT_s=geo.get("rate"),
+                                                  signals=geo.get("signals"))
         events = carrier.event_count(t)
-
-        out = scn.fluxgate.measure(t, r, rngs["fluxgate"])
+        dtemp = (fluxgate.temperature_change_K(t, traj.alt_m)
+                 if fluxgate.has_temperature_drift else None)
+        out = fluxgate.measure(t_mag, r, rngs["fluxgate"], temperature_change_K=dtemp,
+                               rng_slow=rngs["fluxgate_slow"])
         mag = np.asarray(out.mag_nT, dtype=float)
         saturated = np.asarray(out.saturated)
 
-        a_eff, p_eff = scn.fluxgate.effective_poisson(a_car, p_car)
+        if dtemp is None:
+            a_eff, p_eff = fluxgate.effective_poisson(a_car, p_car)
+        else:
+            a_eff, p_eff = fluxgate.effective_poisson_at(a_car, p_car, dtemp)
 
         att = scn.ins.measure(
-            t, traj.heading_rad, traj.pitch_rad, traj.roll_rad, traj.yaw_rate_rad_s, rngs["ins"]
+            t, traj.heading_rad, traj.pitch_rad, traj.roll_rad, traj.yaw_rate_rad_s, rngs["ins"],
+            rng_slow=rngs["ins_slow"],
         )
 
         cols: dict[str, Any] = {
@@ -839,6 +1163,7 @@ class Simulator:
             "saturated_samples": int(np.any(saturated.reshape(n, -1), axis=1).sum()),
             "versions": dict(self._versions),
             "source": f"simulate:{scn.name}",
+            "generator": generator_metadata(scn, fluxgate, carrier, t_mag - t),
         }
         record = FlightRecord(df, meta)
         truth = SimulationTruth(
@@ -855,8 +1180,118 @@ class Simulator:
             event_count=events,
             carrier=carrier,
             saturated=saturated,
+            mag_time_s=t_mag,
+            fluxgate=fluxgate,
+            anomaly_grid=grid,
         )
         return record, truth
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, tuple | list):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def generator_metadata(scn: Scenario, fluxgate: Any, carrier: CarrierModel,
+                       time_offset_s: np.ndarray) -> dict[str, Any]:
+    """What a simulated record contains beyond the Poisson model (the record's ``generator``).
+
+    Parameters
+    ----------
+    scn : Scenario
+    fluxgate : magheading.sensors.FluxgateModel
+        The fluxgate model of the run (run-to-run values drawn).
+    carrier : CarrierModel
+        The carrier of the run (random draws resolved).
+    time_offset_s : ndarray, shape (N,)
+        Magnetometer sampling instant minus row time, s.
+
+    Returns
+    -------
+    dict
+        JSON-ready: ``ins_preset``, ``fluxgate_preset``, ``ins`` and ``fluxgate`` (every
+        parameter, angles in rad where the model holds rad), ``carrier`` (eddy matrix in s,
+        interference sources, manoeuvre currents), ``mag_time_offset_s`` (mean, std),
+        ``spreads`` (the run-to-run σ of delay and lag the values were drawn with),
+        ``speed_mps`` and ``terms``: one human-readable line per realistic term present.
+    """
+    ins = scn.ins
+    fl = fluxgate
+    terms: list[str] = []
+    off_mean, off_std = float(np.mean(time_offset_s)), float(np.std(time_offset_s))
+    if off_mean != 0.0 or off_std != 0.0:
+        terms.append(f"magnetometer delayed {-off_mean * 1e3:.1f} ms against the attitude time "
+                     f"stamps, jitter {off_std * 1e3:.1f} ms rms")
+    if fl.lag_tau_s > 0:
+        terms.append(f"fluxgate first-order lag, time constant {fl.lag_tau_s:.3f} s")
+    if carrier.eddy is not None:
+        e = carrier.eddy.coefficients_s
+        terms.append("Tolles–Lawson eddy currents E·dH/dt (body-frame rate of change of the "
+                     f"Earth field), max |E| = {np.max(np.abs(e)) * 1e3:.2f} ms")
+    for src in carrier.interference:
+        terms.append(f"switched-load interference step {np.round(src.field_nT, 1).tolist()} nT "
+                     f"on {src.on_s:g}–{src.off_s:g} s"
+                     + (f" (+{src.noise_sigma_nT:g} nT white)" if src.noise_sigma_nT else ""))
+    for cur in carrier.currents:
+        terms.append(f"manoeuvre-following current on {cur.signal.value}: "
+                     f"{np.round(cur.gain_nT, 2).tolist()} nT per unit, lag {cur.tau_s:g} s")
+    if fl.has_temperature_drift:
+        terms.append(f"temperature drift of bias ({list(fl.temp_bias_nT_per_K)} nT/K) and scale "
+                     f"({list(fl.temp_scale_ppm_per_K)} ppm/K): +{fl.temp_rise_K:g} K warm-up "
+                     f"(τ {fl.temp_tau_s:g} s), {fl.temp_lapse_K_per_km:g} K/km")
+    if fl.flicker_sigma_nT > 0:
+        terms.append(f"1/f noise {fl.flicker_sigma_nT:g} nT rms over {fl.flicker_min_hz:g}–"
+                     f"{fl.flicker_max_hz:g} Hz")
+    if fl.gm_sigma_nT > 0:
+        terms.append(f"fluxgate Gauss–Markov noise {fl.gm_sigma_nT:g} nT, τ {fl.gm_tau_s:g} s")
+    if fl.quantum_nT > 0:
+        terms.append(f"quantization {fl.quantum_nT:g} nT")
+    if not ins.heading_rate_is_perfect:
+        terms.append(f"heading rate: ARW {ins.gyro_arw_deg_rth:g} °/√h, bias instability "
+                     f"(Gauss–Markov) {ins.gyro_bias_gm_sigma_dph:g} °/h τ "
+                     f"{ins.gyro_bias_gm_tau_s:g} s, turn-on bias σ {ins.gyro_turn_on_sigma_dph:g}"
+                     f" °/h, constant {ins.gyro_bias_dps:g} °/s")
+    if ins.attitude_gm_sigma_deg or ins.attitude_schuler_sigma_deg or \
+            ins.attitude_turn_on_sigma_deg:
+        terms.append(f"attitude errors: white {ins.attitude_noise_deg:g}°, Gauss–Markov "
+                     f"{ins.attitude_gm_sigma_deg:g}° τ {ins.attitude_gm_tau_s:g} s, Schuler "
+                     f"{ins.attitude_schuler_sigma_deg:g}°, turn-on {ins.attitude_turn_on_sigma_deg:g}°")
+    import dataclasses
+
+    return _jsonable({
+        "ins_preset": scn.spec.ins.get("preset", DEFAULT_INS_PRESET),
+        "fluxgate_preset": scn.spec.fluxgate.get("preset", DEFAULT_FLUXGATE_PRESET),
+        "ins": dataclasses.asdict(ins),
+        "fluxgate": dataclasses.asdict(fl),
+        "carrier": {
+            "eddy_coefficients_s": (None if carrier.eddy is None
+                                    else carrier.eddy.coefficients_s),
+            "eddy_sigma_s": (scn.spec.carrier.eddy.sigma_s if scn.spec.carrier.eddy else 0.0),
+            "interference": [{"on_s": x.on_s, "off_s": x.off_s, "field_nT": x.field_nT,
+                              "field_sigma_nT": spec_x.field_sigma_nT,
+                              "noise_sigma_nT": x.noise_sigma_nT}
+                             for x, spec_x in zip(carrier.interference,
+                                                  scn.spec.carrier.interference, strict=True)],
+            "currents": [{"signal": x.signal.value, "gain_nT": x.gain_nT, "tau_s": x.tau_s,
+                          "gain_sigma_nT": spec_x.gain_sigma_nT}
+                         for x, spec_x in zip(carrier.currents, scn.spec.carrier.currents,
+                                              strict=True)],
+            "random_coefficients": (None if scn.spec.carrier.random is None
+                                    else scn.spec.carrier.random.model_dump()),
+        },
+        "mag_time_offset_s": {"mean": off_mean, "std": off_std},
+        "spreads": {"delay_sigma_s": scn.fluxgate.delay_sigma_s,
+                    "lag_sigma_s": scn.fluxgate.lag_sigma_s},
+        "speed_mps": scn.plan.speed_mps,
+        "terms": terms,
+    })
 
 
 def simulate_with_truth(

@@ -70,6 +70,7 @@ __all__ = [
     "FlightPlan",
     "Trajectory",
     "generate_trajectory",
+    "attitude_at",
     "plan_duration_s",
     "segment_from_dict",
     "flight_plan_from_dict",
@@ -859,6 +860,40 @@ def generate_trajectory(plan: FlightPlan, rate_hz: float) -> Trajectory:
         segment_index=tl.segment[idx],
         manoeuvre=manoeuvre,
     )
+
+
+def attitude_at(plan: FlightPlan, time_s: NDArray | Sequence[float]
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """True heading, pitch and roll of a plan at arbitrary times (closed form, exact).
+
+    Used for instants between the samples of :func:`generate_trajectory`, e.g. the delayed and
+    jittered sampling instants of a magnetometer.  Times outside the plan hold the first or last
+    attitude of the plan.
+
+    Parameters
+    ----------
+    plan : FlightPlan
+        The plan.
+    time_s : array_like, shape (N,)
+        Times from the start of the plan, s (any order).
+
+    Returns
+    -------
+    heading_rad, pitch_rad, roll_rad : ndarray, shape (N,)
+        Heading wrapped to ``(−π, π]``, pitch and roll, rad.
+    """
+    t = np.asarray(time_s, dtype=float)
+    if t.ndim != 1 or not np.all(np.isfinite(t)):
+        raise TrajectoryError("attitude_at.time_s: expected a 1-D array of finite times")
+    tl = _timeline(plan)
+    order = np.argsort(t, kind="stable")
+    ts = np.clip(t[order], 0.0, tl.duration_s)
+    heading, pitch, bank, _, _ = _evaluate(tl, ts, float(plan.speed_mps))
+    out_h, out_p, out_r = (np.empty_like(t) for _ in range(3))
+    out_h[order] = wrap_angle(heading)
+    out_p[order] = pitch
+    out_r[order] = bank
+    return out_h, out_p, out_r
 
 
 # --------------------------------------------------------------------------------------------

@@ -19,7 +19,7 @@ from magheading.calibration_export import apply_ardupilot, to_ardupilot
 from magheading.cli import app
 from magheading.frames import body_field
 from magheading.record import write_record
-from magheading.scenario import simulate
+from magheading.scenario import idealized, load_scenario, simulate
 
 _SCENARIO_DIR = Path(__file__).resolve().parents[1] / "magheading" / "scenarios"
 _SYM_A = "A = [[0.040, 0.025, -0.015],\n     [0.025, -0.030, 0.020],\n     [-0.015, 0.020, 0.050]]\n"
@@ -41,7 +41,8 @@ def _symmetric_box(tmp_path: Path) -> Path:
 @pytest.fixture(scope="module")
 def box(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("cal")
-    rec = simulate(_symmetric_box(tmp), seed=4, minutes=5.0)
+    # the exported parameters against the true coefficients: an identity of the ideal world
+    rec = simulate(idealized(load_scenario(_symmetric_box(tmp))), seed=4, minutes=5.0)
     path = write_record(rec, tmp / "box.csv")
     return rec, path
 

@@ -20,7 +20,8 @@ from magheading.scenario import load_scenario, simulate
 
 @pytest.fixture(scope="module")
 def flight():
-    return simulate(load_scenario("seed-paper"), seed=11, minutes=4)
+    # input cleaning is tested on the ideal-sensor flight (issue 12: seed-paper is realistic)
+    return simulate(load_scenario("textbook"), seed=11, minutes=4)
 
 
 def _err_deg(df, frame) -> np.ndarray:

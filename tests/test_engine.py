@@ -18,7 +18,7 @@ from magheading.estimation.ekf import HeadingFilter, run_filter
 from magheading.estimation.engine import Engine, FilterState, Sample
 from magheading.estimation.inputs import prepare_inputs
 from magheading.estimation.switching import run_switching
-from magheading.scenario import simulate
+from magheading.scenario import idealized, simulate
 
 TOL = 1e-9
 #: change detectors that cannot fire here (the comparison is with the plain filter)
@@ -29,14 +29,15 @@ class Stop(RuntimeError):
     pass
 
 
-def _flight(scenario: str, minutes: float):
-    rec = simulate(scenario, seed=3, minutes=minutes)
+def _flight(scenario: str, minutes: float, ideal: bool = False):
+    rec = simulate(idealized(scenario) if ideal else scenario, seed=3, minutes=minutes)
     return rec, prepare_inputs(rec)
 
 
-@pytest.fixture(scope="module", params=["seed-paper", "level-cruise"])
+@pytest.fixture(scope="module", params=["textbook", "level-cruise"])
 def flight(request):
-    rec, inp = _flight(request.param, 4.0)
+    # code equivalences (every path = the plain filter): checked with the ideal sensors
+    rec, inp = _flight(request.param, 4.0, ideal=True)
     cfg = FilterConfig(start_window_s=90.0)
     ref = run_filter(inp, cfg)
     return request.param, rec, inp, cfg, ref

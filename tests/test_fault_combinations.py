@@ -24,7 +24,8 @@ _KINDS = ("dropout", "missing", "spikes", "saturation", "stuck_axis", "frozen_at
 
 @pytest.fixture(scope="module")
 def flight():
-    return simulate(load_scenario("seed-paper"), seed=23, minutes=4)
+    # the fault machinery is tested on the ideal-sensor flight (issue 12: seed-paper is realistic)
+    return simulate(load_scenario("textbook"), seed=23, minutes=4)
 
 
 def random_specs(rng: np.random.Generator, flight) -> list[tuple[str, dict]]:

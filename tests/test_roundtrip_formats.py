@@ -42,7 +42,7 @@ _OPTS = EstimateOptions(kind=EstimatorKind.ANCHORED, config=FilterConfig(start_w
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
-    rec = simulate("seed-paper", seed=9, minutes=3.0)
+    rec = simulate("textbook", seed=9, minutes=3.0)  # a round trip: the ideal world
     keep = ["time_s", "mag_x_nT", "mag_y_nT", "mag_z_nT", "pitch_deg", "roll_deg",
             "ins_yaw_deg", "lat_deg", "lon_deg", "alt_m"]
     rec = FlightRecord(rec.data[keep].copy(), {"source": "roundtrip"})

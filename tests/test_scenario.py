@@ -22,7 +22,7 @@ from magheading.scenario import (
     simulate_with_truth,
 )
 
-BUNDLED = ("seed-paper", "payload-release", "level-cruise", "compensation-box")
+BUNDLED = ("seed-paper", "payload-release", "level-cruise", "compensation-box", "textbook")
 
 BASE = """
 [scenario]
@@ -67,6 +67,7 @@ delta_A = [[0.01, 0.0, 0.0], [0.0, -0.01, 0.0], [0.0, 0.005, 0.0]]
 delta_p_nT = [-400.0, 300.0, -200.0]
 
 [fluxgate]
+preset = "ideal"  # the textbook sensor set: these are exact identities of the ideal world
 white_sigma_nT = 0.0
 scale_error = [0.01, -0.005, 0.008]
 nonorthogonality_deg = [0.2, -0.1, 0.3]
@@ -75,6 +76,7 @@ bias_nT = [150.0, -80.0, 60.0]
 axis_map = "y,x,-z"
 
 [ins]
+preset = "ideal"
 attitude_noise_deg = 0.0
 """
 

@@ -28,7 +28,7 @@ _SCENARIO_DIR = Path(__file__).resolve().parents[1] / "magheading" / "scenarios"
 
 @pytest.fixture(scope="module")
 def short_inputs():
-    rec = simulate("seed-paper", seed=5, minutes=0.5)
+    rec = simulate("textbook", seed=5, minutes=0.5)  # exact identities: the ideal world
     return rec, prepare_inputs(rec)
 
 
@@ -121,9 +121,10 @@ def test_checkpointed_storage_gives_the_same_result(short_inputs, lin):
 
 
 def _clean_scenario(tmp_path: Path) -> Path:
-    """seed-paper's manoeuvres without anomaly and daily variation (4 minutes are used): the filter's
-    model (constant coefficients, model field) is then exactly right."""
-    text = (_SCENARIO_DIR / "seed-paper.toml").read_text(encoding="utf-8")
+    """seed-paper's manoeuvres with the ideal sensors of `textbook`, without anomaly and daily
+    variation (4 minutes are used): the filter's model (constant coefficients, model field) is
+    then exactly right."""
+    text = (_SCENARIO_DIR / "textbook.toml").read_text(encoding="utf-8")
     a, b = text.index("[anomaly]"), text.index("[carrier]")
     out = tmp_path / "clean.toml"
     out.write_text(text[:a] + text[b:], encoding="utf-8")
