@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv demo test test-slow lint bench faults clean
+.PHONY: venv demo test test-slow lint bench faults realdata clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -26,12 +26,16 @@ test-slow: $(STAMP)
 faults: $(STAMP)
 	$(BIN)/python -m pytest -m faults -p no:cacheprovider
 
+realdata: $(STAMP)
+	$(BIN)/python -m magheading.analysis.realdata --data ../shared/data/broad --out docs/realdata.md
+
 lint: $(STAMP)
 	$(BIN)/ruff check magheading tests
 	$(BIN)/mypy magheading
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench_ekf.py | $(BIN)/python benchmarks/bench_live.py --merge
+	$(BIN)/python benchmarks/bench_ekf.py | $(BIN)/python benchmarks/bench_live.py --merge \
+		| $(BIN)/python benchmarks/bench_estimate.py --merge
 
 clean:
 	rm -rf $(VENV) demo_output .pytest_cache

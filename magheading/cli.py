@@ -249,7 +249,8 @@ def estimate_command(
     fix_inclination: bool = typer.Option(False, "--fix-inclination", help="Hold I at the field model."),
     yaw_rate_bias: bool = typer.Option(False, "--yaw-rate-bias", help="Estimate the heading-rate bias (INS heading correction); filters only."),
     lag: bool = typer.Option(False, "--lag", help="Estimate the fluxgate time constant; filters only."),
-    mag_noise_nT: float = typer.Option(10.0, "--mag-noise-nT", help="Fluxgate white noise, nT."),
+    mag_noise_nT: float = typer.Option(10.0, "--mag-noise-nT", help="Magnetometer noise, nT: the prior of its online estimate (anchored) or the fixed value (ekf)."),
+    delay_s: float = typer.Option(None, "--delay-s", help="Magnetometer delay behind the attitude, s (applied to every row; default none)."),
     attitude_noise_deg: float = typer.Option(0.05, "--attitude-noise-deg", help="Attitude reference noise, deg."),
     checkpoint: str = typer.Option(None, "--checkpoint", help="Checkpoint directory (anchored or ekf, clean logs): save progress every 60 s of log, resume an interrupted run."),
 ) -> None:
@@ -261,12 +262,14 @@ def estimate_command(
     """
     _run_estimate(log, output, filter_kind, tuple(event_time or ()), date, lat, lon, alt,
                   field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
-                  yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint)
+                  yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
+                  delay_s=delay_s)
 
 
 def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  # type: ignore[no-untyped-def]
                   field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
-                  yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint) -> None:
+                  yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
+                  delay_s=None) -> None:
     """The body of ``estimate`` (and of its alias ``estimate-switching``)."""
     import datetime as _dt
     import json
@@ -304,7 +307,7 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
             anomaly = read_grid(anomaly_map)
         cfg = replace(FilterConfig(), fix_field=fix_field, fix_inclination=fix_inclination,
                       yaw_rate_bias=yaw_rate_bias, lag=lag, mag_noise_nT=mag_noise_nT,
-                      attitude_noise_deg=attitude_noise_deg)
+                      attitude_noise_deg=attitude_noise_deg, mag_delay_s=delay_s)
         opts = EstimateOptions(kind=method, config=cfg,
                                site=SiteOverride(lat, lon, alt, when), field_model=field_model,
                                anomaly=anomaly, axis_map=axis_map,

@@ -304,6 +304,7 @@ def estimate_robust(
     engine = Engine(replace(base_cfg, kind=opt.kind.filter_kind)) if plain else None
     healthy_end: int | None = None  # first failing row of the segment cut by a divergence
     field_model = opt.field_model
+    delay_info: tuple[Any, Any] | None = None
     while k < len(queue):
         s, why = queue[k]
         e = queue[k + 1][0] if k + 1 < len(queue) else n
@@ -368,6 +369,8 @@ def estimate_robust(
                 out = estimate(sub, seg_opt)
                 frame = out.frame
                 field_model = out.summary.get("field_model", field_model)
+                if delay_info is None and "delay_s" in out.summary:
+                    delay_info = (out.summary["delay_s"], out.summary.get("delay_source"))
                 events.extend(out.events)
                 if out.result is not None:
                     state_after = out.result.final_state
@@ -430,6 +433,8 @@ def estimate_robust(
     out_frame = _assemble(pieces, n, t, t_in, rep, seg_id, restart_rows, good,
                           base_cfg.gate if filtered else None)
     summary = _summary(opt, out_frame, rep, notes, events, cleaned, field_model)
+    if delay_info is not None:
+        summary["delay_s"], summary["delay_source"] = delay_info
     return PipelineResult(out_frame, summary, rep, events)
 
 

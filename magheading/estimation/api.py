@@ -38,6 +38,7 @@ __all__ = [
     "EstimateOutput",
     "estimate",
     "estimate_inputs",
+    "align_time",
     "estimate_frame",
     "estimate_summary",
     "OUTPUT_COLUMNS",
@@ -121,6 +122,8 @@ class EstimateOptions:
                 bad.append("--lag (fluxgate lag state) needs a filter")
             if self.config.yaw_rate_bias:
                 bad.append("--yaw-rate-bias (heading-rate bias state) needs a filter")
+            if self.config.mag_delay_s is not None:
+                bad.append("--delay-s (magnetometer delay) needs a filter")
         if self.switching is not None and not (kind.follows_changes or self.event_times_s):
             bad.append("a switching configuration applies only to switching, cusum, glr or "
                        "--event-time")
@@ -332,14 +335,18 @@ def estimate_inputs(record: FlightRecord | None, inputs: FilterInputs,
 
         frame, events = estimate_changes(inputs, kind.value, opt.change_config(),
                                          opt.event_times_s)
+        delay = None
     elif kind.runs_engine:
         cfg = replace(opt.config, kind=kind.filter_kind)
+        inputs, delay = align_time(inputs, cfg)
         result = run_filter(inputs, cfg)
         frame = estimate_frame(inputs, cfg.layout, result.x, result.sigma, result.nis,
                                result.gated, result.warmup)
     elif kind is Method.BATCH:
         frame = _run_batch(inputs, opt.config)
+        delay = None
     else:
+        delay = None
         swing = opt.swing
         if swing is None:
             if record is None or not record.has_truth:
@@ -349,10 +356,37 @@ def estimate_inputs(record: FlightRecord | None, inputs: FilterInputs,
         frame = _run_swing(inputs, opt.config, swing)
     notes = list(inputs.notes) + (list(result.notes[len(inputs.notes):]) if result else [])
     summary = estimate_summary(opt, inputs, frame, notes)
+    if delay is not None:
+        summary["delay_s"] = delay[0]
+        summary["delay_source"] = delay[1]
     if kind.follows_changes or opt.event_times_s:
         summary["changes"] = len(events)
         summary["change_times_s"] = [e.time_s for e in events]
     return EstimateOutput(frame, summary, inputs, result, events)
+
+
+def align_time(inputs: FilterInputs, config: FilterConfig) -> tuple[FilterInputs, Any]:
+    """Magnetometer–attitude delay for a filter run (:mod:`.timing`).
+
+    ``config.mag_delay_s`` set: that delay, applied from the first row (``"given"``).  Unset,
+    for the anchored filter: estimated on the start window and applied from the row after it
+    (``"estimated"``; causal).  The paper's EKF: none.  Returns the inputs to run and
+    ``(delay_s, source)`` (``None`` for the EKF without a given delay).
+    """
+    from .timing import delayed_inputs, scan_delay
+
+    if config.mag_delay_s is not None:
+        return delayed_inputs(inputs, float(config.mag_delay_s), 0), (
+            float(config.mag_delay_s), "given")
+    if config.kind is not FilterKind.ANCHORED or not config.estimate_delay:
+        return inputs, None
+    elapsed = np.cumsum(np.r_[0.0, inputs.dt_s[1:]])
+    w_end = int(np.searchsorted(elapsed, config.start_window_s, side="left"))
+    if w_end >= len(inputs) - 1:
+        return inputs, (0.0, "too short to estimate")
+    est = scan_delay(inputs, config, w_end, config.delay_max_s)
+    return delayed_inputs(inputs, est.delay_s, w_end + 1), (
+        est.delay_s, "estimated" if est.significant else "not significant (0 used)")
 
 
 def estimate_summary(

@@ -42,6 +42,12 @@ class FilterConfig:
     positive sampling interval (``jacobian_attitude_window_s`` of samples).  The start-window
     fit uses at most ``window_fit_max_samples`` samples (decimated at higher rates).
 
+    Magnetometer delay against the attitude (``mag_delay_s``, s; :mod:`.timing`): a number
+    applies it from the first row.  ``None`` with ``estimate_delay=True`` (experimental, off
+    by default: the EKF likelihood over the start window is not yet a smooth function of the
+    delay, see :mod:`.timing`) estimates it on the start window (within ``±delay_max_s``,
+    applied from the row after the window).
+
     Adaptive magnetometer noise (``adaptive_noise``; ``None``: on for the anchored filter, off
     for the paper's EKF, which keeps its fixed R): the per-axis noise variance is estimated
     online from the innovations (variational Bayes, inverse-gamma posterior per axis) with
@@ -80,6 +86,9 @@ class FilterConfig:
     start_window_s: float = 120.0
     init_samples: int = 1
     jacobian_attitude_window_s: float = 40.0
+    mag_delay_s: float | None = None
+    estimate_delay: bool = False
+    delay_max_s: float = 0.2
     adaptive_noise: bool | None = None
     noise_time_constant_s: float = 30.0
     noise_prior_strength: float = 2.0
@@ -104,6 +113,11 @@ class FilterConfig:
                 and self.noise_innovation_cap > 1):
             raise ValueError("FilterConfig: noise_time_constant_s > 0, noise_prior_strength > 0"
                              " and noise_innovation_cap > 1")
+        if not self.delay_max_s > 0:
+            raise ValueError("FilterConfig.delay_max_s must be > 0")
+        if self.mag_delay_s is not None and not abs(self.mag_delay_s) <= 10.0:
+            raise ValueError(f"FilterConfig.mag_delay_s {self.mag_delay_s} s: expected a delay "
+                             "of at most a few seconds (units?)")
         if self.window_fit_max_samples < 10:
             raise ValueError("FilterConfig.window_fit_max_samples must be >= 10")
         if self.init_samples < 1 or self.max_consecutive_gated < 1:

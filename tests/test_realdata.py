@@ -1,0 +1,48 @@
+"""The real-data suite (issue "Real flights", item 7): scoring rules, and the default estimator
+on an undisturbed BROAD trial with one set of defaults (skipped without ../shared/data)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from magheading.analysis.realdata import score_frame, suite_markdown
+
+
+def test_scoring_removes_one_constant_offset_and_skips_steep_rows():
+    n = 200
+    ref = np.linspace(-170.0, 170.0, n)
+    rng = np.random.default_rng(2)
+    err = 0.5 * rng.standard_normal(n)
+    frame = pd.DataFrame({"heading_mag_deg": (ref + 37.0 + err) % 360.0,
+                          "heading_mag_sigma_deg": np.full(n, 0.5)})
+    pitch = np.zeros(n)
+    pitch[:20] = 60.0  # near gimbal lock: not scored
+    sc = score_frame(frame, ref, pitch, np.zeros(n))
+    assert sc["rows"] == n - 20
+    assert sc["offset_deg"] == pytest.approx(37.0, abs=0.2)
+    e = err[20:] - np.mean(err[20:])
+    assert sc["rms_deg"] == pytest.approx(np.sqrt(np.mean(e**2)), rel=0.02)
+    # σ = the error spread: about 95 % inside 2σ
+    assert 0.9 <= sc["inside_2sigma"] <= 0.99
+    with pytest.raises(ValueError, match="45"):
+        score_frame(frame, ref, np.full(n, 80.0), np.zeros(n))
+
+
+@pytest.mark.shared_data
+def test_default_estimator_on_an_undisturbed_trial(shared_data):
+    from magheading.analysis.realdata import run_trial
+
+    path = sorted((shared_data / "broad").glob("07_undisturbed_*"))
+    if not path:
+        pytest.skip("BROAD trial 07 not in ../shared/data")
+    sc = run_trial(path[0], downsample_hz=28.6)
+    assert sc.samples > 5000 and sc.scored_rows > 0.5 * sc.samples
+    # the adaptive noise keeps the MEMS magnetometer's updates (the fixed 10-nT noise gated
+    # 95 % of them, with a mean NIS near 6000)
+    assert sc.gated_share <= 0.20
+    assert sc.mean_nis is not None and 0.3 < sc.mean_nis < 10.0
+    assert np.isfinite(sc.heading_rms_deg) and sc.health_verdict in ("ok", "degraded", "lost")
+    md = suite_markdown({"test": [sc]}, "pytest")
+    assert "| 07 |" in md and "inside 2σ" in md
