@@ -24,6 +24,7 @@ import numpy as np
 from ._jit import jit, jit_parallel, prange
 from .attitude import attitude_step
 from .kalman import MODE_ANCHORED, MODE_EKF, ekf_step_ws, make_workspace
+from .models import jit_kernel
 
 __all__ = [
     "CTR_GATED_RUN",
@@ -151,7 +152,7 @@ def run_steps(
             out_sigma[k, i] = np.sqrt(max(P[i, i], 0.0))
 
 
-@jit
+@jit_kernel
 def policy_step(
     x: np.ndarray,
     P: np.ndarray,
@@ -239,7 +240,7 @@ def policy_step(
     return nis, gated, ll
 
 
-@jit
+@jit_kernel
 def forget_noise(noise_ab: np.ndarray, noise_par: np.ndarray, dt: float) -> None:
     """Forgetting of the noise posterior over ``dt``, towards the prior:
     ``α ← ρα + (1−ρ)α₀``, ``β ← ρβ + (1−ρ)β₀`` with ``ρ = exp(−dt/τ)``."""
@@ -251,7 +252,7 @@ def forget_noise(noise_ab: np.ndarray, noise_par: np.ndarray, dt: float) -> None
         noise_ab[1, i] = rho * noise_ab[1, i] + (1.0 - rho) * noise_par[3]
 
 
-@jit
+@jit_kernel
 def adapt_noise(noise_ab: np.ndarray, noise_par: np.ndarray, ws: np.ndarray, wj: np.ndarray,
                 n: int) -> None:
     """Variational update of the per-axis magnetometer noise from this sample's innovation.
