@@ -403,7 +403,9 @@ def test_kill_live_mid_flight_and_restart_resumes_without_losing_rows(flight, tm
     out: dict = {}
 
     def play() -> None:
-        out["rr"] = replay(flight, ReplaySettings(f"udpout:127.0.0.1:{p_in}", speed=12.0,
+        # slow enough that the replay is still sending when the restarted process (a fresh
+        # interpreter, seconds to start on a loaded machine) listens again
+        out["rr"] = replay(flight, ReplaySettings(f"udpout:127.0.0.1:{p_in}", speed=6.0,
                                                   heartbeat_s=0.2, wait_peer_s=30.0),
                            stop=done.is_set)
 
