@@ -89,10 +89,11 @@ def simulate_command(
     """Simulate a flight record from a scenario and write it."""
     import numpy as np
 
-    from magheading.record import RecordError, write_record
+    from magheading.record import RecordError, table_format, write_record
     from magheading.scenario import ScenarioError, load_scenario, simulate_with_truth
 
     try:
+        table_format(output)  # before the simulation: a wrong suffix fails at once
         scn = load_scenario(scenario)
         record, truth = simulate_with_truth(scn, seed=seed, minutes=minutes)
         if map_out and truth.anomaly_grid is None:
@@ -168,8 +169,12 @@ def convert_command(
 ) -> None:
     """Convert an external log into the canonical flight-record format."""
     from magheading.io import read_log
-    from magheading.record import RecordError, write_record
+    from magheading.record import RecordError, table_format, write_record
 
+    try:
+        table_format(output)
+    except RecordError as exc:
+        _fail(f"-o: {exc}")
     opts: dict[str, Any] = {}
     if fluxgate is not None:
         opts["fluxgate"] = fluxgate
@@ -295,9 +300,13 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
         when = _dt.date.fromisoformat(date) if date else None
     except ValueError:
         _fail(f"--date {date!r} is not YYYY-MM-DD")
+    from .record import RecordError, table_format, write_table
+
     path = Path(output)
-    if path.suffix.lower() not in (".csv", ".parquet", ".pq"):
-        _fail(f"-o {output}: the estimate is written as .csv or .parquet")
+    try:
+        table_format(path)
+    except RecordError as exc:
+        _fail(f"-o: {exc}")
     try:
         record = _read_any_log(log) if checkpoint else _read_raw_log(log)
         anomaly = None
@@ -325,11 +334,7 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
             frame, summary, events = res.frame, res.summary, res.events
     except (ValueError, KeyError, OSError) as exc:
         _fail(str(exc))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix.lower() in (".parquet", ".pq"):
-        frame.to_parquet(path, index=False)
-    else:
-        frame.to_csv(path, index=False, float_format="%.9g")
+    write_table(frame, path, {"source": str(log), "summary": summary}, float_format="%.9g")
     if method.follows_changes or event_times:
         ev_path = events_path(path)
         ev_path.write_text(json.dumps(events_to_json(events, method.value), indent=1),
@@ -356,14 +361,12 @@ def evaluate_command(
     """Heading accuracy and consistency of an estimate against the simulated truth."""
     import json
 
-    import pandas as pd
-
     from .analysis.evaluate import evaluate
-    from .record import read_record
+    from .record import read_frame, read_record
 
     try:
         rec = read_record(truth)
-        frame = pd.read_parquet(est) if est.endswith((".parquet", ".pq")) else pd.read_csv(est)
+        frame, _ = read_frame(est)
         bound = None
         if not no_pcrb:
             from .analysis.bounds import pcrb

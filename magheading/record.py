@@ -14,8 +14,12 @@ Truth columns (simulated files)
     ``true_inclination_deg``, ``true_field_nT``, ``true_a`` … ``true_k``, ``true_P_nT``,
     ``true_Q_nT``, ``true_R_nT``, plus ``true_pitch_deg``, ``true_roll_deg``.
 
-Files: CSV (metadata as one leading ``# magheading-meta: {json}`` line), Parquet (metadata in the
-schema), netCDF (metadata as attributes; needs the ``maps`` extra for an engine).
+Files: the suffix decides the format (:data:`TABLE_SUFFIXES`; anything else is an error).
+CSV is a plain table with the header on its first line (``pandas.read_csv`` and
+``csv.DictReader`` read it unchanged); its metadata goes to the sidecar ``NAME.meta.json``
+beside it.  Files of earlier versions, whose first line is ``# magheading-meta: {json}``, still
+read.  Parquet keeps the metadata in the schema, netCDF in the attributes (and each also gets
+no sidecar).
 """
 
 from __future__ import annotations
@@ -41,6 +45,10 @@ __all__ = [
     "validate_frame",
     "read_record",
     "write_record",
+    "write_table",
+    "table_format",
+    "meta_path",
+    "TABLE_SUFFIXES",
 ]
 
 COEFF_NAMES: tuple[str, ...] = ("a", "b", "c", "d", "e", "f", "g", "h", "k")
@@ -265,34 +273,103 @@ class FlightRecord:
         return a, p
 
 
-def write_record(record: FlightRecord, path: str | Path) -> Path:
-    """Write a record to ``.csv``, ``.parquet`` or ``.nc`` (chosen by suffix)."""
+#: The table formats, by file suffix (aliases ``.pq`` and ``.netcdf`` are accepted too).
+TABLE_SUFFIXES: tuple[str, ...] = (".csv", ".parquet", ".nc")
+_FORMAT_OF_SUFFIX = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet", ".nc": "netcdf",
+                     ".netcdf": "netcdf"}
+
+
+def table_format(path: str | Path) -> str:
+    """The format a table path asks for: ``"csv"``, ``"parquet"`` or ``"netcdf"``.
+
+    Raises
+    ------
+    RecordError
+        For any other suffix, naming the allowed ones.
+    """
     path = Path(path)
-    suffix = path.suffix.lower()
-    meta_json = json.dumps(record.meta, default=str)
+    fmt = _FORMAT_OF_SUFFIX.get(path.suffix.lower())
+    if fmt is None:
+        got = f"'{path.suffix}'" if path.suffix else "no suffix"
+        raise RecordError(f"{path}: unknown table format ({got}); the suffix decides the format: "
+                          f"use {', '.join(TABLE_SUFFIXES)}")
+    return fmt
+
+
+def meta_path(path: str | Path) -> Path:
+    """The metadata sidecar of a CSV table: ``flight.csv`` → ``flight.meta.json``."""
+    path = Path(path)
+    return path.with_name(path.stem + ".meta.json")
+
+
+def _json_safe(obj: Any) -> Any:
+    """``obj`` with NaN/inf floats as ``None`` (strict JSON) and NumPy scalars as Python ones."""
+    if isinstance(obj, Mapping):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def write_table(frame: pd.DataFrame, path: str | Path, meta: Mapping[str, Any] | None = None,
+                *, float_format: str = "%.10g") -> Path:
+    """Write a table to ``.csv``, ``.parquet`` or ``.nc`` (chosen by the suffix).
+
+    Parameters
+    ----------
+    frame : DataFrame
+        The table (its index is not written).
+    path : str or Path
+        Output file; its suffix decides the format (:func:`table_format`).
+    meta : mapping, optional
+        Metadata: the ``NAME.meta.json`` sidecar for CSV (none written when empty), schema
+        metadata for Parquet, attribute ``magheading_meta`` for netCDF.
+    float_format : str
+        CSV number format.
+
+    Returns
+    -------
+    Path
+        The file written.
+    """
+    path = Path(path)
+    fmt = table_format(path)
+    meta = _json_safe(dict(meta or {}))
+    meta_json = json.dumps(meta, default=str)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if suffix == ".csv":
+    if fmt == "csv":
         tmp = path.with_suffix(path.suffix + ".part")
-        with open(tmp, "w", newline="") as fh:
-            fh.write(_META_PREFIX + meta_json + "\n")
-            record.data.to_csv(fh, index=False, float_format="%.10g")
+        frame.to_csv(tmp, index=False, float_format=float_format)
+        side = meta_path(path)
+        if meta:
+            side.write_text(json.dumps(meta, default=str, indent=1, allow_nan=False),
+                            encoding="utf-8")
+        elif side.exists():
+            side.unlink()  # a stale sidecar of an earlier file would describe the wrong table
         tmp.replace(path)
-    elif suffix in (".parquet", ".pq"):
+    elif fmt == "parquet":
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        table = pa.Table.from_pandas(record.data, preserve_index=False)
+        table = pa.Table.from_pandas(frame, preserve_index=False)
         table = table.replace_schema_metadata(
             {**(table.schema.metadata or {}), b"magheading-meta": meta_json.encode()}
         )
         pq.write_table(table, path)
-    elif suffix in (".nc", ".netcdf"):
-        ds = record.data.to_xarray().rename({"index": "sample"})
+    else:
+        ds = frame.reset_index(drop=True).to_xarray().rename({"index": "sample"})
         ds.attrs["magheading_meta"] = meta_json
         ds.to_netcdf(path)
-    else:
-        raise RecordError(f"{path}: unknown output format '{suffix}' (use .csv, .parquet or .nc)")
     return path
+
+
+def write_record(record: FlightRecord, path: str | Path) -> Path:
+    """Write a record to ``.csv`` (+ ``NAME.meta.json``), ``.parquet`` or ``.nc`` (by suffix)."""
+    return write_table(record.data, path, record.meta)
 
 
 def read_frame(path: str | Path) -> tuple[pd.DataFrame, dict[str, Any]]:
@@ -300,30 +377,35 @@ def read_frame(path: str | Path) -> tuple[pd.DataFrame, dict[str, Any]]:
     path = Path(path)
     if not path.exists():
         raise RecordError(f"{path}: no such file")
-    suffix = path.suffix.lower()
+    fmt = _FORMAT_OF_SUFFIX.get(path.suffix.lower())
     meta: dict[str, Any] = {}
     try:
-        if suffix == ".csv":
+        if fmt == "csv":
             with open(path) as fh:
                 first = fh.readline()
-            if first.startswith(_META_PREFIX):
+            if first.startswith(_META_PREFIX):  # files of earlier versions
                 meta = json.loads(first[len(_META_PREFIX) :])
-            df = pd.read_csv(path, comment=None, skiprows=1 if meta else 0)
-        elif suffix in (".parquet", ".pq"):
+                df = pd.read_csv(path, comment=None, skiprows=1)
+            else:
+                side = meta_path(path)
+                if side.exists():
+                    meta = json.loads(side.read_text(encoding="utf-8"))
+                df = pd.read_csv(path, comment=None)
+        elif fmt == "parquet":
             import pyarrow.parquet as pq
 
             table = pq.read_table(path)
             raw = (table.schema.metadata or {}).get(b"magheading-meta")
             meta = json.loads(raw) if raw else {}
             df = table.to_pandas()
-        elif suffix in (".nc", ".netcdf"):
+        elif fmt == "netcdf":
             import xarray as xr
 
             with xr.open_dataset(path) as ds:
                 meta = json.loads(ds.attrs.get("magheading_meta", "{}"))
                 df = ds.to_dataframe().reset_index(drop=True)
         else:
-            raise RecordError(f"{path}: unknown format '{suffix}' (use .csv, .parquet or .nc)")
+            table_format(path)  # raises, naming the allowed suffixes
     except RecordError:
         raise
     except (json.JSONDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError, OSError) as exc:
