@@ -28,26 +28,145 @@ def _fail(message: str, code: int = 2) -> NoReturn:
     raise typer.Exit(code)
 
 
+def _version_callback(value: bool) -> None:
+    if value:
+        from magheading import __version__
+
+        typer.echo(f"magheading {__version__}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _main(
+    version: bool = typer.Option(False, "--version", callback=_version_callback, is_eager=True,
+                                 help="Print the version and exit."),
+) -> None:
+    """Magnetic heading with in-flight identification of the carrier's own field."""
+
+
+#: The one spelling of a date on the command line (a decimal year is accepted too).
+DATE_HELP = "Date YYYY-MM-DD (or a decimal year such as 2026.37)"
+
+
+def _parse_date(text: str, option: str = "--date") -> Any:  # datetime.date
+    """A command-line date: ISO ``YYYY-MM-DD`` (a full ISO timestamp or a decimal year such as
+    ``2026.37`` is accepted too); exits with an error naming ``option`` otherwise."""
+    import datetime as _dt
+
+    s = text.strip()
+    try:
+        return _dt.datetime.fromisoformat(s.replace("Z", "+00:00")).date()
+    except ValueError:
+        pass
+    try:
+        year = float(s)
+    except ValueError:
+        _fail(f"{option} {text!r} is not a date: use YYYY-MM-DD (or a decimal year, 2026.37)")
+    if not 1900.0 <= year < 2200.0:
+        _fail(f"{option} {text!r}: a decimal year between 1900 and 2200 was expected")
+    start = _dt.date(int(year), 1, 1)
+    days = (_dt.date(int(year) + 1, 1, 1) - start).days
+    return start + _dt.timedelta(days=int((year - int(year)) * days))
+
+
+def _choice(value: str, enum_type: Any, option: str) -> Any:
+    """``enum_type`` member for ``value`` in any letter case, or an error listing the choices."""
+    try:
+        return enum_type(value.strip().lower())
+    except ValueError:
+        _fail(f"{option} {value!r}: choose one of {', '.join(m.value for m in enum_type)} "
+              "(any case)")
+
+
+def _missing_site(data: Any, meta: Any, lat: Any, lon: Any, date: Any) -> list[str]:
+    """The site inputs (position, date) neither the log nor the options give, as option hints."""
+    import numpy as np
+
+    def has(col: str) -> bool:
+        return col in data.columns and bool(np.isfinite(
+            np.asarray(data[col], dtype=float)).any())
+
+    missing = []
+    if lat is None and not has("lat_deg"):
+        missing.append("--lat DEG")
+    if lon is None and not has("lon_deg"):
+        missing.append("--lon DEG")
+    dated = ("time_utc" in data.columns and data["time_utc"].notna().any()) or any(
+        meta.get(k) for k in ("start_utc", "date"))
+    if date is None and not dated:
+        missing.append("--date YYYY-MM-DD")
+    return missing
+
+
+def _require_site(record: Any, lat: Any, lon: Any, date: Any, source: str) -> None:
+    """Exit with one message naming every site input the log lacks and no option gives."""
+    data = record.data if hasattr(record, "data") else record
+    meta = record.meta if hasattr(record, "meta") else record.attrs.get("magheading_meta", {})
+    missing = _missing_site(data, meta, lat, lon, date)
+    if missing:
+        what = [w for w, keys in (("position", ("--lat", "--lon")), ("date", ("--date",)))
+                if any(m.split()[0] in keys for m in missing)]
+        _fail(f"{source}: the log has no {' and no '.join(what)}: pass {' '.join(missing)}"
+              " (and --alt M, metres above the ellipsoid, when it has no alt_m)")
+
+
 # Commands are added below, one block per area (field, maps, simulate, estimate, ...).
 
 
 # ---------------------------------------------------------------- field (main geomagnetic field)
 @app.command("field", context_settings={"ignore_unknown_options": True})
 def field_command(
-    lat_deg: float = typer.Argument(..., help="Geodetic latitude, degrees (-90 … 90)."),
-    lon_deg: float = typer.Argument(..., help="Longitude, degrees east (negative west)."),
-    alt_km: float = typer.Argument(..., help="Height above the WGS84 ellipsoid, KILOMETRES."),
-    decimal_year: float = typer.Argument(..., help="Date as a decimal year, e.g. 2026.25."),
-    model: str = typer.Option("auto", "--model", help="wmm2025 | wmmhr2025 | igrf14 | auto."),
+    legacy: list[str] = typer.Argument(  # noqa: B008
+        None, metavar="[LAT LON ALT_KM YEAR]",
+        help="Deprecated positional form (height in KILOMETRES, decimal year); use the options."),
+    lat: float = typer.Option(None, "--lat", help="Geodetic latitude, degrees (-90 … 90)."),
+    lon: float = typer.Option(None, "--lon", help="Longitude, degrees east (negative west)."),
+    alt: float = typer.Option(None, "--alt", "--alt-m",
+                              help="Height above the WGS84 ellipsoid, metres (default 0)."),
+    date: str = typer.Option(None, "--date", help=DATE_HELP + "."),
+    model: str = typer.Option("auto", "--model", help="wmm2025 | wmmhr2025 | igrf14 | auto (any case)."),
     as_json: bool = typer.Option(False, "--json", help="Print the elements as JSON."),
 ) -> None:
-    """Main-field elements X, Y, Z, F, H (nT), D, I (deg) at one point and date."""
+    """Main-field elements X, Y, Z, F, H (nT), D, I (deg) at one point and date.
+
+    ``magheading field --lat 45 --lon 7 --alt 1500 --date 2026-05-15``; the old positional form
+    ``field LAT LON ALT_KM YEAR`` (kilometres, decimal year) still works with a deprecation note.
+    """
     import json
 
-    from magheading.field.main import FieldModel, FieldModelError, main_field, model_validity
+    from magheading.field.main import (
+        FieldModel,
+        FieldModelError,
+        decimal_year,
+        main_field,
+        model_validity,
+    )
 
+    if legacy:
+        if len(legacy) != 4 or any(v is not None for v in (lat, lon, alt, date)):
+            _fail("field: give --lat --lon --alt (m) --date, or the deprecated four positionals "
+                  "LAT LON ALT_KM YEAR, not a mix")
+        try:
+            lat, lon, alt_km, year = (float(v) for v in legacy)
+        except ValueError:
+            _fail(f"field: positionals LAT LON ALT_KM YEAR must be numbers, got {' '.join(legacy)}")
+        typer.echo("note: `field LAT LON ALT_KM YEAR` is deprecated (height in km); use "
+                   f"`field --lat {lat:g} --lon {lon:g} --alt {alt_km * 1000.0:g} "
+                   f"--date {year:g}` (height in metres)", err=True)
+        alt = alt_km * 1000.0
+    else:
+        missing = [o for o, v in (("--lat DEG", lat), ("--lon DEG", lon),
+                                  ("--date YYYY-MM-DD", date)) if v is None]
+        if missing:
+            _fail(f"field: missing {', '.join(missing)}")
+        year = float(decimal_year(_parse_date(date)))
+        try:
+            year = float(date)  # a decimal year is used as given (no rounding to a day)
+        except ValueError:
+            pass
+    alt_m = 0.0 if alt is None else float(alt)
     try:
-        elements = main_field(lat_deg, lon_deg, alt_km * 1000.0, decimal_year, model).as_dict_deg()
+        elements = main_field(lat, lon, alt_m, year, model).as_dict_deg()
     except FieldModelError as exc:
         _fail(str(exc))
         return
@@ -58,10 +177,10 @@ def field_command(
     used = model.lower()
     if used == FieldModel.AUTO.value:
         lo, hi = model_validity(FieldModel.WMM2025)
-        used = "wmm2025" if lo <= decimal_year < hi else "igrf14"
+        used = "wmm2025" if lo <= year < hi else "igrf14"
     typer.echo(
-        f"model {used}  lat {lat_deg:g}°  lon {lon_deg:g}°  "
-        f"h {alt_km:g} km  {decimal_year:g}"
+        f"model {used}  lat {lat:g}°  lon {lon:g}°  "
+        f"h {alt_m:g} m  {year:.4f}"
     )
     for key, value in elements.items():
         name, unit = key.split("_")[0], units.get(key, "nT")
@@ -242,10 +361,10 @@ def estimate_command(
     output: str = typer.Option(..., "-o", "--output", help="Output estimate file (.csv or .parquet)."),
     filter_kind: str = typer.Option("anchored", "--filter", help="anchored (default) | ekf | switching | cusum | glr | swing | batch (case-insensitive)."),
     event_time: list[float] = typer.Option(None, "--event-time", help="Known carrier-field change time, s (repeatable): covariance restoration there; writes EST.events.json."),  # noqa: B008
-    date: str = typer.Option(None, "--date", help="Date YYYY-MM-DD when the log has none."),
+    date: str = typer.Option(None, "--date", help=DATE_HELP + ", when the log has none."),
     lat: float = typer.Option(None, "--lat", help="Latitude, deg, when the log has none."),
     lon: float = typer.Option(None, "--lon", help="Longitude, deg, when the log has none."),
-    alt: float = typer.Option(None, "--alt", help="Height above the ellipsoid, m, when the log has none."),
+    alt: float = typer.Option(None, "--alt", "--alt-m", help="Height above the ellipsoid, m, when the log has none."),
     field_model: str = typer.Option("auto", "--field-model", help="wmm2025 | igrf14 | auto."),
     anomaly_map: str = typer.Option(None, "--anomaly-map", help="Crustal anomaly grid file (netCDF/GeoTIFF/.mat)."),
     axis_map: str = typer.Option(None, "--axis-map", help="Sensor-to-body axis map, e.g. 'x,-y,-z'."),
@@ -276,7 +395,6 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                   delay_s=None) -> None:
     """The body of ``estimate`` (and of its alias ``estimate-switching``)."""
-    import datetime as _dt
     import json
     from dataclasses import replace
     from pathlib import Path
@@ -296,10 +414,7 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
         what = f"--filter {method.value}" + (" with --event-time" if event_times else "")
         _fail(f"--checkpoint applies only to --filter anchored or ekf without --event-time, "
               f"not {what}")
-    try:
-        when = _dt.date.fromisoformat(date) if date else None
-    except ValueError:
-        _fail(f"--date {date!r} is not YYYY-MM-DD")
+    when = _parse_date(date) if date else None
     from .record import RecordError, table_format, write_table
 
     path = Path(output)
@@ -309,6 +424,7 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
         _fail(f"-o: {exc}")
     try:
         record = _read_any_log(log) if checkpoint else _read_raw_log(log)
+        _require_site(record, lat, lon, when, log)
         anomaly = None
         if anomaly_map:
             from .field.anomaly import read_grid
@@ -386,13 +502,12 @@ def evaluate_command(
 @app.command("observability")
 def observability_command(
     log: str = typer.Argument(..., help="Flight log."),
-    date: str = typer.Option(None, "--date", help="Date YYYY-MM-DD when the log has none."),
-    lat: float = typer.Option(None, "--lat"),
-    lon: float = typer.Option(None, "--lon"),
-    alt: float = typer.Option(None, "--alt"),
+    date: str = typer.Option(None, "--date", help=DATE_HELP + ", when the log has none."),
+    lat: float = typer.Option(None, "--lat", help="Latitude, deg, when the log has none."),
+    lon: float = typer.Option(None, "--lon", help="Longitude, deg, when the log has none."),
+    alt: float = typer.Option(None, "--alt", "--alt-m", help="Height above the ellipsoid, m."),
 ) -> None:
     """Information-matrix spectrum of a flight and its unobservable combinations."""
-    import datetime as _dt
 
     import numpy as np
 
@@ -404,7 +519,9 @@ def observability_command(
 
     try:
         record = _read_any_log(log)
-        site = SiteOverride(lat, lon, alt, _dt.date.fromisoformat(date) if date else None)
+        when = _parse_date(date) if date else None
+        _require_site(record, lat, lon, when, log)
+        site = SiteOverride(lat, lon, alt, when)
         out = estimate(record, EstimateOptions(site=site))
         inp = out.inputs
         cfg = FilterConfig()
@@ -460,8 +577,8 @@ def montecarlo_command(
         return
     engine = Engine.DASK if (workers is not None or scheduler is not None) else Engine.LOCAL
     try:
-        spec = CampaignSpec(scenario, runs=runs, seed=seed, filter=filter_kind,
-                            minutes=minutes, store_every_s=store_every_s, truth=truth)
+        spec = CampaignSpec(scenario, runs=runs, seed=seed, filter=filter_kind.lower(),
+                            minutes=minutes, store_every_s=store_every_s, truth=truth.lower())
         with Progress("[progress.description]{task.description}", BarColumn(),
                       MofNCompleteColumn(), TimeRemainingColumn()) as bar:
             task = bar.add_task(f"{scenario} ({engine.value})", total=runs)
@@ -559,11 +676,15 @@ def estimate_switching_command(
     event_time: list[float] = typer.Option(  # noqa: B008
         None, "--event-time", help="Known change time, s (repeatable; a release signal)."
     ),
+    date: str = typer.Option(None, "--date", help=DATE_HELP + ", when the log has none."),
+    lat: float = typer.Option(None, "--lat", help="Latitude, deg, when the log has none."),
+    lon: float = typer.Option(None, "--lon", help="Longitude, deg, when the log has none."),
+    alt: float = typer.Option(None, "--alt", "--alt-m", help="Height above the ellipsoid, m."),
 ) -> None:
     """Alias of ``estimate --filter switching`` (writes EST.events.json); kept for old scripts."""
     typer.echo(f"note: estimate-switching is `magheading estimate --filter {filter_name}`",
                err=True)
-    _run_estimate(log, output, filter_name, tuple(event_time or ()), None, None, None, None,
+    _run_estimate(log, output, filter_name, tuple(event_time or ()), date, lat, lon, alt,
                   "auto", None, None, None, False, False, False, False, 10.0, 0.05, None)
 
 
@@ -605,10 +726,10 @@ def advise_command(
                    "level-cruise) or plan TOML paths. Default: all bundled plans."),
     target_deg: float = typer.Option(0.1, "--target-deg", help="Heading-bound target, deg."),
     rate_hz: float = typer.Option(10.0, "--rate-hz", help="Measurement rate, Hz."),
-    lat_deg: float = typer.Option(None, "--lat-deg", help="Site latitude, deg."),
-    lon_deg: float = typer.Option(None, "--lon-deg", help="Site longitude, deg."),
-    alt_m: float = typer.Option(None, "--alt-m", help="Height above the ellipsoid, m."),
-    date: str = typer.Option(None, "--date", help="Take-off UTC, ISO 8601 (e.g. 2026-05-15T07:30)."),
+    lat_deg: float = typer.Option(None, "--lat", "--lat-deg", help="Site latitude, deg."),
+    lon_deg: float = typer.Option(None, "--lon", "--lon-deg", help="Site longitude, deg."),
+    alt_m: float = typer.Option(None, "--alt", "--alt-m", help="Height above the ellipsoid, m."),
+    date: str = typer.Option(None, "--date", help="Take-off: YYYY-MM-DD, an ISO 8601 UTC time (2026-05-15T07:30) or a decimal year."),
     field_model: str = typer.Option("auto", "--field-model", help="wmm2025 | igrf14 | auto."),
     heading_sigma_deg: float = typer.Option(20.0, "--heading-sigma-deg",
                                             help="Prior σ of the heading, deg."),
@@ -636,8 +757,7 @@ def advise_command(
         try:
             start = dt.datetime.fromisoformat(date.replace("Z", "+00:00"))
         except ValueError:
-            _fail(f"--date: not an ISO 8601 date-time: {date!r}")
-            return
+            start = dt.datetime.combine(_parse_date(date), dt.time())
         start = start.replace(tzinfo=dt.UTC) if start.tzinfo is None else start.astimezone(dt.UTC)
     try:
         fcfg = FilterConfig(heading_sigma0_deg=heading_sigma_deg, induced_sigma0=induced_sigma,
@@ -686,10 +806,10 @@ def calibrate_command(
     export: str = typer.Option(..., "--export", help="ardupilot | px4 | json."),
     output: str = typer.Option(..., "-o", "--output", help="File to write."),
     method: str = typer.Option("smoother", "--method", help="smoother (RTS) | batch."),
-    date: str = typer.Option(None, "--date", help="Date YYYY-MM-DD when the log has none."),
+    date: str = typer.Option(None, "--date", help=DATE_HELP + ", when the log has none."),
     lat: float = typer.Option(None, "--lat", help="Latitude, deg, when the log has none."),
     lon: float = typer.Option(None, "--lon", help="Longitude, deg, when the log has none."),
-    alt: float = typer.Option(None, "--alt", help="Height above the ellipsoid, m."),
+    alt: float = typer.Option(None, "--alt", "--alt-m", help="Height above the ellipsoid, m."),
     axis_map: str = typer.Option(None, "--axis-map", help="Sensor-to-body axis map."),
     column_map: str = typer.Option(None, "--column-map", help="TOML column map for a CSV."),
     compass_index: int = typer.Option(1, "--compass-index", help="ArduPilot compass 1-3."),
@@ -698,7 +818,6 @@ def calibrate_command(
     force: bool = typer.Option(False, "--force", help="Export even when the flight is not informative enough."),
 ) -> None:
     """Compass calibration (A, p) from a flight, exported for ArduPilot, PX4 or as JSON."""
-    import datetime as _dt
 
     from magheading.calibrate import (
         CalibrationMethod,
@@ -712,23 +831,12 @@ def calibrate_command(
     from magheading.io import read_log
     from magheading.record import RecordError
 
-    try:
-        fmt = ExportFormat(export)
-    except ValueError:
-        _fail(f"--export {export!r}: choose one of {[f.value for f in ExportFormat]}")
-        return
-    try:
-        meth = CalibrationMethod(method)
-    except ValueError:
-        _fail(f"--method {method!r}: choose one of {[m.value for m in CalibrationMethod]}")
-        return
-    try:
-        when = _dt.date.fromisoformat(date) if date else None
-    except ValueError:
-        _fail(f"--date {date!r} is not YYYY-MM-DD")
-        return
+    fmt = _choice(export, ExportFormat, "--export")
+    meth = _choice(method, CalibrationMethod, "--method")
+    when = _parse_date(date) if date else None
     try:
         record = read_log(log, column_map=column_map)
+        _require_site(record, lat, lon, when, log)
         opts = CalibrationOptions(method=meth, site=SiteOverride(lat, lon, alt, when),
                                   axis_map=axis_map, min_information=min_information,
                                   refuse=not force)

@@ -261,7 +261,8 @@ def test_cli_field_json_reproduces_official_point():
     import json
 
     # WMM2025 official test value: 2025.0, 66 km, 14°N, 143°E
-    res = _invoke(["14", "143", "66", "2025.0", "--model", "wmm2025", "--json"])
+    res = _invoke(["--lat", "14", "--lon", "143", "--alt", "66000", "--date", "2025.0",
+                   "--model", "wmm2025", "--json"])
     assert res.exit_code == 0, res.output
     got = json.loads(res.output)
     want = {"X_nT": 35003.441364, "Y_nT": -116.624818, "Z_nT": 7966.315182,
@@ -272,9 +273,12 @@ def test_cli_field_json_reproduces_official_point():
 
 
 def test_cli_field_table_negative_longitude_and_errors():
-    res = _invoke(["89", "-121", "28", "2025.0"])  # negative numbers are positional values
+    res = _invoke(["--lat", "89", "--lon", "-121", "--alt", "28000", "--date", "2025.0"])
     assert res.exit_code == 0, res.output
     assert "wmm2025" in res.output and "-99.77" in res.output and "deg" in res.output
+    # the deprecated positional form (km, decimal year) still works, with a note
+    legacy = _invoke(["89", "-121", "28", "2025.0"])  # negative numbers are positional values
+    assert legacy.exit_code == 0 and "-99.77" in legacy.output and "deprecated" in legacy.output
     bad = _invoke(["91", "0", "0", "2026"])
     assert bad.exit_code == 2 and "lat_deg" in bad.output
     old = _invoke(["0", "0", "0", "2020", "--model", "wmm2025"])
