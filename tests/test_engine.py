@@ -125,14 +125,14 @@ def test_switching_nominal_channel_is_the_plain_filter(flight):
 
 
 def test_monte_carlo_run_is_the_plain_filter():
-    from magheading.analysis.montecarlo import CampaignSpec, campaign_simulator, run_one
+    from magheading.analysis.montecarlo import CampaignSpec, run_one, simulate_run
 
     spec = CampaignSpec("seed-paper", runs=2, minutes=3.0, store_every_s=0.0,
                         config=FilterConfig(start_window_s=90.0))
     ds = run_one(spec, 1)
     from magheading.analysis.montecarlo import run_seed
 
-    rec, _ = campaign_simulator(spec).simulate_with_truth(run_seed(spec.master_seed(), 1))
+    rec, _ = simulate_run(spec, run_seed(spec.master_seed(), 1))
     ref = run_filter(prepare_inputs(rec), spec.filter_config())
     est = ds["estimate"].sel(state="heading_mag").to_numpy()
     sig = ds["sigma"].sel(state="heading_mag").to_numpy()

@@ -66,14 +66,10 @@ def test_dataset_contract(local, spec):
     assert (ds["sigma"].values > 0).all()
     # runs differ (different seeds), seeds are the spawned children
     assert ds["run_seed"].values.tolist() == [mc.run_seed(7, i) for i in range(3)]
-    # (seed-paper's truth is the same for every run over the campaign's one map; the sensor
-    # noise differs, so the estimates do)
     assert not np.array_equal(ds["estimate"][0].values, ds["estimate"][1].values)
-    # truth heading matches the simulated record of that run (over the campaign's one map,
-    # drawn from the master seed)
-    from magheading.scenario import Simulator
-
-    rec = Simulator("seed-paper", minutes=MINUTES, anomaly_seed=7).simulate(mc.run_seed(7, 1))
+    # truth heading matches the simulated record of that run (Monte Carlo over the truth: the
+    # run's own varied scenario, map and sensors)
+    rec, _ = mc.simulate_run(spec, mc.run_seed(7, 1))
     t_deg = rec.column("true_heading_mag_deg")[:: 10]
     got = np.degrees(ds["truth"].sel(run=1, state="heading_mag").values) % 360
     assert np.allclose(got, t_deg % 360, atol=1e-9)
@@ -97,21 +93,43 @@ def test_same_seed_same_result_and_independent_of_run_count(local, spec):
     _same(ds.isel(run=1), one, names=("truth", "error", "sigma", "nis", "P_final"))
 
 
-def test_anomaly_map_fixed_by_default_or_redrawn_per_run(spec):
+def test_three_runs_redraw_the_truth(local):
+    """Issue 12 acceptance: a 3-run campaign shows different true coefficients per run."""
+    ds, _, _ = local
+    assert ds.attrs["truth"] == "redraw"
+    coef = ds["truth"].isel(time=0).sel(state=["a", "b", "c", "g", "P", "Q", "R"]).values
+    for i in range(3):
+        for j in range(i + 1, 3):
+            assert np.all(coef[i] != coef[j]), (i, j)
+    # initial headings, magnetometer delays and the anomaly maps differ as well
+    assert len(set(np.round(ds["initial_heading_deg"].values, 6))) == 3
+    assert len(set(ds["mag_delay_s"].values)) == 3
+    a = ds["anomaly_total_nT"]  # run 0's track
+    assert np.isfinite(a).all()
+
+
+def test_noise_only_keeps_the_truth_and_the_map(spec):
     from magheading.scenario import simulate
 
-    fixed = [mc.run_one(spec, i) for i in (0, 1)]
+    quiet = mc.CampaignSpec("seed-paper", runs=3, minutes=MINUTES, filter="ekf", seed=7,
+                            truth="noise-only")
+    fixed = [mc.run_one(quiet, i) for i in (0, 1)]
     # one map per campaign: the anomaly along the (seed-independent) track is the same
     assert np.array_equal(fixed[0]["anomaly_total_nT"].values, fixed[1]["anomaly_total_nT"].values)
+    c0 = fixed[0]["truth"].isel(time=0).sel(state=["a", "P"]).values
+    c1 = fixed[1]["truth"].isel(time=0).sel(state=["a", "P"]).values
+    np.testing.assert_allclose(c0, c1, rtol=1e-6)  # the scenario's carrier (+ fixed sensor errors)
     redraw = mc.CampaignSpec("seed-paper", runs=3, minutes=MINUTES, filter="ekf", seed=7,
-                             redraw_anomaly=True)
+                             truth="noise-only", redraw_anomaly=True)
     r1 = mc.run_one(redraw, 1)
     assert not np.array_equal(r1["anomaly_total_nT"].values, fixed[1]["anomaly_total_nT"].values)
     # per-run maps reproduce a plain simulation of the run seed
     rec = simulate("seed-paper", seed=mc.run_seed(7, 1), minutes=MINUTES)
     got = np.degrees(r1["truth"].sel(state="heading_mag").values) % 360
     assert np.allclose(got, rec.column("true_heading_mag_deg")[::10] % 360, atol=1e-9)
-    assert redraw.identity() != spec.identity()
+    assert len({redraw.identity()["truth"], spec.identity()["truth"]}) == 2
+    with pytest.raises(ValueError, match="truth"):
+        mc.CampaignSpec("seed-paper", runs=1, truth="everything")
 
 
 def test_resume_after_interruption(local, spec, tmp_path, monkeypatch):
@@ -173,20 +191,19 @@ def test_load_results_errors(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("filter_kind", [
-    pytest.param("anchored", marks=pytest.mark.xfail(
-        reason="measured NEES 0.40 on the campaign's default map: conservative (random walks of "
-               "T, I, heading sized for stronger anomalies); RMSE 0.029° vs σ 0.046°")),
-    pytest.param("ekf", marks=pytest.mark.xfail(
-        reason="the paper's EKF is overconfident from a bad start (SPEC §3): NEES ≫ 1")),
-])
-def test_nees_after_convergence_in_band_100_runs(filter_kind, tmp_path):
-    """Issue 5 acceptance: the time-averaged heading NEES over 100 runs of seed-paper after
-    convergence lies inside the (conservative) χ²(100)/100 band."""
+@pytest.mark.parametrize("filter_kind", ["anchored", "ekf"])
+def test_nees_after_convergence_100_runs_over_the_truth(filter_kind, tmp_path):
+    """Issues 5 and 12.4: over 100 runs of seed-paper (Monte Carlo over the truth) the default
+    filter's time-averaged heading NEES after convergence lies inside the (conservative)
+    χ²(100)/100 band; the paper's plain EKF falls outside it (overconfident from bad starts)."""
     from magheading.analysis import consistency as C
 
     spec = mc.CampaignSpec("seed-paper", runs=100, filter=filter_kind, store_every_s=5.0)
     ds = mc.run_campaign(spec, tmp_path / "c.nc", engine="dask", workers=2)
     s = C.window_summary(ds)
     lo, hi = s["nees_band"]
-    assert lo <= s["states"]["heading_mag"]["nees"] <= hi, s["states"]["heading_mag"]
+    nees = s["states"]["heading_mag"]["nees"]
+    if filter_kind == "anchored":
+        assert lo <= nees <= hi, s["states"]["heading_mag"]
+    else:
+        assert not lo <= nees <= hi, s["states"]["heading_mag"]

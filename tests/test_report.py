@@ -116,3 +116,19 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
                    capture_output=True, timeout=90, cwd=tmp_path)
     assert shot.exists() and shot.stat().st_size > 10_000
     shutil.rmtree(tmp_path / "profile", ignore_errors=True)
+
+
+def test_report_warns_when_the_pooled_rmse_beats_the_pooled_bound(campaign, tmp_path):
+    """Issue 12.3: a campaign whose pooled RMSE is below 0.85 × its pooled PCRB is flagged."""
+    from magheading.analysis.montecarlo import load_results
+    from magheading.analysis.report import render_report
+
+    ds = load_results(campaign)
+    err = ds["error"].sel(state="heading_mag")
+    rms = float(np.sqrt((err.sel(time=err["time"] >= 60.0) ** 2).mean()))
+    # a bound twice the pooled error: the report must say the simulator and the bound disagree
+    ds["pcrb"] = ds["sigma"] * 0.0 + 2.0 * rms
+    text = render_report(ds, after_s=60.0)
+    assert "id='pcrb-warning'" in text and "cannot beat" in text
+    ds["pcrb"] = ds["sigma"] * 0.0 + 0.5 * rms
+    assert "id='pcrb-warning'" not in render_report(ds, after_s=60.0)

@@ -20,6 +20,13 @@ Time averages
     honest band is not χ²(N·M)/(N·M).  Because an average of positively correlated terms has a
     variance no larger than the largest single term's, the band of one time (``χ²(N)/N``) is used
     — conservative (wide) but valid; :func:`window_summary` reports it.
+PCRB check
+    With a stored ``pcrb`` (per run, along each run's truth) the RMSE pooled over runs and the
+    window is compared with the pooled bound (both root mean squares over runs and time,
+    :func:`pcrb_check`).  An estimator cannot beat a bound: a pooled ratio below
+    :data:`~magheading.analysis.bounds.PCRB_WARNING_RATIO` (0.85) means the simulator and the
+    bound disagree, and is reported as a warning.  One flight alone says little (its error can
+    be one slowly varying draw), hence the pooling.
 Whiteness
     The campaign keeps no innovation vectors, so whiteness is tested on the NIS sequence of each
     run after the start window: for independent innovations the NIS values are independent and
@@ -47,6 +54,8 @@ __all__ = [
     "bias",
     "whiteness",
     "window_summary",
+    "pcrb_check",
+    "pooled_pcrb",
     "convergence_time_s",
     "TWO_SIGMA_SHARE",
 ]
@@ -178,6 +187,49 @@ def convergence_time_s(ds: xr.Dataset) -> float:
     return float(t[0] + 0.1 * (t[-1] - t[0]))
 
 
+def pooled_pcrb(ds: xr.Dataset) -> xr.DataArray:
+    """The bound pooled over runs, ``√(mean over runs of PCRB²)`` (time, state).
+
+    Accepts the per-run bound (run, time, state) and the older run-0 bound (time, state).
+    """
+    _check(ds, "pcrb")
+    b = ds["pcrb"]
+    if "run" in b.dims:
+        return cast(xr.DataArray, np.sqrt((b**2).mean("run")))
+    return b
+
+
+def pcrb_check(ds: xr.Dataset, after_s: float | None = None,
+               states: tuple[str, ...] = ("heading_mag",)) -> dict[str, Any]:
+    """Pooled RMSE against the pooled PCRB over the window ``time ≥ after_s``.
+
+    Returns
+    -------
+    dict
+        Per state: ``rmse``, ``pcrb``, ``ratio`` (pooled RMSE / pooled PCRB) and ``warning``
+        (a sentence when the ratio is below ``PCRB_WARNING_RATIO``, else ``""``); plus
+        ``after_s`` and ``threshold``.
+    """
+    from .bounds import PCRB_WARNING_RATIO, pooled_ratio
+
+    _check(ds, "pcrb", "error")
+    t0 = convergence_time_s(ds) if after_s is None else float(after_s)
+    w = ds.sel(time=ds["time"] >= t0)
+    out: dict[str, Any] = {"after_s": t0, "threshold": PCRB_WARNING_RATIO}
+    for st in states:
+        e = w["error"].sel(state=st).values
+        b = w["pcrb"].sel(state=st)
+        bv = b.values if "run" in b.dims else np.broadcast_to(b.values, e.shape)
+        rmse_v, pc, ratio = pooled_ratio(e, bv)
+        warn = ""
+        if np.isfinite(ratio) and ratio < PCRB_WARNING_RATIO:
+            warn = (f"{st}: pooled RMSE {rmse_v:.3g} is {ratio:.2f} × the pooled PCRB "
+                    f"{pc:.3g} (< {PCRB_WARNING_RATIO}): an estimator cannot beat its bound, so "
+                    "the simulator and the bound disagree")
+        out[str(st)] = {"rmse": rmse_v, "pcrb": pc, "ratio": ratio, "warning": warn}
+    return out
+
+
 def window_summary(ds: xr.Dataset, after_s: float | None = None,
                    probability: float = 0.95) -> dict[str, Any]:
     """Per-state statistics over the window ``time ≥ after_s`` (default
@@ -187,7 +239,8 @@ def window_summary(ds: xr.Dataset, after_s: float | None = None,
     -------
     dict
         ``after_s``, ``runs``, ``nees_band`` (χ²(N)/N, conservative, see module docstring),
-        ``nis`` (window mean and band), ``final_nees`` and ``states``: a dict per state with
+        ``nis`` (window mean and band), ``final_nees``, ``pcrb_check`` (with a stored
+        ``pcrb``, :func:`pcrb_check`) and ``states``: a dict per state with
         ``rmse``, ``bias``, ``mean_sigma``, ``nees``, ``nees_inside_band`` and
         ``share_inside_2sigma``.
     """
@@ -223,6 +276,8 @@ def window_summary(ds: xr.Dataset, after_s: float | None = None,
     }
     if "final_error" in ds and "P_final" in ds:
         out["final_nees"] = final_nees(ds, probability)
+    if "pcrb" in ds:
+        out["pcrb_check"] = pcrb_check(ds, t0)
     if "nis_autocorr" in ds:
         wh = whiteness(ds, probability)
         out["whiteness"] = {int(lag): (float(wh["autocorr"].sel(lag=lag)), float(wh["hi"].sel(

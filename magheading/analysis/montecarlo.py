@@ -8,14 +8,24 @@ simulation seed of the run is drawn from that child (:func:`run_seed`).  A run t
 only on ``(s, i)`` — not on the number of runs, the engine, the worker it ran on or the runs
 already finished — so identical seeds give identical results on every engine.
 
-The crustal anomaly map is, by default, one map per campaign: it is drawn once from the master
-seed (the ``anomaly`` stream of ``SeedSequence(s)``, i.e. the map :func:`~magheading.scenario.simulate`
-draws for seed ``s``) and every run flies over it; the runs differ in everything else (sensor
-noise, INS errors, random carrier draws, disturbances).  ``CampaignSpec(redraw_anomaly=True)``
-draws a new map per run from the run's own seed instead (a campaign over terrains, ~1 s more per
-run for a 30 min flight).  Each process prepares the scenario once
-(:class:`magheading.scenario.Simulator`: trajectory, main field along it, the fixed map and its
-samples) and then only draws the random parts per run.
+Truth
+-----
+By default (``CampaignSpec(truth="redraw")``) a campaign is a **Monte Carlo over the truth**:
+every run redraws what a real fleet of flights would vary — the carrier coefficients from a
+prior, the initial heading uniformly, the flight plan's speed, banks, amplitudes, durations and
+start position (:class:`magheading.scenario.TruthVariation`, drawn from the run seed's
+``trajectory`` stream by :func:`magheading.scenario.vary_scenario`; every run keeps the
+scenario's duration), a new anomaly map (from the run seed), and of course new INS, fluxgate and
+carrier-extra realisations.  ``truth="noise-only"`` is the former mode: one trajectory and
+carrier, the crustal anomaly map drawn once from the master seed (the ``anomaly`` stream of
+``SeedSequence(s)``, i.e. the map :func:`~magheading.scenario.simulate` draws for seed ``s``)
+unless ``redraw_anomaly=True``; only the random parts of the sensors differ.  There each process
+prepares the scenario once (:class:`magheading.scenario.Simulator`: trajectory, main field
+along it, the fixed map and its samples) and then only draws the random parts per run.
+
+``CampaignSpec(pcrb=True)`` also computes the PCRB along every run's own truth
+(:func:`magheading.analysis.bounds.pcrb`, the generator's noise model), stored per run, so that
+RMSE and bound can be pooled over runs (:func:`magheading.analysis.consistency.pcrb_check`).
 
 Each run simulates the scenario, runs the heading filter and keeps, for the 15 core states, the
 truth, the estimate, the estimation error (heading wrapped to ``(-π, π]``) and the filter's σ on a
@@ -61,6 +71,10 @@ variable           dims                      meaning (units of the state, see ``
 ``run_seed``       run                       simulation seed of the run
 ``lat_deg`` …      time                      track of run 0 (``lat_deg``, ``lon_deg``,
                                              ``alt_m``, ``anomaly_total_nT``)
+``initial_heading_deg`` run                  true heading at the first sample
+``mag_delay_s``    run                       magnetometer delay of the run (generator)
+``fluxgate_lag_s`` run                       fluxgate time constant of the run (generator)
+``pcrb``           run, time, state          PCRB σ along the run's truth (``pcrb=True``)
 =================  ========================  ============================================
 
 Attributes: ``scenario``, ``scenario_source``, ``scenario_json``, ``seed``, ``filter``,
@@ -105,6 +119,9 @@ WHITENESS_LAGS: tuple[int, ...] = (1, 2, 5, 10, 20, 50)
 
 ProgressCallback = Callable[[int, int], None]
 
+#: Campaign truth modes (:class:`CampaignSpec`).
+TRUTH_MODES: tuple[str, ...] = ("redraw", "noise-only")
+
 
 class Engine(enum.StrEnum):
     """Where the runs are computed."""
@@ -135,8 +152,15 @@ class CampaignSpec:
     config : FilterConfig, optional
         Filter tuning (its ``kind`` is overridden by ``filter``).
     redraw_anomaly : bool
-        ``False`` (default): one anomaly map for the whole campaign, drawn from the master seed.
-        ``True``: every run draws its own map from its run seed.
+        ``truth="noise-only"`` only: ``False`` (default) one anomaly map for the whole
+        campaign, drawn from the master seed; ``True`` every run draws its own map.
+    truth : str
+        ``"redraw"`` (default): Monte Carlo over the truth (module docstring);
+        ``"noise-only"``: one truth, new noise per run.
+    variation : TruthVariation, optional
+        How ``truth="redraw"`` varies the truth (default ``TruthVariation()``).
+    pcrb : bool
+        Also compute the PCRB along each run's truth (≈ 3–6 s per 30 min run).
     """
 
     scenario: str
@@ -147,8 +171,16 @@ class CampaignSpec:
     store_every_s: float = 1.0
     config: Any = None
     redraw_anomaly: bool = False
+    truth: str = "redraw"
+    variation: Any = None
+    pcrb: bool = False
 
     def __post_init__(self) -> None:
+        if self.truth not in TRUTH_MODES:
+            raise ValueError(f"CampaignSpec.truth must be one of {', '.join(TRUTH_MODES)}, "
+                             f"got {self.truth!r}")
+        if self.variation is not None and self.truth != "redraw":
+            raise ValueError("CampaignSpec.variation applies only to truth='redraw'")
         if int(self.runs) < 1:
             raise ValueError(f"CampaignSpec.runs must be >= 1, got {self.runs}")
         if self.filter not in ("anchored", "ekf"):
@@ -192,7 +224,17 @@ class CampaignSpec:
             "store_every_s": float(self.store_every_s),
             "filter_config": cfg_d,
             "redraw_anomaly": bool(self.redraw_anomaly),
+            "truth": self.truth,
+            "variation": (None if self.truth != "redraw"
+                          else dataclasses.asdict(self.truth_variation())),
+            "pcrb": bool(self.pcrb),
         }
+
+    def truth_variation(self) -> Any:
+        """The :class:`~magheading.scenario.TruthVariation` of a ``truth="redraw"`` campaign."""
+        from magheading.scenario import TruthVariation
+
+        return self.variation if self.variation is not None else TruthVariation()
 
 
 def run_seed(master_seed: int, index: int) -> int:
@@ -301,6 +343,33 @@ def _cached_prior(spec: CampaignSpec, record: Any) -> Any:
     return prior
 
 
+_SCENARIOS: dict[str, Any] = {}
+
+
+def simulate_run(spec: CampaignSpec, seed: int) -> tuple[Any, Any]:
+    """Record and truth of one run with simulation seed ``seed`` (module docstring, Truth).
+
+    ``truth="noise-only"``: the campaign's prepared simulator.  ``truth="redraw"``: the
+    scenario varied by :func:`~magheading.scenario.vary_scenario` with the seed's
+    ``trajectory`` stream, simulated (new map included) with the seed, cut to the scenario's
+    duration (or ``minutes``).
+    """
+    from magheading.scenario import Simulator, load_scenario, stream, vary_scenario
+    from magheading.trajectory import plan_duration_s
+
+    if spec.truth == "noise-only":
+        return campaign_simulator(spec).simulate_with_truth(seed)
+    key = str(spec.scenario)
+    scn = _SCENARIOS.get(key)
+    if scn is None:
+        scn = _SCENARIOS[key] = load_scenario(spec.scenario)
+    varied = vary_scenario(scn, stream(seed, "trajectory"), spec.truth_variation())
+    minutes = plan_duration_s(scn.plan) / 60.0
+    if spec.minutes is not None:
+        minutes = min(minutes, float(spec.minutes))
+    return Simulator(varied, minutes=minutes).simulate_with_truth(seed)
+
+
 def run_one(spec: CampaignSpec, index: int) -> xr.Dataset:
     """Simulate and filter run ``index`` of a campaign.
 
@@ -324,7 +393,7 @@ def run_one(spec: CampaignSpec, index: int) -> xr.Dataset:
     if not 0 <= index < spec.runs:
         raise ValueError(f"run index {index} outside 0..{spec.runs - 1}")
     seed = run_seed(spec.master_seed(), index)
-    record, sim = campaign_simulator(spec).simulate_with_truth(seed)
+    record, sim = simulate_run(spec, seed)
     cfg = spec.filter_config()
     inputs = prepare_inputs(record, prior=_cached_prior(spec, record))
     res = run_filter(inputs, cfg)
@@ -348,8 +417,20 @@ def run_one(spec: CampaignSpec, index: int) -> xr.Dataset:
 
     st = list(CORE_LABELS)
     P = np.asarray(res.final_state.P, float)[:N_CORE, :N_CORE]
+    gen = record.meta.get("generator", {})
+    extra: dict[str, Any] = {
+        "initial_heading_deg": ((), float(record.column("true_heading_deg")[0])),
+        "mag_delay_s": ((), float(gen.get("fluxgate", {}).get("delay_s", np.nan))),
+        "fluxgate_lag_s": ((), float(gen.get("fluxgate", {}).get("lag_tau_s", np.nan))),
+    }
+    if spec.pcrb:
+        from magheading.analysis.bounds import pcrb as _pcrb
+
+        bound = np.asarray(_pcrb(record, inputs, cfg), float)[:, :N_CORE]
+        extra["pcrb"] = (("time", "state"), bound[idx])
     ds = xr.Dataset(
         {
+            **extra,
             "truth": (("time", "state"), truth[idx]),
             "estimate": (("time", "state"), est[idx]),
             "error": (("time", "state"), err[idx]),
@@ -478,8 +559,8 @@ def run_campaign(
     progress : callable(done, total), optional
         Called after each finished run (and once at the start with the runs found on disk).
     pcrb : bool
-        Also compute the PCRB along run 0's truth (needs :mod:`magheading.analysis.bounds`),
-        stored as ``pcrb`` (time, state).
+        Also compute the PCRB along every run's truth (the same as ``spec.pcrb``), stored as
+        ``pcrb`` (run, time, state).
 
     Returns
     -------
@@ -490,6 +571,8 @@ def run_campaign(
     if scheduler:
         engine = Engine.DASK
     spec = spec.resolved()
+    if pcrb and not spec.pcrb:
+        spec = dataclasses.replace(spec, pcrb=True)
     parts: Path | None = None
     if parts_dir is not None:
         parts = Path(parts_dir)
@@ -528,8 +611,6 @@ def run_campaign(
         ds = assemble(parts, spec)
     else:
         ds = _stack([results[i] for i in range(spec.runs)], spec)
-    if pcrb:
-        ds = _add_pcrb(ds, spec)
     if output is not None:
         out = Path(output)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -553,6 +634,8 @@ def _stack(per_run: list[xr.Dataset], spec: CampaignSpec) -> xr.Dataset:
     for v in track:
         ds[v] = first[v]
     ds["gated_samples"] = ("run", np.array([d.attrs["gated_samples"] for d in per_run], np.int64))
+    if "pcrb" in ds:
+        ds["pcrb"].attrs["description"] = "posterior Cramér–Rao σ bound along each run's truth"
     scn = load_scenario(spec.scenario)
     ident = spec.identity()
     ds.attrs = {
@@ -567,7 +650,10 @@ def _stack(per_run: list[xr.Dataset], spec: CampaignSpec) -> xr.Dataset:
         "runs": int(len(per_run)),
         "samples_per_run": int(first.attrs["samples"]),
         "store_every_s": float(spec.store_every_s),
-        "anomaly_map": ("drawn per run from the run seed" if spec.redraw_anomaly
+        "truth": spec.truth,
+        "truth_variation": json.dumps(ident["variation"]),
+        "anomaly_map": ("drawn per run from the run seed"
+                        if spec.redraw_anomaly or spec.truth == "redraw"
                         else "one map for the campaign, from the master seed"),
         "filter_config": json.dumps(ident["filter_config"], default=str),
         "change_event_times_s": first.attrs.get("change_event_times_s", "[]"),
@@ -588,24 +674,6 @@ def assemble(parts: str | Path, spec: CampaignSpec) -> xr.Dataset:
         with xr.open_dataset(_part_path(p, i), engine=NETCDF_ENGINE) as d:
             per_run.append(d.load())
     return _stack(per_run, spec)
-
-
-def _add_pcrb(ds: xr.Dataset, spec: CampaignSpec) -> xr.Dataset:
-    from magheading.estimation.inputs import prepare_inputs
-    from magheading.estimation.layout import N_CORE
-
-    try:
-        from magheading.analysis.bounds import pcrb as _pcrb
-    except ImportError:
-        ds.attrs["pcrb_note"] = "magheading.analysis.bounds not available"
-        return ds
-    record = campaign_simulator(spec).simulate(run_seed(spec.master_seed(), 0))
-    bound = np.asarray(_pcrb(record, prepare_inputs(record), spec.filter_config()),
-                       float)[:, :N_CORE]
-    idx = _stored_indices(record.time_s, spec.store_every_s)
-    ds["pcrb"] = (("time", "state"), bound[idx])
-    ds["pcrb"].attrs["description"] = "posterior Cramér–Rao σ bound along run 0's truth"
-    return ds
 
 
 def load_results(path: str | Path) -> xr.Dataset:

@@ -63,7 +63,7 @@ def _envelope(ax: Any, ds: xr.Dataset, state: str, label: str) -> None:
     ax.plot(t_min, -2 * sig, color="tab:red", lw=1.2, ls="--")
     ax.plot(t_min, C.bias(ds).sel(state=state).values * k, color="k", lw=1.0, label="bias")
     if "pcrb" in ds:
-        b = ds["pcrb"].sel(state=state).values * k
+        b = C.pooled_pcrb(ds).sel(state=state).values * k
         ax.plot(t_min, 2 * b, color="tab:green", lw=1.0, ls=":", label="±2 PCRB")
         ax.plot(t_min, -2 * b, color="tab:green", lw=1.0, ls=":")
     lim = np.nanpercentile(np.abs(np.r_[4 * rm, 4 * sig]), 90)

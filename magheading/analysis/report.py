@@ -106,11 +106,12 @@ def render_report(ds: xr.Dataset, *, after_s: float | None = None,
     has_pcrb = "pcrb" in ds
     rows = []
     w = ds.sel(time=ds["time"] >= s["after_s"])
+    pooled = C.pooled_pcrb(w) if has_pcrb else None
     for st, d in s["states"].items():
         u = units.get(st, "")
         row = [_esc(st), _fmt(d["rmse"], u), _fmt(d["bias"], u), _fmt(d["mean_sigma"], u)]
-        if has_pcrb:
-            pc = float(w["pcrb"].sel(state=st).mean())
+        if pooled is not None:
+            pc = float(np.sqrt((pooled.sel(state=st) ** 2).mean()))
             row += [_fmt(pc, u), f"{d['rmse'] / pc:.3g}" if pc > 0 else "–"]
         row += [f"{d['nees']:.3g}", _inside(d["nees_inside_band"]),
                 f"{100 * d['share_inside_2sigma']:.1f} %"]
@@ -118,6 +119,14 @@ def render_report(ds: xr.Dataset, *, after_s: float | None = None,
     header = ["state", "RMSE", "bias", "mean σ"] + (["PCRB", "RMSE/PCRB"] if has_pcrb else []) \
         + ["NEES", "in band", "inside 2σ"]
     parts.append(_table(header, rows))
+    if has_pcrb:
+        chk = s.get("pcrb_check", {})
+        warns = [v["warning"] for k, v in chk.items() if isinstance(v, dict) and v["warning"]]
+        note = ("PCRB pooled over runs (root mean square over runs and time), along each run's "
+                "own truth.")
+        parts.append(f"<p>{_esc(note)}</p>")
+        for wtxt in warns:
+            parts.append(f"<p class='warning' id='pcrb-warning'><b>Warning:</b> {_esc(wtxt)}</p>")
 
     cons = []
     if "final_nees" in s:
