@@ -11,6 +11,7 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -44,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"simulated {scn.name}: {len(record)} samples, "
           f"{record.time_s[-1] / 60:.1f} min ({time.perf_counter() - t0:.1f} s)")
 
-    results = {}
+    results: dict[str, Any] = {}
     frames = {}
     bound = None
     for kind in (EstimatorKind.ANCHORED, EstimatorKind.EKF, EstimatorKind.SWING,
@@ -60,10 +61,43 @@ def main(argv: list[str] | None = None) -> int:
     if bound is None:
         raise RuntimeError("no estimator ran, so the PCRB was not computed")
 
+    # true heading: the anchored filter without and with the anomaly map the flight flew over
+    true_rows = {}
+    grid = truth.anomaly_grid
+    if grid is not None:
+        from .field.anomaly import write_grid
+
+        write_grid(grid, out / "anomaly_grid.nc")
+    for label, anomaly in (("without map", None), ("with map", grid)):
+        if label == "with map" and anomaly is None:
+            continue
+        est = estimate(record, EstimateOptions(kind=EstimatorKind.ANCHORED, anomaly=anomaly))
+        ev = evaluate(est.frame, record)
+        true_rows[label] = {
+            "magnetic_rmse_deg": ev.heading_rmse_deg,
+            "true_rmse_deg": ev.true_heading_rmse_deg,
+            "true_mean_sigma_deg": ev.true_heading_mean_sigma_deg,
+            "true_inside_2sigma": ev.true_heading_inside_2sigma,
+            "declination_rmse_deg": ev.declination_rmse_deg,
+        }
+        if label == "with map":
+            est.frame.to_csv(out / "estimate_anchored_map.csv", index=False, float_format="%.9g")
+    results["true_heading"] = true_rows
+    theader = (f"{'anchored':12s} {'magnetic °':>10s} {'true °':>8s} {'true σ °':>9s} "
+               f"{'in 2σ':>6s} {'decl. error °':>13s}")
+    tlines = [theader, "-" * len(theader)]
+    for label, r in true_rows.items():
+        tlines.append(f"{label:12s} {r['magnetic_rmse_deg']:10.4f} {r['true_rmse_deg']:8.4f} "
+                      f"{r['true_mean_sigma_deg']:9.4f} {r['true_inside_2sigma']:6.2f} "
+                      f"{r['declination_rmse_deg']:13.4f}")
+    true_table = "\n".join(tlines)
+
     header = (f"{'estimator':10s} {'RMSE °':>8s} {'max °':>7s} {'σ °':>7s} {'in 2σ':>6s} "
               f"{'NEES':>7s} {'RMSE/PCRB':>9s} {'true-hdg RMSE °':>15s}")
     lines = [header, "-" * len(header)]
     for name, r in results.items():
+        if name == "true_heading":
+            continue
         lines.append(f"{name:10s} {r['heading_rmse_deg']:8.4f} {r['heading_max_error_deg']:7.3f} "
                      f"{r['heading_mean_sigma_deg']:7.4f} {r['inside_2sigma']:6.2f} "
                      f"{r['nees_heading']:7.2f} {r['rmse_over_pcrb']:9.2f} "
@@ -72,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nmagnetic heading after the first 5 min (PCRB rms "
           f"{results['anchored']['pcrb_heading_rms_deg']:.4f}°):")
     print(table)
+    print("\ntrue heading after the first 5 min (declination error: the declination used minus "
+          "the true one, i.e. the field model's or the map's own error):")
+    print(true_table)
 
     t = record.time_s / 60.0
     # 1. heading error with ±2σ (anchored and EKF)
@@ -150,7 +187,8 @@ def main(argv: list[str] | None = None) -> int:
     (out / "summary.json").write_text(json.dumps(results, indent=2))
     (out / "report.md").write_text(
         f"# magheading demo: {scn.name}\n\n{record.time_s[-1] / 60:.1f} min, {len(record)} "
-        f"samples.\n\n```\n{table}\n```\n\n![heading](heading_error.png)\n\n"
+        f"samples.\n\n```\n{table}\n```\n\nTrue heading:\n\n```\n{true_table}\n```\n\n"
+        "![heading](heading_error.png)\n\n"
         "![b and g](coefficients_b_g.png)\n\n![track](trajectory.png)\n\n"
         "![deviation](deviation.png)\n")
     print(f"\nfigures and report written to {out}/ (report.md, *.png, summary.json) in "

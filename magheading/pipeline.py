@@ -439,8 +439,19 @@ def estimate_robust(
 
 
 def _sigma_columns(frame: pd.DataFrame) -> list[str]:
-    return [c for c in frame.columns if c.endswith("_sigma") or c.endswith("_sigma_deg")
-            or c.endswith("_sigma_nT")]
+    # the declination's σ comes from the field model or the map, not from the innovations;
+    # the true heading's σ is recomposed from the magnetic one (see _true_heading_sigma)
+    return [c for c in frame.columns if (c.endswith("_sigma") or c.endswith("_sigma_deg")
+            or c.endswith("_sigma_nT")) and c not in ("declination_sigma_deg",
+                                                      "heading_sigma_deg")]
+
+
+def _true_heading_sigma(full: pd.DataFrame) -> None:
+    """``heading_sigma_deg`` = √(σ_ψm² + σ_D²) from the final magnetic σ (after inflation and
+    dead reckoning) and the declination's σ."""
+    if "declination_sigma_deg" in full and "heading_sigma_deg" in full:
+        full["heading_sigma_deg"] = np.hypot(full["heading_mag_sigma_deg"].to_numpy(float),
+                                             full["declination_sigma_deg"].to_numpy(float))
 
 
 def _add_health(full: pd.DataFrame, gate: float | None) -> None:
@@ -450,6 +461,7 @@ def _add_health(full: pd.DataFrame, gate: float | None) -> None:
     if gate is None or "nis" not in full:  # fixed-coefficient baselines: no innovations
         full["health"] = np.where(np.isfinite(h), Health.OK.value, Health.LOST.value)
         full["sigma_inflation"] = 1.0
+        _true_heading_sigma(full)
         return
     rh = row_health(full["time_s"].to_numpy(float), full["nis"].to_numpy(float),
                     full["gated"].to_numpy(bool), full["warmup"].to_numpy(bool), gate,
@@ -460,6 +472,7 @@ def _add_health(full: pd.DataFrame, gate: float | None) -> None:
     full["sigma_inflation"] = rh.sigma_inflation
     for c in _sigma_columns(full):
         full[c] = full[c].to_numpy(float) * rh.sigma_inflation
+    _true_heading_sigma(full)
 
 
 def _assemble(pieces: list[tuple[int, pd.DataFrame]], n: int, t: np.ndarray, t_in: np.ndarray,

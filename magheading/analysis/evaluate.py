@@ -21,6 +21,11 @@ class Evaluation:
     ``inside_2sigma`` the share of samples with ``|error| < 2σ`` (≈ 0.954 when Gaussian and
     consistent), ``mean_nis`` the mean NIS of the accepted updates (3 for a consistent filter),
     ``rmse_over_pcrb`` the RMSE divided by the rms PCRB over the same samples (when given).
+    True heading: ``true_heading_rmse_deg``; with a ``heading_sigma_deg`` column (σ of the true
+    heading, declination uncertainty included) also its mean σ ``true_heading_mean_sigma_deg``
+    and the share inside 2σ ``true_heading_inside_2sigma`` (NaN without it), and
+    ``declination_rmse_deg``, the rms error of the declination the estimate used (the field
+    model's or the map's own error).
     """
 
     settle_s: float
@@ -36,6 +41,9 @@ class Evaluation:
     mean_nis: float
     pcrb_heading_rms_deg: float
     rmse_over_pcrb: float
+    true_heading_mean_sigma_deg: float = float("nan")
+    true_heading_inside_2sigma: float = float("nan")
+    declination_rmse_deg: float = float("nan")
 
     def as_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -96,6 +104,18 @@ def evaluate(
         ratio = float("nan")
     with np.errstate(divide="ignore", invalid="ignore"):
         nees = float(np.mean((e / s) ** 2)) if np.all(s > 0) else float("inf")
+    t_sig_mean = t_inside = dec_rmse = float("nan")
+    if "heading_sigma_deg" in estimate:
+        ts = estimate["heading_sigma_deg"].to_numpy(float)[m]
+        te = err_true[m]
+        okt = np.isfinite(te) & np.isfinite(ts)
+        if okt.any():
+            t_sig_mean = float(np.mean(ts[okt]))
+            t_inside = float(np.mean(np.abs(te[okt]) < 2.0 * ts[okt]))
+    if "declination_deg" in estimate and "true_declination_deg" in truth.data:
+        de = np.degrees(wrap_angle(np.radians(estimate["declination_deg"].to_numpy(float)
+                                              - truth.column("true_declination_deg"))))[m]
+        dec_rmse = float(np.sqrt(np.nanmean(de**2)))
     return Evaluation(
         settle_s=settle_s,
         samples=int(m.sum()),
@@ -110,4 +130,7 @@ def evaluate(
         mean_nis=float(np.mean(nis_ok)) if nis_ok.size else float("nan"),
         pcrb_heading_rms_deg=pc,
         rmse_over_pcrb=ratio,
+        true_heading_mean_sigma_deg=t_sig_mean,
+        true_heading_inside_2sigma=t_inside,
+        declination_rmse_deg=dec_rmse,
     )

@@ -43,12 +43,16 @@ class FieldPrior:
         Model values at each sample.
     model : str
         Which model produced them (and whether an anomaly map was added).
+    declination_sigma_rad : ndarray (N,) | None
+        One-sigma uncertainty of the declination (:func:`~magheading.field.main.declination_sigma_deg`:
+        the WMM error model without a map; main field + map + temporal variation with one).
     """
 
     declination_rad: np.ndarray
     inclination_rad: np.ndarray
     total_nT: np.ndarray
     model: str = ""
+    declination_sigma_rad: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -123,20 +127,24 @@ def field_prior(
     anomaly : AnomalyGrid | None
         Crustal anomaly with vector components (see :mod:`magheading.field.anomaly`).
     """
-    from ..field.main import FieldModel, decimal_year, main_field
+    from ..field.main import FieldModel, decimal_year, declination_sigma_deg, main_field
 
     mf = main_field(lat_deg, lon_deg, alt_m, decimal_year(when), FieldModel(model))
     ned = np.array(mf.vector_ned_nT, dtype=float).reshape(-1, 3)
     name = f"{FieldModel(model).value}"
+    dec_main = np.arctan2(ned[:, 1], ned[:, 0])
     if anomaly is not None:
         ned = ned + anomaly.sample_ned(lat_deg, lon_deg, alt_m)  # type: ignore[attr-defined]
         name += f"+{getattr(anomaly, 'name', 'anomaly')}"
     horiz = np.hypot(ned[:, 0], ned[:, 1])
+    dec = np.arctan2(ned[:, 1], ned[:, 0])
+    dec_anom = None if anomaly is None else np.degrees(wrap_angle(dec - dec_main))
     return FieldPrior(
-        declination_rad=np.arctan2(ned[:, 1], ned[:, 0]),
+        declination_rad=dec,
         inclination_rad=np.arctan2(ned[:, 2], horiz),
         total_nT=np.linalg.norm(ned, axis=1),
         model=name,
+        declination_sigma_rad=np.radians(declination_sigma_deg(horiz, dec_anom)),
     )
 
 
@@ -258,7 +266,9 @@ def slice_inputs(inputs: FilterInputs, sl: slice) -> FilterInputs:
         return np.ascontiguousarray(a[sl]).copy()
 
     prior = replace(pr, declination_rad=cut(pr.declination_rad),
-                    inclination_rad=cut(pr.inclination_rad), total_nT=cut(pr.total_nT))
+                    inclination_rad=cut(pr.inclination_rad), total_nT=cut(pr.total_nT),
+                    declination_sigma_rad=(None if pr.declination_sigma_rad is None
+                                           else cut(pr.declination_sigma_rad)))
     return replace(
         inputs, time_s=cut(inputs.time_s), dt_s=cut(inputs.dt_s), mag_nT=cut(inputs.mag_nT),
         pitch_rad=cut(inputs.pitch_rad), roll_rad=cut(inputs.roll_rad),

@@ -1,7 +1,10 @@
 """The estimate table: one row per input sample, in input order (the output contract).
 
 Columns: ``time_s``, ``heading_mag_deg``, ``heading_mag_sigma_deg``, ``heading_deg`` (true =
-magnetic + declination), ``declination_deg``, ``inclination_deg``, ``inclination_sigma_deg``,
+magnetic + declination), ``declination_deg``, (when the field prior has a declination
+uncertainty) ``declination_sigma_deg`` and ``heading_sigma_deg`` (σ of the true heading,
+``√(σ_ψm² + σ_D²)``: the magnetic heading's σ and the declination's, from the field model or
+the anomaly map), ``inclination_deg``, ``inclination_sigma_deg``,
 ``field_nT``, ``field_sigma_nT``, ``a`` … ``k``, ``P_nT``, ``Q_nT``, ``R_nT``, each coefficient
 with a ``_sigma`` column, ``nis``, ``gated``, ``warmup`` (inside the start window), and with the
 optional states ``yaw_rate_bias_dps``, ``lag_s`` (+ sigmas) and ``ins_heading_corrected_deg``
@@ -53,6 +56,10 @@ def estimate_frame(
     cols["heading_mag_sigma_deg"] = np.degrees(sigma[:, HEADING])
     cols["heading_deg"] = wrap_deg_360(np.degrees(psi + dec))
     cols["declination_deg"] = np.degrees(dec)
+    dec_sig = inputs.prior.declination_sigma_rad
+    if dec_sig is not None:
+        cols["declination_sigma_deg"] = np.degrees(dec_sig)
+        cols["heading_sigma_deg"] = np.degrees(np.hypot(sigma[:, HEADING], dec_sig))
     cols["inclination_deg"] = np.degrees(x[:, INCLINATION])
     cols["inclination_sigma_deg"] = np.degrees(sigma[:, INCLINATION])
     cols["field_nT"] = x[:, FIELD]

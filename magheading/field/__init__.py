@@ -7,6 +7,7 @@ from magheading.field.main import (
     FieldModelError,
     MainField,
     decimal_year,
+    declination_sigma_deg,
     main_field,
     model_validity,
     wmm_declination_sigma_deg,

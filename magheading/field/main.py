@@ -44,6 +44,10 @@ __all__ = [
     "decimal_year",
     "model_validity",
     "wmm_declination_sigma_deg",
+    "declination_sigma_deg",
+    "MAP_MAIN_FIELD_SIGMA_DEG",
+    "MAP_RELATIVE_ERROR",
+    "TEMPORAL_HORIZONTAL_SIGMA_NT",
 ]
 
 
@@ -329,6 +333,52 @@ def wmm_declination_sigma_deg(horizontal_nT: Any) -> np.ndarray:
     with np.errstate(divide="ignore"):
         sig = np.sqrt(0.26**2 + (5417.0 / h) ** 2)
     return np.minimum(sig, 180.0)
+
+
+#: Declination error of the main-field model alone (1σ, deg) once the crust is mapped: WMM2025
+#: and IGRF-14 differ by 0.02° rms (SPEC §8); secular-variation error over a model epoch adds
+#: a few hundredths.
+MAP_MAIN_FIELD_SIGMA_DEG = 0.05
+#: Relative error of a map's declination anomaly (1σ): vector components from a total-field map
+#: are good to 0.4–1.8 % against dipoles and upward continuation to 1–3 % (SPEC §8); gridding
+#: and survey errors make 10 % a fair default.
+MAP_RELATIVE_ERROR = 0.10
+#: Horizontal field of the temporal variation no map contains (1σ, nT): the quiet-day Sq
+#: variation is 40–106 nT peak to peak (SPEC §8), 0.07–0.20° of declination swing.
+TEMPORAL_HORIZONTAL_SIGMA_NT = 20.0
+
+
+def declination_sigma_deg(horizontal_nT: Any, anomaly_declination_deg: Any = None) -> np.ndarray:
+    """One-sigma uncertainty of the declination an estimator adds to the magnetic heading.
+
+    Without a crustal map it is the WMM error model (:func:`wmm_declination_sigma_deg`, which
+    is dominated by the unmapped crust).  With a map the budget is the main-field model alone,
+    the map's own error and the temporal variation that no map contains::
+
+        σ² = MAP_MAIN_FIELD_SIGMA_DEG² + (MAP_RELATIVE_ERROR · D_anomaly)²
+             + (TEMPORAL_HORIZONTAL_SIGMA_NT / H)²      (the last term in rad → deg)
+
+    Parameters
+    ----------
+    horizontal_nT : float or array_like
+        Horizontal intensity H, nT, shape (...).
+    anomaly_declination_deg : float or array_like, optional
+        Declination the map adds to the main field, deg, broadcastable to ``horizontal_nT``;
+        ``None``: no map.
+
+    Returns
+    -------
+    ndarray, shape (...)
+        Degrees.
+    """
+    if anomaly_declination_deg is None:
+        return wmm_declination_sigma_deg(horizontal_nT)
+    h = np.asarray(horizontal_nT, dtype=float)
+    if np.any(~np.isfinite(h)) or np.any(h <= 0):
+        raise FieldModelError("declination_sigma_deg: horizontal_nT must be finite and > 0")
+    d = np.asarray(anomaly_declination_deg, dtype=float)
+    temporal = np.degrees(TEMPORAL_HORIZONTAL_SIGMA_NT / h)
+    return np.sqrt(MAP_MAIN_FIELD_SIGMA_DEG**2 + (MAP_RELATIVE_ERROR * d) ** 2 + temporal**2)
 
 
 # ------------------------------------------------------------------ internals
