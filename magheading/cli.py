@@ -256,8 +256,17 @@ def simulate_command(
 @app.command("validate")
 def validate_command(
     log: str = typer.Argument(..., help="Flight record (.csv, .parquet, .nc) to check."),
+    date: str = typer.Option(None, "--date", help=DATE_HELP + ", when the log has none."),
+    lat: float = typer.Option(None, "--lat", help="Latitude, deg, when the log has none."),
+    lon: float = typer.Option(None, "--lon", help="Longitude, deg, when the log has none."),
+    alt: float = typer.Option(None, "--alt", "--alt-m", help="Height above the ellipsoid, m."),
+    field_model: str = typer.Option("auto", "--field-model", help="wmm2025 | igrf14 | auto."),
 ) -> None:
-    """Check a flight record against the canonical format; exit code 1 when it has errors."""
+    """Check a flight record: the format, and the mistakes that make ``estimate`` fail or go
+    wrong (|B| and inclination against the field model at the log's site and date, attitude in
+    radians, axis signs, position and date, NaN at the ends, duplicated timestamps), each with
+    what ``estimate`` will do.  Exit code 1 when there are errors."""
+    from magheading.preflight import Severity, check_flight
     from magheading.record import RecordError, read_frame, validate_frame
 
     try:
@@ -265,11 +274,18 @@ def validate_command(
     except RecordError as exc:
         _fail(str(exc))
         return
-    report = validate_frame(df, str(meta.get("source", log)))
+    source = str(meta.get("source", log))
+    report = validate_frame(df, source)
     for line in report.lines():
         typer.echo(line)
-    typer.echo("OK" if report.ok else f"{len(report.errors)} error(s)")
-    if not report.ok:
+    findings = [] if report.n_rows == 0 else check_flight(
+        df, meta, source=source, lat_deg=lat, lon_deg=lon, alt_m=alt,
+        when=_parse_date(date) if date else None, field_model=field_model)
+    for f in findings:
+        typer.echo(f.line())
+    n_err = len(report.errors) + sum(f.severity is Severity.ERROR for f in findings)
+    typer.echo("OK" if n_err == 0 else f"{n_err} error(s)")
+    if n_err:
         raise typer.Exit(1)
 
 

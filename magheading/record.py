@@ -138,6 +138,8 @@ def validate_frame(df: pd.DataFrame, source: str = "record") -> ValidationReport
     errors: list[str] = []
     warnings: list[str] = []
     counts: dict[str, int] = {}
+    if len(df) == 0:
+        return ValidationReport(0, (f"{source}: no data rows (only a header, or an empty file)",))
     cols = list(df.columns)
     unknown = [c for c in cols if c not in KNOWN_COLUMNS]
     for req in REQUIRED_COLUMNS:
