@@ -879,5 +879,39 @@ def calibrate_command(
     typer.echo(f"  symmetric autopilot matrix drops a {cal.rotation_angle_deg:.3f} deg rotation "
                f"(level heading offset {cal.heading_offset_deg:+.3f} deg)")
 
+@app.command("compare")
+def compare_command(
+    first: str = typer.Argument(..., help="Earlier calibration (calibrate --export json)."),
+    second: str = typer.Argument(..., help="Later calibration (calibrate --export json)."),
+    field_nT: float = typer.Option(50000.0, "--field-nT", help="Earth field for the heading effect, nT."),
+    inclination_deg: float = typer.Option(65.0, "--inclination-deg", help="Inclination for the heading effect, deg."),
+    as_json: bool = typer.Option(False, "--json", help="Print the comparison as JSON."),
+) -> None:
+    """Coefficient changes between two calibrations with σ, significance and heading effect."""
+    import json
+
+    from .calibration_compare import NAMES, compare_calibrations, load_calibration
+
+    try:
+        x1, c1 = load_calibration(first)
+        x2, c2 = load_calibration(second)
+        cmp = compare_calibrations(x1, c1, x2, c2, total_nT=field_nT,
+                                   inclination_deg=inclination_deg)
+    except ValueError as exc:
+        _fail(str(exc))
+    if as_json:
+        typer.echo(json.dumps(cmp.to_dict(), indent=1))
+        return
+    typer.echo(f"{second} vs {first}")
+    typer.echo(f"{'coef':<6} {'change':>12} {'σ':>10} {'z':>7}")
+    for n, d, s, g in zip(NAMES, cmp.delta, cmp.sigma, cmp.significant, strict=True):
+        typer.echo(f"{n:<6} {d:12.5g} {s:10.3g} {d / s:7.2f}" + ("  significant" if g else ""))
+    typer.echo(f"joint χ² {cmp.chi2:.3g} (12 dof), p {cmp.p_value:.3g}: "
+               + ("SIGNIFICANT change" if cmp.significant_overall else "no significant change"))
+    typer.echo(f"level-flight heading effect of flying on the first with the second's field "
+               f"(F {field_nT:.0f} nT, I {inclination_deg:g}°): rms {cmp.heading_rms_deg:.3f}°, "
+               f"max {cmp.heading_max_deg:.3f}°")
+
+
 from .cli_card import register as _register_card; _register_card(app)  # noqa: E402, E702, I001
 from .cli_live import register as _register_live; _register_live(app)  # noqa: E402, E702, I001
