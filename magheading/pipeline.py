@@ -574,7 +574,8 @@ def _summary(opt: Any, frame: pd.DataFrame, rep: FaultReport, notes: list[str],
 
 def health_verdict(frame: pd.DataFrame) -> str:
     """One word for a whole estimate: ``lost`` when more than 20 % of the rows after the first
-    start window are lost, ``degraded`` when more than 20 % of them are not ok, else ``ok``."""
+    start window are lost, ``degraded`` when more than 20 % of them are not ok, else ``ok``.
+    A log that ends inside its start window is ``degraded`` at best (plain-EKF outputs)."""
     health = frame["health"].to_numpy(object)
     warm = frame["warmup"].to_numpy(bool) if "warmup" in frame else np.zeros(len(frame), bool)
     settled = np.flatnonzero(~warm)

@@ -146,7 +146,8 @@ class RowHealthConfig:
     the upper ``1 − alpha`` point of χ²(m·n)/n, and the share of usable measurements rejected by
     the gate.  ``degraded`` above the NIS bound or with a gated share above ``degraded_share``;
     ``lost`` with a gated share above ``lost_share`` or no update taken in the window.  Inside
-    the start window rows are at best ``degraded`` (plain-EKF outputs).  When the NIS is above
+    the start window rows are ``degraded`` (plain-EKF outputs, converging), ``lost`` only when
+    no measurement arrives.  When the NIS is above
     its bound, σ is inflated by ``sqrt(mean NIS / m)``: what the innovations say.
     """
 
@@ -223,7 +224,10 @@ def row_health(
     inflation = np.where(high, np.sqrt(np.maximum(mean_nis / dof, 1.0)), 1.0)
     health = np.full(t.size, Health.OK.value, dtype=object)
     degraded = high | (share > cfg.degraded_share) | np.asarray(warmup, bool)
-    lost = (share > cfg.lost_share) | (n_taken == 0)
+    warm = np.asarray(warmup, bool)
+    # inside the start window the plain EKF converges (gating many updates is expected there):
+    # at worst degraded, unless no measurement arrives at all
+    lost = (((share > cfg.lost_share) | (n_taken == 0)) & ~warm) | (n_meas == 0)
     health[degraded] = Health.DEGRADED.value
     health[lost] = Health.LOST.value
     return RowHealth(health, inflation, mean_nis, share)
