@@ -57,6 +57,7 @@ __all__ = [
     "CalibrationRefused",
     "calibrate",
     "export_calibration",
+    "calibration_prior",
 ]
 
 
@@ -375,3 +376,36 @@ def export_calibration(
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(d, indent=1, allow_nan=True), encoding="utf-8")
     return path
+
+
+def calibration_prior(path: str | Any, base: FilterConfig | None = None,
+                      fixed: bool = False) -> FilterConfig:
+    """A filter configuration that starts from a saved calibration (``calibrate --export json``).
+
+    The coefficients ``A`` and ``p_nT`` become the prior mean and their 12×12 covariance the
+    prior covariance (``fixed``: the coefficients are held at the saved values instead).
+    Raises ``ValueError`` naming the file and what is wrong with it.
+    """
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{p}: not a readable calibration JSON ({exc})") from exc
+    missing = [k for k in ("A", "p_nT", "covariance") if k not in doc]
+    if missing:
+        raise ValueError(f"{p}: not a calibration of `magheading calibrate --export json` "
+                         f"(missing {', '.join(missing)})")
+    A = np.asarray(doc["A"], float)
+    pv = np.asarray(doc["p_nT"], float)
+    C = np.asarray(doc["covariance"], float)
+    if A.shape != (3, 3) or pv.shape != (3,) or C.shape != (12, 12):
+        raise ValueError(f"{p}: A must be 3×3, p_nT 3 values and covariance 12×12 "
+                         f"(got {A.shape}, {pv.shape}, {C.shape})")
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(pv)) and np.all(np.isfinite(C))):
+        raise ValueError(f"{p}: non-finite coefficients or covariance")
+    cfg = base or FilterConfig()
+    return replace(cfg, induced_prior=tuple(float(v) for v in A.ravel()),
+                    permanent_prior_nT=(float(pv[0]), float(pv[1]), float(pv[2])),
+                    coefficient_covariance=None if fixed else tuple(float(v)
+                                                                    for v in C.ravel()),
+                    fix_coefficients=bool(fixed))

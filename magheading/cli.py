@@ -391,6 +391,8 @@ def estimate_command(
     lag: bool = typer.Option(False, "--lag", help="Estimate the fluxgate time constant; filters only."),
     mag_noise_nT: float = typer.Option(10.0, "--mag-noise-nT", help="Magnetometer noise, nT: the prior of its online estimate (anchored) or the fixed value (ekf)."),
     delay_s: float = typer.Option(None, "--delay-s", help="Magnetometer delay behind the attitude, s (applied to every row; default none)."),
+    calibration: str = typer.Option(None, "--calibration", help="Start from a saved calibration (calibrate --export json): its coefficients and covariance are the prior."),
+    fixed_calibration: bool = typer.Option(False, "--fixed-calibration", help="With --calibration: hold the saved coefficients instead of refining them."),
     attitude_noise_deg: float = typer.Option(0.05, "--attitude-noise-deg", help="Attitude reference noise, deg."),
     checkpoint: str = typer.Option(None, "--checkpoint", help="Checkpoint directory (anchored or ekf, clean logs): save progress every 60 s of log, resume an interrupted run."),
 ) -> None:
@@ -403,13 +405,14 @@ def estimate_command(
     _run_estimate(log, output, filter_kind, tuple(event_time or ()), date, lat, lon, alt,
                   field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
-                  delay_s=delay_s)
+                  delay_s=delay_s, calibration=calibration,
+                  fixed_calibration=fixed_calibration)
 
 
 def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  # type: ignore[no-untyped-def]
                   field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
-                  delay_s=None) -> None:
+                  delay_s=None, calibration=None, fixed_calibration=False) -> None:
     """The body of ``estimate`` (and of its alias ``estimate-switching``)."""
     import json
     from dataclasses import replace
@@ -449,6 +452,15 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
         cfg = replace(FilterConfig(), fix_field=fix_field, fix_inclination=fix_inclination,
                       yaw_rate_bias=yaw_rate_bias, lag=lag, mag_noise_nT=mag_noise_nT,
                       attitude_noise_deg=attitude_noise_deg, mag_delay_s=delay_s)
+        if fixed_calibration and not calibration:
+            _fail("--fixed-calibration needs --calibration CAL.json")
+        if calibration:
+            if not method.runs_engine:
+                _fail(f"--calibration needs a filter (anchored, ekf, switching, cusum, glr), "
+                      f"not --filter {method.value}")
+            from .calibrate import calibration_prior
+
+            cfg = calibration_prior(calibration, cfg, fixed=fixed_calibration)
         opts = EstimateOptions(kind=method, config=cfg,
                                site=SiteOverride(lat, lon, alt, when), field_model=field_model,
                                anomaly=anomaly, axis_map=axis_map,

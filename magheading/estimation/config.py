@@ -48,6 +48,11 @@ class FilterConfig:
     delay, see :mod:`.timing`) estimates it on the start window (within ``±delay_max_s``,
     applied from the row after the window).
 
+    A saved calibration (``calibrate --export json``) enters as the coefficient prior:
+    ``induced_prior``, ``permanent_prior_nT`` and the full 12×12 ``coefficient_covariance``
+    (flattened; replaces the diagonal of ``induced_sigma0`` / ``permanent_sigma0_nT``).
+    ``fix_coefficients`` holds the 12 coefficients at their prior (no variance, no random walk).
+
     Adaptive magnetometer noise (``adaptive_noise``; ``None``: on for the anchored filter, off
     for the paper's EKF, which keeps its fixed R): the per-axis noise variance is estimated
     online from the innovations (variational Bayes, inverse-gamma posterior per axis) with
@@ -65,6 +70,8 @@ class FilterConfig:
     permanent_sigma0_nT: float = 5000.0
     induced_prior: tuple[float, ...] = (0.0,) * 9
     permanent_prior_nT: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    coefficient_covariance: tuple[float, ...] | None = None
+    fix_coefficients: bool = False
     heading_rw_deg_rts: float = 0.02
     inclination_rw_deg_rts: float = 0.01
     field_rw_nT_rts: float = 5.0
@@ -103,6 +110,15 @@ class FilterConfig:
                      "induced_sigma0", "permanent_sigma0_nT", "mag_noise_nT"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"FilterConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.coefficient_covariance is not None:
+            c = np.asarray(self.coefficient_covariance, float)
+            if c.size != 144 or not np.all(np.isfinite(c)):
+                raise ValueError("FilterConfig.coefficient_covariance needs the 12×12 (144 "
+                                 "finite values) covariance of a…k, P, Q, R")
+            c = c.reshape(12, 12)
+            if np.min(np.linalg.eigvalsh(0.5 * (c + c.T))) < -1e-9 * np.max(np.abs(np.diag(c))):
+                raise ValueError("FilterConfig.coefficient_covariance is not positive "
+                                 "semi-definite")
         if len(self.induced_prior) != 9:
             raise ValueError("FilterConfig.induced_prior needs the 9 values a b c d e f g h k")
         if not 0 < self.gate_probability <= 1:
@@ -163,8 +179,8 @@ class FilterConfig:
         q[HEADING] = np.radians(self.heading_rw_deg_rts) ** 2
         q[INCLINATION] = 0.0 if self.fix_inclination else np.radians(self.inclination_rw_deg_rts) ** 2
         q[FIELD] = 0.0 if self.fix_field else self.field_rw_nT_rts**2
-        q[INDUCED] = self.induced_rw_rts**2
-        q[PERMANENT] = self.permanent_rw_nT_rts**2
+        q[INDUCED] = 0.0 if self.fix_coefficients else self.induced_rw_rts**2
+        q[PERMANENT] = 0.0 if self.fix_coefficients else self.permanent_rw_nT_rts**2
         if self.yaw_rate_bias:
             q[lay.bias_index] = np.radians(self.yaw_rate_bias_rw_dps_rts) ** 2
         return q

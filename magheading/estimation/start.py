@@ -72,7 +72,14 @@ def initial_state(inputs: FilterInputs, config: FilterConfig) -> tuple[np.ndarra
     if config.lag:
         x[lay.lag_index] = config.lag_prior_s
         var[lay.lag_index] = config.lag_sigma0_s**2
-    return x, np.diag(var)
+    P = np.diag(var)
+    coef = np.r_[np.arange(lay.size)[INDUCED], np.arange(lay.size)[PERMANENT]]
+    if config.fix_coefficients:
+        P[np.ix_(coef, coef)] = 0.0
+    elif config.coefficient_covariance is not None:
+        C = np.asarray(config.coefficient_covariance, float).reshape(12, 12)
+        P[np.ix_(coef, coef)] = 0.5 * (C + C.T)
+    return x, P
 
 
 def fit_start_window(
