@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv demo test test-slow lint bench faults realdata clean
+.PHONY: venv demo test test-slow lint bench faults realdata numbers clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,10 @@ faults: $(STAMP)
 
 realdata: $(STAMP)
 	$(BIN)/python -m magheading.analysis.realdata --data ../shared/data/broad --out docs/realdata.md
+
+# every figure the README quotes -> docs/results.md + docs/results.json (README copies the blocks)
+numbers: $(STAMP)
+	$(BIN)/python -m magheading.numbers --out docs/results.md --readme README.md
 
 lint: $(STAMP)
 	$(BIN)/ruff check magheading tests
