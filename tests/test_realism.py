@@ -410,3 +410,33 @@ def test_realistic_streams_do_not_reshuffle_the_others(tmp_path):
     np.testing.assert_array_equal(a.column("yaw_rate_dps"), b.column("yaw_rate_dps"))
     diff = b.mag_nT - a.mag_nT
     assert 0.5 < diff.std() / 5.0 < 2.0  # the difference is the 1/f term alone
+
+
+def test_vary_scenario_keeps_the_duration_and_redraws_the_truth():
+    """Issue 12.4: the truth of a Monte Carlo run (plan jitter, uniform heading, carrier prior)."""
+    from magheading.scenario import TruthVariation, list_scenarios, stream, vary_scenario
+    from magheading.trajectory import plan_duration_s
+
+    for name, _ in list_scenarios():
+        scn = load_scenario(name)
+        heads = set()
+        for seed in range(4):
+            v = vary_scenario(scn, stream(seed, "trajectory"))
+            # at least the scenario's duration (campaigns cut every run to it: one time grid)
+            assert plan_duration_s(v.plan) >= plan_duration_s(scn.plan) - 1e-6
+            assert v.spec.carrier.random is not None
+            heads.add(round(v.spec.plan.start_heading_true_deg, 6))
+            # sensors, events and carrier extras are the scenario's
+            assert v.spec.ins == scn.spec.ins and v.spec.carrier.events == scn.spec.carrier.events
+        assert len(heads) == 4, name
+    # the same stream gives the same truth; a different one another
+    a = vary_scenario(load_scenario("seed-paper"), stream(1, "trajectory"))
+    b = vary_scenario(load_scenario("seed-paper"), stream(1, "trajectory"))
+    assert a.spec == b.spec
+    fixed = vary_scenario(load_scenario("seed-paper"), stream(1, "trajectory"),
+                          TruthVariation(heading_uniform=False, speed_sigma=0.0,
+                                         bank_sigma_deg=0.0, amplitude_sigma=0.0,
+                                         duration_sigma=0.0, position_sigma_deg=0.0))
+    assert fixed.spec.plan == load_scenario("seed-paper").spec.plan
+    with pytest.raises(ScenarioError, match="speed_sigma"):
+        TruthVariation(speed_sigma=0.5)
