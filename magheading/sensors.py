@@ -36,8 +36,8 @@ discretization on the sample times), coloured 1/f ("flicker") noise, white noise
 
 1/f noise is synthesised as the sum of one stationary Gauss–Markov process per octave between
 ``flicker_min_hz`` and ``flicker_max_hz`` (corner frequency ``f_j``, correlation time
-``1/(2π f_j)``, equal variance per octave), whose spectrum follows ``1/f`` within ±1.5 dB inside
-the band; ``flicker_sigma_nT`` is the standard deviation of the sum.
+``1/(2π f_j)``, equal variance per octave), whose spectrum follows ``1/f`` within ±0.3 dB inside
+the band away from its edges; ``flicker_sigma_nT`` is the standard deviation of the sum.
 
 Attitude reference
 ------------------
