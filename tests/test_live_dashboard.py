@@ -120,6 +120,10 @@ def test_dashboard_renders_in_chromium_and_follows_a_replay(short_flight, tmp_pa
             time.sleep(0.3)
             seen.add(text("heading"))
         assert first not in ("", "–") and len(seen) >= 3, seen
+        # the page polls at 4 Hz: a few more refreshes arrive within a couple of seconds
+        end = time.monotonic() + 5
+        while int(text("refreshes")) < 4 and time.monotonic() < end:
+            time.sleep(0.1)
         assert int(text("refreshes")) >= 4
         float(text("sigma"))
         assert "delay state" in text("delay")
