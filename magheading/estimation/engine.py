@@ -136,6 +136,19 @@ class UpdateInfo:
     gain: np.ndarray | None = None
 
 
+def _append_window(st: FilterState, rows: np.ndarray) -> None:
+    """Append start-window rows, doubling the buffer when full (amortized O(1) per row even
+    when a streaming caller adds one row at a time)."""
+    assert st.window is not None
+    need = st.window_rows + rows.shape[0]
+    if need > st.window.shape[0]:
+        grown = np.empty((max(need, 2 * st.window.shape[0], 64), _W_COLS))
+        grown[: st.window_rows] = st.window[: st.window_rows]
+        st.window = grown
+    st.window[st.window_rows: need] = rows
+    st.window_rows = need
+
+
 def _to_list(a: np.ndarray | None) -> Any:
     return None if a is None else np.asarray(a).tolist()
 
@@ -160,8 +173,9 @@ class FilterState:
         The ring has its final size.
     elapsed_s : float
         Time since the first sample (start-window bookkeeping).
-    window : ndarray (rows, 17) or None
-        Start-window samples while the anchored filter collects them, else None.
+    window : ndarray (capacity, 17) or None
+        Start-window samples while the anchored filter collects them (the first
+        ``window_rows`` rows are used; the buffer grows by doubling), else None.
     prior_x, prior_P : ndarray or None
         Prior at the first sample (needed by the start-window fit), else None.
     noise_ab : ndarray (2, 3)
@@ -182,6 +196,7 @@ class FilterState:
     prior_P: np.ndarray | None = None
     att_sums: np.ndarray = field(default_factory=lambda: np.zeros((2, 1, 2)))
     noise_ab: np.ndarray = field(default_factory=lambda: np.ones((2, 3)))
+    window_rows: int = 0
 
     @property
     def n_steps(self) -> int:
@@ -206,6 +221,11 @@ class FilterState:
         return self.window is not None
 
     @property
+    def window_data(self) -> np.ndarray | None:
+        """The start-window samples collected so far, (rows, 17), or None."""
+        return None if self.window is None else self.window[: self.window_rows]
+
+    @property
     def sigma(self) -> np.ndarray:
         return np.sqrt(np.maximum(np.diag(self.P), 0.0))
 
@@ -218,10 +238,11 @@ class FilterState:
         return FilterState(
             self.x.copy(), self.P.copy(), self.x_lin.copy(), int(self.mode),
             self.counters.copy(), self.att_buf.copy(), self.att_ref.copy(), self.att_sized,
-            float(self.elapsed_s), None if self.window is None else self.window.copy(),
+            float(self.elapsed_s),
+            None if self.window is None else self.window[: self.window_rows].copy(),
             None if self.prior_x is None else self.prior_x.copy(),
             None if self.prior_P is None else self.prior_P.copy(), self.att_sums.copy(),
-            self.noise_ab.copy())
+            self.noise_ab.copy(), int(self.window_rows))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (floats written with full precision by ``json``)."""
@@ -230,7 +251,7 @@ class FilterState:
             "mode": int(self.mode), "counters": [int(c) for c in self.counters],
             "att_buf": _to_list(self.att_buf), "att_ref": _to_list(self.att_ref),
             "att_sized": bool(self.att_sized), "elapsed_s": float(self.elapsed_s),
-            "window": _to_list(self.window), "prior_x": _to_list(self.prior_x),
+            "window": _to_list(self.window_data), "prior_x": _to_list(self.prior_x),
             "prior_P": _to_list(self.prior_P), "att_sums": _to_list(self.att_sums),
             "noise_ab": _to_list(self.noise_ab),
         }
@@ -256,7 +277,8 @@ class FilterState:
                        np.zeros(2) if ref is None else ref, bool(d["att_sized"]),
                        float(d["elapsed_s"]), window, arr("prior_x"), arr("prior_P"),
                        np.zeros((2, 1, 2)) if sums is None else sums.reshape(2, -1, 2),
-                       np.ones((2, 3)) if nab is None else nab.reshape(2, 3))
+                       np.ones((2, 3)) if nab is None else nab.reshape(2, 3),
+                       0 if window is None else int(window.shape[0]))
         except (KeyError, AssertionError, ValueError, TypeError) as exc:
             raise ValueError(f"not a saved filter state: {exc!r}") from exc
 
@@ -337,6 +359,7 @@ class Engine:
         st.noise_ab = np.array([[a0] * 3, [float(self.noise_params[3])] * 3])
         if collect:
             st.window = np.zeros((0, _W_COLS))
+            st.window_rows = 0
             st.prior_x, st.prior_P = x0.copy(), P0.copy()
         return st
 
@@ -352,6 +375,7 @@ class Engine:
         st.x_lin = st.x.copy()
         if st.window is not None:
             st.window = None
+            st.window_rows = 0
             st.prior_x = st.prior_P = None
         st.counters[CTR_GATED_RUN] = 0
         return st
@@ -519,9 +543,9 @@ class Engine:
                 rows[:, _W_RATES] = rates[k:e]
                 rows[:, _W_DT] = dt[k:e]
                 rows[:, _W_INC] = inc[k:e]
-                if st.window.shape[0] == 0:
+                if st.window_rows == 0:
                     rows[0, _W_DT] = 0.0
-                st.window = np.concatenate([st.window, rows])
+                _append_window(st, rows)
                 if finish_window:
                     self._anchor(st)
             k = e
@@ -555,7 +579,7 @@ class Engine:
     def _anchor(self, st: FilterState) -> None:
         """End of the start window: fit it and continue anchored (the state after the window's
         last sample is replaced; no output row is rewritten)."""
-        w = st.window
+        w = st.window_data
         assert w is not None and st.prior_x is not None and st.prior_P is not None
         x, P = fit_start_window(
             self.config, st.prior_x, st.prior_P, np.ascontiguousarray(w[:, _W_Z]),
@@ -566,4 +590,5 @@ class Engine:
         st.x, st.P, st.x_lin = x, P, x.copy()
         st.mode = MODE_ANCHORED
         st.window = None
+        st.window_rows = 0
         st.prior_x = st.prior_P = None
