@@ -243,8 +243,7 @@ def estimate_checkpointed(
                                    out.sigma, out.nis, out.gated, out.warmup)
             commit(k, e, frame, {"filter": fs.to_dict()})
             k = e
-        if kind is FilterKind.ANCHORED and "filter" in state and \
-                FilterState.from_dict(state["filter"]).in_start_window:
+        if kind is FilterKind.ANCHORED and fs.in_start_window:
             notes.append("log shorter than the start window: plain EKF output only")
     frame = pd.concat([_read_part(d / p) for p in state["parts"]], ignore_index=True)
     if len(frame) != N:

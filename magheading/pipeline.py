@@ -142,20 +142,14 @@ def _hard_iron_at(data: pd.DataFrame, healthy: int, start: int,
 def _heading_from_first_measurement(inputs: Any, x: np.ndarray) -> float | None:
     """Heading at the first row of ``inputs`` from its first usable measurement, compensated
     with the coefficients of ``x`` and carried back by the rate input (None without one)."""
-    from .estimation.batch import cumulative_offsets
     from .estimation.layout import INDUCED, PERMANENT
-    from .frames import tilt_compensated_heading, wrap_angle
+    from .estimation.start import heading_from_measurements
 
     ok = np.flatnonzero(np.all(np.isfinite(inputs.mag_nT), axis=1)
                         & np.isfinite(inputs.pitch_rad) & np.isfinite(inputs.roll_rad))
     if ok.size == 0:
         return None
-    k = ok[:1]
-    A = x[INDUCED].reshape(3, 3)
-    corrected = np.linalg.solve(np.eye(3) + A, (inputs.mag_nT[k] - x[PERMANENT]).T).T
-    psi = tilt_compensated_heading(corrected, inputs.pitch_rad[k], inputs.roll_rad[k])
-    cum, _ = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
-    return float(wrap_angle(psi[0] - cum[k[0], 0]))
+    return heading_from_measurements(inputs, x[INDUCED].reshape(3, 3), x[PERMANENT], ok[:1])
 
 
 def _continue(engine: Any, state: Any, inputs: Any, heading_sigma_deg: float,

@@ -19,7 +19,23 @@ from .kalman import MODE_COVARIANCE, make_workspace
 from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT
 from .stepper import N_COUNTERS, run_steps
 
-__all__ = ["initial_state", "fit_start_window"]
+__all__ = ["initial_state", "heading_from_measurements", "fit_start_window"]
+
+
+def heading_from_measurements(inputs: FilterInputs, A: np.ndarray, p_nT: np.ndarray,
+                              rows: np.ndarray) -> float:
+    """Heading at the first row of ``inputs`` from the measurements of ``rows``, rad.
+
+    Each measurement is compensated with the coefficients ``A`` (3, 3) and ``p_nT`` (3,),
+    tilt-compensated with the attitude reference (never the INS yaw) and carried back to the
+    first row by the known heading increments; the result is their circular mean.
+    """
+    rows = np.asarray(rows, int)
+    corrected = np.linalg.solve(np.eye(3) + A, (inputs.mag_nT[rows] - p_nT).T).T
+    psi = tilt_compensated_heading(corrected, inputs.pitch_rad[rows], inputs.roll_rad[rows])
+    cum, _ = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
+    psi0 = psi - cum[rows, 0]
+    return float(np.arctan2(np.mean(np.sin(psi0)), np.mean(np.cos(psi0))))
 
 
 def initial_state(inputs: FilterInputs, config: FilterConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -34,7 +50,6 @@ def initial_state(inputs: FilterInputs, config: FilterConfig) -> tuple[np.ndarra
     A0 = np.asarray(config.induced_prior, float).reshape(3, 3)
     p0 = np.asarray(config.permanent_prior_nT, float)
     m = min(max(config.init_samples, 1), len(inputs))
-    z = inputs.mag_nT[:m]
     mag_ok = np.all(np.isfinite(inputs.mag_nT), axis=1)
     att_ok = np.isfinite(inputs.pitch_rad) & np.isfinite(inputs.roll_rad)
     ok = mag_ok[:m] & att_ok[:m]
@@ -50,13 +65,7 @@ def initial_state(inputs: FilterInputs, config: FilterConfig) -> tuple[np.ndarra
                 "magnetometer and attitude together")
         raise ValueError(f"the first {m} samples have no usable {what}{first}; start the "
                          "estimate there (the robust pipeline of `magheading estimate` does)")
-    corrected = np.linalg.solve(np.eye(3) + A0, (z - p0).T).T
-    psi = tilt_compensated_heading(np.where(ok[:, None], corrected, 0.0),
-                                   np.where(ok, inputs.pitch_rad[:m], 0.0),
-                                   np.where(ok, inputs.roll_rad[:m], 0.0))
-    cum, _ = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
-    psi0 = psi - cum[:m, 0]
-    x[HEADING] = np.arctan2(np.mean(np.sin(psi0[ok])), np.mean(np.cos(psi0[ok])))
+    x[HEADING] = heading_from_measurements(inputs, A0, p0, np.flatnonzero(ok))
     x[INCLINATION] = inputs.prior.inclination_rad[0]
     x[FIELD] = inputs.prior.total_nT[0]
     x[INDUCED] = A0.ravel()
