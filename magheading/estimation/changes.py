@@ -30,6 +30,8 @@ __all__ = [
     "Channel",
     "StartedFilter",
     "ChangeOutputs",
+    "ChangeSetup",
+    "begin_change_run",
     "start_filter",
     "jump_covariance",
     "body_rate",
@@ -438,6 +440,34 @@ class ChangeOutputs:
         return ChangeRun(layout, self.x, self.sigma, self.nis, self.gated, self.warmup,
                          self.prob, self.structure, self.disturbed, events, self.nominal_x,
                          self.nominal_sigma)
+
+
+@dataclass
+class ChangeSetup:
+    """What every change-following run starts with (:func:`begin_change_run`)."""
+
+    config: SwitchingConfig
+    layout: StateLayout
+    out: ChangeOutputs
+    started: StartedFilter
+    known: set[int]
+    jump_cov: np.ndarray
+    channel: Channel
+
+
+def begin_change_run(inputs: FilterInputs, config: SwitchingConfig | None,
+                     started: StartedFilter | None,
+                     event_times_s: tuple[float, ...]) -> ChangeSetup:
+    """The common start of the change followers: configuration, output buffers filled over the
+    start window, the known event rows (validated), the jump covariance and a channel copied
+    from the start (``started`` is shared, never modified)."""
+    cfg = config or SwitchingConfig()
+    lay = cfg.filter.layout
+    out = ChangeOutputs(len(inputs), lay.size)
+    sf = started or start_filter(inputs, cfg.filter)
+    out.fill_start(sf)
+    known = known_indices(inputs, sf.start, tuple(event_times_s))
+    return ChangeSetup(cfg, lay, out, sf, known, jump_covariance(lay, cfg), sf.channel.copy())
 
 
 def known_indices(inputs: FilterInputs, start: int, times: tuple[float, ...]) -> set[int]:

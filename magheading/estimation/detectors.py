@@ -29,13 +29,10 @@ import numpy as np
 
 from .changes import (
     ChangeMethod,
-    ChangeOutputs,
     ChangeRun,
     StartedFilter,
     SwitchingConfig,
-    jump_covariance,
-    known_indices,
-    start_filter,
+    begin_change_run,
 )
 from .inputs import FilterInputs
 from .layout import INDUCED, PERMANENT
@@ -51,15 +48,10 @@ def run_known_time(
     started: StartedFilter | None = None,
 ) -> ChangeRun:
     """Heading filter with covariance restoration at known event times (the oracle)."""
-    cfg = config or SwitchingConfig()
-    lay = cfg.filter.layout
+    su = begin_change_run(inputs, config, started, event_times_s)
+    cfg, lay, out, sf, known, Qj, ch = (su.config, su.layout, su.out, su.started, su.known,
+                                        su.jump_cov, su.channel)
     N = len(inputs)
-    out = ChangeOutputs(N, lay.size)
-    sf = started or start_filter(inputs, cfg.filter)
-    out.fill_start(sf)
-    known = known_indices(inputs, sf.start, tuple(event_times_s))
-    Qj = jump_covariance(lay, cfg)
-    ch = sf.channel.copy()
     det: list[tuple[int, float]] = []
     for k in range(sf.start, N):
         if k in known:
@@ -85,15 +77,10 @@ def run_cusum(
 
     ``change_prob`` holds ``g_k / threshold`` clipped to [0, 1].
     """
-    cfg = config or SwitchingConfig()
-    lay = cfg.filter.layout
+    su = begin_change_run(inputs, config, started, event_times_s)
+    cfg, lay, out, sf, known, Qj, ch = (su.config, su.layout, su.out, su.started, su.known,
+                                        su.jump_cov, su.channel)
     N = len(inputs)
-    out = ChangeOutputs(N, lay.size)
-    sf = started or start_filter(inputs, cfg.filter)
-    out.fill_start(sf)
-    known = known_indices(inputs, sf.start, tuple(event_times_s))
-    Qj = jump_covariance(lay, cfg)
-    ch = sf.channel.copy()
     t = inputs.time_s
     g = 0.0
     last = -np.inf
@@ -131,15 +118,11 @@ def run_glr(
 
     ``change_prob`` holds the largest window statistic / threshold, clipped to [0, 1].
     """
-    cfg = config or SwitchingConfig()
-    lay = cfg.filter.layout
+    su = begin_change_run(inputs, config, started, event_times_s)
+    cfg, lay, out, sf, known, Qj, ch = (su.config, su.layout, su.out, su.started, su.known,
+                                        su.jump_cov, su.channel)
     n = lay.size
     N = len(inputs)
-    out = ChangeOutputs(N, n)
-    sf = started or start_filter(inputs, cfg.filter)
-    out.fill_start(sf)
-    known = known_indices(inputs, sf.start, tuple(event_times_s))
-    Qj = jump_covariance(lay, cfg)
     idx = np.r_[np.arange(n)[INDUCED], np.arange(n)[PERMANENT]]
     q = len(idx)
     E = np.zeros((n, q))
@@ -153,7 +136,6 @@ def run_glr(
     F = np.zeros((0, n, q))
     C = np.zeros((0, q, q))
     d = np.zeros((0, q))
-    ch = sf.channel.copy()
     last = -np.inf
     det: list[tuple[int, float]] = []
     for k in range(sf.start, N):

@@ -38,14 +38,13 @@ from ..frames import dcm_body_to_nav, wrap_angle
 from .changes import (
     ChangeEvent,
     ChangeMethod,
-    ChangeOutputs,
     ChangeRun,
     Channel,
     StartedFilter,
     SwitchingConfig,
+    begin_change_run,
     body_rate,
     jump_covariance,
-    known_indices,
     motion_noise_var,
     start_filter,
 )
@@ -125,15 +124,10 @@ def run_switching(
     -------
     ChangeRun
     """
-    cfg = config or SwitchingConfig()
-    fcfg = cfg.filter
-    lay = fcfg.layout
-    N, n = len(inputs), lay.size
-    out = ChangeOutputs(N, n)
-    sf = started or start_filter(inputs, fcfg)
-    out.fill_start(sf)
-    Qj = jump_covariance(lay, cfg)
-    ch0 = sf.channel.copy()
+    su = begin_change_run(inputs, config, started, event_times_s)
+    cfg, lay, out, sf, known, Qj, ch0 = (su.config, su.layout, su.out, su.started, su.known,
+                                         su.jump_cov, su.channel)
+    N = len(inputs)
     ch1 = ch0.copy()
     log_mu0, log_mu1 = 0.0, -np.inf
     detections: list[tuple[int, float]] = []
@@ -141,7 +135,6 @@ def run_switching(
                else None)
     t = inputs.time_s
     last_det = -np.inf
-    known = known_indices(inputs, sf.start, tuple(event_times_s))
     xvar = motion_noise_var(inputs, cfg.rate_noise_s)
     qj_diag = np.diag(Qj)
     converged = True
