@@ -373,6 +373,7 @@ def align_time(inputs: FilterInputs, config: FilterConfig) -> tuple[FilterInputs
     (``"estimated"``; causal).  The paper's EKF: none.  Returns the inputs to run and
     ``(delay_s, source)`` (``None`` for the EKF without a given delay).
     """
+    from .start import start_window_end
     from .timing import delayed_inputs, scan_delay
 
     if config.mag_delay_s is not None:
@@ -380,8 +381,7 @@ def align_time(inputs: FilterInputs, config: FilterConfig) -> tuple[FilterInputs
             float(config.mag_delay_s), "given")
     if config.kind is not FilterKind.ANCHORED or not config.estimate_delay:
         return inputs, None
-    elapsed = np.cumsum(np.r_[0.0, inputs.dt_s[1:]])
-    w_end = int(np.searchsorted(elapsed, config.start_window_s, side="left"))
+    w_end = start_window_end(inputs.dt_s, config.start_window_s)
     if w_end >= len(inputs) - 1:
         return inputs, (0.0, "too short to estimate")
     est = scan_delay(inputs, config, w_end, config.delay_max_s)

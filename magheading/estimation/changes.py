@@ -21,6 +21,7 @@ from .config import FilterConfig
 from .engine import Engine, FilterState, RunOutput, Sample, UpdateInfo
 from .inputs import FilterInputs
 from .layout import INDUCED, PERMANENT, StateLayout
+from .start import start_window_end
 
 __all__ = [
     "ChangeMethod",
@@ -388,9 +389,7 @@ def start_filter(inputs: FilterInputs, config: FilterConfig) -> StartedFilter:
     (the EKF's own convergence transient would look like changes).
     """
     N = len(inputs)
-    dt = inputs.dt_s
-    elapsed = np.cumsum(np.r_[0.0, dt[1:]])
-    w_end = int(np.searchsorted(elapsed, config.start_window_s, side="left"))
+    w_end = start_window_end(inputs.dt_s, config.start_window_s)
     start = min(w_end + 2, N)
     engine = Engine(config)
     state, out = engine.run(engine.initial_state(inputs), inputs, 0, start)

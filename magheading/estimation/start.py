@@ -19,7 +19,16 @@ from .kalman import MODE_COVARIANCE, make_workspace
 from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT
 from .stepper import N_COUNTERS, run_steps
 
-__all__ = ["initial_state", "heading_from_measurements", "fit_start_window"]
+__all__ = ["initial_state", "heading_from_measurements", "start_window_end",
+           "fit_start_window"]
+
+
+def start_window_end(dt_s: np.ndarray, start_window_s: float) -> int:
+    """Last row of the start window: the first row at which the time elapsed since row 0
+    (the sum of ``dt_s[1:]``) reaches ``start_window_s`` (``len(dt_s)`` when never).  The
+    engine collects the same rows sample by sample."""
+    elapsed = np.cumsum(np.r_[0.0, np.asarray(dt_s, float)[1:]])
+    return int(np.searchsorted(elapsed, start_window_s, side="left"))
 
 
 def heading_from_measurements(inputs: FilterInputs, A: np.ndarray, p_nT: np.ndarray,
