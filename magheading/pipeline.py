@@ -27,6 +27,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -240,6 +241,7 @@ def estimate_robust(
     *,
     clean: CleanConfig | None = None,
     health: HealthConfig | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> PipelineResult:
     """Clean the input, estimate causally with restarts and health checks.
 
@@ -252,6 +254,9 @@ def estimate_robust(
         adapted at restarts.
     clean : CleanConfig, optional
     health : HealthConfig, optional
+    progress : callable, optional
+        ``progress(rows_done, rows_total)`` after each segment (the filter between two
+        restarts) of the cleaned log.
 
     Returns
     -------
@@ -423,6 +428,8 @@ def estimate_robust(
         pieces.append((s, frame))
         seg_id[s:e] = len(pieces) - 1
         k += 1
+        if progress is not None:
+            progress(e, n)
     rep.restarts.extend(restarts)
     out_frame = _assemble(pieces, n, t, t_in, rep, seg_id, restart_rows, good,
                           base_cfg.gate if filtered else None)

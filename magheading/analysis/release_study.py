@@ -17,6 +17,7 @@ before the true change on the runs with it).
 from __future__ import annotations
 
 import json
+import math
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ import numpy as np
 __all__ = [
     "ReleaseStudyConfig",
     "release_scenario",
+    "resolve_event_time",
     "run_release_study",
     "study_markdown",
     "write_study",
@@ -60,7 +62,9 @@ class ReleaseStudyConfig:
     scenario : str
         Bundled scenario name or TOML path (must have exactly one carrier event).
     minutes : float | None
-        Truncate the flights (None: full scenario).
+        Truncate the flights (None: full scenario).  When the scenario's change falls after
+        the end (or within 60 s of it), it is moved inside the flight (see
+        :func:`resolve_event_time`).
     event_time_s : float | None
         Move the change to this time (None: the scenario's).
     switching : SwitchingConfig | None
@@ -78,6 +82,8 @@ class ReleaseStudyConfig:
     def __post_init__(self) -> None:
         if self.runs < 1:
             raise ValueError(f"ReleaseStudyConfig.runs must be >= 1, got {self.runs}")
+        if self.minutes is not None and not self.minutes > 0:
+            raise ValueError(f"ReleaseStudyConfig.minutes must be > 0, got {self.minutes}")
         bad = set(self.methods) - set(METHODS)
         if bad:
             raise ValueError(f"ReleaseStudyConfig.methods: unknown {sorted(bad)} (have {METHODS})")
@@ -117,6 +123,54 @@ def release_scenario(name: str = "payload-release", event_times_s: tuple[float, 
     return scenario_from_dict(data, source=name)
 
 
+#: Shortest stretch of flight the study needs before the change (after the start window) and
+#: after it (the first metric window), s.
+MIN_BEFORE_S = 30.0
+MIN_AFTER_S = 60.0
+
+
+def resolve_event_time(cfg: ReleaseStudyConfig) -> tuple[float, str | None]:
+    """The change time the study uses, and a note when it is not the scenario's.
+
+    The change must leave the start window of the filters plus :data:`MIN_BEFORE_S` before
+    it and :data:`MIN_AFTER_S` of flight after it.  A scenario change that does not (typically
+    after the end of a flight shortened by ``minutes``) is moved to the latest time that does;
+    a given ``event_time_s`` that does not, a scenario without a change event, or a flight
+    too short for any, raise :class:`ValueError` with what to change.
+    """
+    from ..estimation.switching import SwitchingConfig
+    from ..trajectory import plan_duration_s
+
+    sc = release_scenario(cfg.scenario)
+    events = list(sc.spec.carrier.events)
+    if not events:
+        raise ValueError(f"scenario {cfg.scenario}: has no carrier change event "
+                         "([[carrier.events]]); the study needs one (payload-release has one)")
+    duration = plan_duration_s(sc.plan)
+    if cfg.minutes is not None:
+        duration = min(duration, 60.0 * cfg.minutes)
+    start_s = float((cfg.switching or SwitchingConfig()).filter.start_window_s)
+    lo, hi = start_s + MIN_BEFORE_S, duration - MIN_AFTER_S
+    if hi < lo:
+        need = (lo + MIN_AFTER_S) / 60.0
+        raise ValueError(
+            f"a {duration / 60.0:.3g}-min flight is too short for the study: the change needs "
+            f"the {start_s:g}-s start window and {MIN_BEFORE_S:g} s before it and "
+            f"{MIN_AFTER_S:g} s after it (minutes >= {math.ceil(need * 10) / 10:g})")
+    if cfg.event_time_s is not None:
+        t = float(cfg.event_time_s)
+        if not lo <= t <= hi:
+            raise ValueError(f"event time {t:g} s: must lie in [{lo:g}, {hi:g}] s for this "
+                             f"{duration / 60.0:.3g}-min flight")
+        return t, None
+    t0 = float(events[0].time_s)
+    if lo <= t0 <= hi:
+        return t0, None
+    t = min(max(t0, lo), hi)
+    return t, (f"the scenario's change at {t0:g} s leaves less than {MIN_AFTER_S:g} s of the "
+               f"{duration / 60.0:.3g}-min flight after it: moved to {t:g} s")
+
+
 def _heading_error_rad(frame: Any, record: Any) -> np.ndarray:
     from ..frames import wrap_angle
 
@@ -132,7 +186,8 @@ def _window_mask(t: np.ndarray, t_change: float, t_start: float, lo: float | Non
     return (t >= t_change + lo) & (t < t_change + hi)
 
 
-def _one_run(cfg: ReleaseStudyConfig, index: int, keep_figure: bool) -> dict[str, Any]:
+def _one_run(cfg: ReleaseStudyConfig, index: int, keep_figure: bool,
+             step: Callable[[], None] | None = None) -> dict[str, Any]:
     from ..estimation.inputs import prepare_inputs
     from ..estimation.switching import (
         ChangeMethod,
@@ -192,6 +247,8 @@ def _one_run(cfg: ReleaseStudyConfig, index: int, keep_figure: bool) -> dict[str
                 m["hours_nochange"] = hours
                 m["sse_steady"] = float(np.sum(err[steady] ** 2))
                 m["n_steady"] = int(steady.sum())
+            if step is not None:
+                step()
         if t_change is not None:
             bound = pcrb(rec, inputs, scfg.filter, jump_covariance(scfg.filter.layout, scfg))
             b = bound[:, 0]
@@ -201,6 +258,8 @@ def _one_run(cfg: ReleaseStudyConfig, index: int, keep_figure: bool) -> dict[str
                 pc[f"sse_{w}"] = float(np.sum(b[mask] ** 2))
                 pc[f"n_{w}"] = int(mask.sum())
             out["t_change_s"] = t_change
+        if step is not None:
+            step()
     return out
 
 
@@ -236,21 +295,42 @@ def run_release_study(
 ) -> dict[str, Any]:
     """Run the study; returns ``{"config", "table", "runs", "trace"}`` (JSON-ready).
 
-    ``progress(done, total)`` is called after each run.
+    ``progress(done, total)`` is called as the work advances: ``total`` counts, per run, each
+    method on the flight with and on the flight without the change, plus the bound, so a run
+    of one flight reports several steps.  The change time is :func:`resolve_event_time`'s
+    (``config["event_time_s"]``, with its note in ``config["notes"]``).
     """
+    from dataclasses import replace
+
     cfg = config or ReleaseStudyConfig()
+    t_event, note = resolve_event_time(cfg)
+    cfg = replace(cfg, event_time_s=t_event)
+    per_run = 2 * len(cfg.methods) + 1  # known-time is not run on the flight without change
+    per_run -= 1 if "known-time" in cfg.methods else 0
+    total = cfg.runs * (per_run + 1)
+    done = 0
+
+    def step() -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(min(done, total), total)
+
+    if progress is not None:
+        progress(0, total)
     runs = []
     for i in range(cfg.runs):
-        runs.append(_one_run(cfg, i, keep_figure=True))
-        if progress is not None:
-            progress(i + 1, cfg.runs)
+        runs.append(_one_run(cfg, i, keep_figure=True, step=step))
+    if progress is not None:
+        progress(total, total)
     trace = {k: v.pop("trace") for k, v in runs[0]["methods"].items() if "trace" in v}
     for r in runs[1:]:
         for v in r["methods"].values():
             v.pop("trace", None)
     return {
         "config": {"runs": cfg.runs, "master_seed": cfg.master_seed, "scenario": cfg.scenario,
-                   "minutes": cfg.minutes, "methods": list(cfg.methods)},
+                   "minutes": cfg.minutes, "methods": list(cfg.methods),
+                   "event_time_s": t_event, "notes": [note] if note else []},
         "table": _summarize(runs, cfg.methods),
         "runs": runs,
         "trace": trace,
@@ -289,33 +369,57 @@ def study_markdown(study: dict[str, Any]) -> str:
             f" | {_fmt(s.get('detected'))} | {_fmt(s.get('false_alarms'))}"
             f" | {_fmt(s.get('false_alarms_per_hour'), 3)} |")
     lines += ["", "`known-time` is the oracle (covariance restoration at the true change time); "
-              "`pcrb` is the posterior Cramér–Rao bound with the known change time.", ""]
+              "`pcrb` is the posterior Cramér–Rao bound with the known change time.  – : not "
+              "applicable (no detector, or not run on the flights without change) or no sample "
+              "in that window.", ""]
+    if c.get("event_time_s") is not None:
+        lines.insert(1, "")
+        lines.insert(2, f"Change at {c['event_time_s']:g} s"
+                     + (f" of {c['minutes']:g}-min flights" if c.get("minutes") else "") + "."
+                     + "".join(f"  Note: {n}." for n in c.get("notes", [])))
     return "\n".join(lines)
 
 
 def plot_study(study: dict[str, Any], path: str | Path) -> Path:
-    """Figure: heading error and change probability of run 0 around the change."""
-    import matplotlib
+    """Figure: heading error and change probability of run 0 around the change.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    Drawn on a bare :class:`matplotlib.figure.Figure` (Agg canvas, no pyplot state).  Without
+    a trace (no change inside the flight) the panels say so instead of staying empty.
+    """
+    from matplotlib.figure import Figure
 
-    tc = study.get("t_change_s") or 0.0
-    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(9, 6))
-    for name, tr in study["trace"].items():
-        t = np.asarray(tr["time_s"]) - tc
+    tc = study.get("t_change_s")
+    fig = Figure(figsize=(9, 6), layout="constrained")
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    trace = study.get("trace") or {}
+    t_end = 300.0
+    for name, tr in trace.items():
+        t = np.asarray(tr["time_s"], float) - (tc or 0.0)
+        t_end = float(t[-1]) if t.size else t_end
         ax1.plot(t, tr["heading_error_deg"], label=name, lw=0.8)
         ax2.plot(t, tr["change_prob"], label=name, lw=0.8)
+    if trace:
+        err = np.concatenate([np.asarray(tr["heading_error_deg"], float)
+                              for tr in trace.values()])
+        err = np.abs(err[np.isfinite(err)])
+        lim = float(np.percentile(err, 99)) * 1.2 if err.size else 1.0
+        ax1.set_ylim(-max(lim, 0.1), max(lim, 0.1))
+        ax1.legend(fontsize=8, ncol=len(trace))
+        ax1.set_xlim(max(-60.0, -(tc or 0.0)), min(300.0, t_end))
+        for ax in (ax1, ax2):
+            ax.axvline(0.0, color="k", lw=0.6, ls="--")
+            ax.grid(alpha=0.3)
+    else:
+        for ax in (ax1, ax2):
+            ax.text(0.5, 0.5, "no change inside the flight: nothing to show", ha="center",
+                    va="center", transform=ax.transAxes)
     ax1.set_ylabel("heading error, deg")
-    ax1.set_ylim(-1.0, 1.0)
-    ax1.legend(fontsize=8)
     ax2.set_ylabel("change_prob")
     ax2.set_xlabel("time after the change, s")
-    ax1.set_xlim(-60, 300)
-    fig.tight_layout()
+    fig.suptitle(f"Payload-release study, run 0 (change at {tc:g} s)" if tc is not None
+                 else "Payload-release study, run 0")
     path = Path(path)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 

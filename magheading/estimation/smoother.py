@@ -41,6 +41,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..frames import wrap_angle
+from ..progress import WorkCounter
 from .attitude import jacobian_attitude
 from .batch import cumulative_offsets
 from .config import FilterConfig, FilterKind
@@ -220,6 +221,7 @@ class _Forward:
         self._h = np.zeros(3)
         self._H = np.zeros((3, n))
         self._J = np.zeros((3, 2))
+        self.work: WorkCounter | None = None  # progress (magheading.progress.report)
 
     @property
     def gated_run(self) -> int:
@@ -260,6 +262,8 @@ class _Forward:
             nis, gated = self._update_linearized(x, P, k, z)
         self.nis[k] = nis
         self.gated[k] = gated
+        if self.work is not None:
+            self.work.add()
 
     def _update_linearized(self, x: np.ndarray, P: np.ndarray, k: int,
                            z: np.ndarray) -> tuple[float, bool]:
@@ -316,7 +320,8 @@ class _Forward:
 
 def _backward(seg: _Segment, x_s_end: np.ndarray, P_s_end: np.ndarray, dt: np.ndarray,
               bias_idx: int, out_x: np.ndarray, out_s: np.ndarray,
-              out_P: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+              out_P: np.ndarray | None, work: WorkCounter | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
     """Smooth a segment whose last sample's smoothed values are given; fill outputs."""
     m = seg.x_f.shape[0]
     x_s, P_s = x_s_end, P_s_end
@@ -333,17 +338,21 @@ def _backward(seg: _Segment, x_s_end: np.ndarray, P_s_end: np.ndarray, dt: np.nd
         out_s[k] = np.sqrt(np.maximum(np.diag(P_s), 0.0))
         if out_P is not None:
             out_P[k] = P_s
+        if work is not None:
+            work.add()
     return x_s, P_s
 
 
 def _one_pass(
     inputs: FilterInputs, config: FilterConfig, x0: np.ndarray, P0: np.ndarray,
     path: np.ndarray | None, att_jac: np.ndarray, checkpoint_every: int, keep_cov: bool,
+    work: WorkCounter | None = None,
 ) -> SmootherResult:
     N = len(inputs)
     lay = config.layout
     n = lay.size
     fw = _Forward(inputs, config, path, att_jac)
+    fw.work = work
     out_x = np.empty((N, n))
     out_s = np.empty((N, n))
     xf_all = np.empty((N, n))
@@ -357,7 +366,7 @@ def _one_pass(
         xf_all[:] = seg.x_f
         sf_all[:] = np.sqrt(np.maximum(np.diagonal(seg.P_f, axis1=1, axis2=2), 0.0))
         _, P_first = _backward(seg, seg.x_f[-1], seg.P_f[-1], dt, bias, out_x, out_s,
-                                     out_P)
+                               out_P, work)
         P_last = seg.P_f[-1].copy()
     else:
         m = checkpoint_every
@@ -388,7 +397,7 @@ def _one_pass(
                 continue
             fw.gated_run = int(ck_run[i])  # same gating decisions as the first run
             seg = fw.segment(ck_x[i], ck_P[i], s, e + 1, first_is_filtered=True)
-            x_s, P_s = _backward(seg, x_s, P_s, dt, bias, out_x, out_s, out_P)
+            x_s, P_s = _backward(seg, x_s, P_s, dt, bias, out_x, out_s, out_P, work)
         fw.nis, fw.gated = saved
         if N == 1:
             out_x[0], out_s[0] = x_s, np.sqrt(np.maximum(np.diag(P_s), 0.0))
@@ -482,6 +491,10 @@ def smooth(
         raise ValueError("smooth: empty input")
     att_jac = jacobian_attitude(inputs.pitch_rad, inputs.roll_rad, inputs.dt_s, config)
     args = (att_jac, opt.checkpoint_every)
+    # progress: updates (forward, and the re-runs of a checkpointed backward pass) + backward steps
+    per_pass = (2 if opt.checkpoint_every <= 0 or opt.checkpoint_every >= N else 3) * N
+    work = WorkCounter(per_pass * (opt.passes if opt.linearization is Linearization.RELINEARIZED
+                                   else 1))
     notes: list[str] = list(inputs.notes)
     filtered: FilterResult | None = None
     if config.noise_adaptive:
@@ -492,11 +505,13 @@ def smooth(
         notes.append(f"magnetometer noise held at {noise:.3g} nT (estimated by the filter)")
     if opt.linearization is Linearization.FIXED:
         lin = prior_path(inputs, x0, config.layout.bias_index)
-        res = _one_pass(inputs, config, x0, P0, lin, *args, opt.keep_covariance)
+        res = _one_pass(inputs, config, x0, P0, lin, *args, opt.keep_covariance, work)
+        work.finish()
         notes.append("fixed linearization on the prior path (linear-Gaussian smoother)")
         return replace(res, notes=tuple(notes))
     if opt.linearization is Linearization.EKF:
-        res = _one_pass(inputs, config, x0, P0, None, *args, opt.keep_covariance)
+        res = _one_pass(inputs, config, x0, P0, None, *args, opt.keep_covariance, work)
+        work.finish()
         return replace(res, notes=tuple(notes))
     if path is None:
         lin = initial_path(inputs, config, filtered)
@@ -508,8 +523,9 @@ def smooth(
     last: SmootherResult | None = None
     for i in range(opt.passes):
         last = _one_pass(inputs, config, x0, P0, np.ascontiguousarray(lin), *args,
-                         opt.keep_covariance and i == opt.passes - 1)
+                         opt.keep_covariance and i == opt.passes - 1, work)
         lin = last.x
+    work.finish()
     if last is None:  # SmootherOptions already rejects passes < 1
         raise ValueError(f"SmootherOptions.passes must be >= 1, got {opt.passes}")
     return replace(last, notes=tuple(notes))
