@@ -14,6 +14,7 @@ from dataflash_writer import DataFlashWriter
 
 from magheading.frames import body_field
 from magheading.io.ardupilot import read_ardupilot
+from magheading.onboard import MagInput
 from magheading.record import RecordError
 
 
@@ -37,7 +38,7 @@ ODI = np.array([0.02, -0.01, 0.015])
 MAT = np.array([[DIA[0], ODI[0], ODI[1]], [ODI[0], DIA[1], ODI[2]], [ODI[1], ODI[2], DIA[2]]])
 
 
-def _write_log(path: Path, duration_s: float = 6.0) -> dict:
+def _write_log(path: Path, duration_s: float = 6.0, matrix_params: bool = True) -> dict:
     w = DataFlashWriter()
     w.define("PARM", "QNff", "TimeUS,Name,Value,Default")
     w.define("MAG", "QBhhhhhhhhhBI", "TimeUS,I,MagX,MagY,MagZ,OfsX,OfsY,OfsZ,MOX,MOY,MOZ,Health,S")
@@ -50,8 +51,9 @@ def _write_log(path: Path, duration_s: float = 6.0) -> dict:
     )
     for ax, i in zip("XYZ", range(3), strict=True):
         w.write("PARM", TimeUS=1000, Name=f"COMPASS_OFS_{ax}", Value=OFS_MG[i])
-        w.write("PARM", TimeUS=1000, Name=f"COMPASS_DIA_{ax}", Value=DIA[i])
-        w.write("PARM", TimeUS=1000, Name=f"COMPASS_ODI_{ax}", Value=ODI[i])
+        if matrix_params:
+            w.write("PARM", TimeUS=1000, Name=f"COMPASS_DIA_{ax}", Value=DIA[i])
+            w.write("PARM", TimeUS=1000, Name=f"COMPASS_ODI_{ax}", Value=ODI[i])
     t0_us = 2_000_000
     # IMU at 200 Hz, ATT at 25 Hz, MAG at 10 Hz (offset stamps), GPS at 5 Hz
     events = []
@@ -181,3 +183,35 @@ def test_bad_files_raise(tmp_path, log):
     head.write_bytes(path.read_bytes()[:2000])  # only FMT/PARM messages
     with pytest.raises(RecordError, match="head.bin.*MAG"):
         read_ardupilot(head)
+
+
+def test_mag_input_reports_raw_reconstruction(log):
+    path, _ = log
+    mi = MagInput.from_dict(read_ardupilot(path).meta["mag_input"])
+    assert (mi.autopilot, mi.topic, mi.instance, mi.index, mi.state) == (
+        "ardupilot", "MAG", 0, 1, "raw")
+    assert {"COMPASS_OFS_X", "COMPASS_DIA_X", "COMPASS_ODI_Z"} <= set(mi.params)
+    assert "undone" in mi.describe()
+
+
+def test_logged_calibrated_field_composes_back_to_raw(log):
+    """undo_calibration=False keeps ArduPilot's corrected field; its Poisson equivalent
+    (s M)⁻¹ c − OFS rebuilds the raw field (to the int16-mG quantization)."""
+    path, truth = log
+    rec = read_ardupilot(path, undo_calibration=False)
+    mi = MagInput.from_dict(rec.meta["mag_input"])
+    assert mi.state == "applied" and mi.calibrated_on_board
+    assert np.max(np.abs(mi.raw_field(rec.mag_nT) - truth["raw"])) < 80.0
+    assert np.median(np.abs(rec.mag_nT - truth["raw"])) > 1000.0
+
+
+def test_unknown_matrix_is_reported(tmp_path):
+    """Without COMPASS_DIA/ODI in the log the applied matrix is unknown: the reconstruction is not
+    the raw field, and mag_input says so (calibrate refuses autopilot parameters)."""
+    path = tmp_path / "nomatrix.bin"
+    _write_log(path, matrix_params=False)
+    for undo in (True, False):
+        rec = read_ardupilot(path, undo_calibration=undo)
+        mi = MagInput.from_dict(rec.meta["mag_input"])
+        assert mi.state == "unknown" and not mi.exportable
+        assert "COMPASS_DIA_X" in mi.reason and "unknown" in mi.reason

@@ -21,8 +21,14 @@ With ``undo_calibration=True`` (default) the field the sensor saw (body axes) is
 ``s`` from the last ``PARM`` values.  This is the quantity our model ``r = (I+A)H + p`` describes,
 so coefficients fitted on it can be exported back with
 :func:`magheading.calibration_export.to_ardupilot`.  When ``DIA``/``ODI`` parameters are missing
-the matrix is taken as identity (noted in ``meta``).  Older firmware added ``MO`` before the
-matrix; the difference is ``(M − I)·MO``, negligible unless motor compensation is large.
+the matrix is taken as identity (noted in ``meta``) and ``meta["mag_input"]``
+(:class:`magheading.onboard.MagInput`) is ``unknown`` — the reconstruction is then not the raw
+field and ``calibrate`` refuses autopilot parameters (as it does when a compass parameter changes
+during the log); with the parameters present it is ``raw``.  With ``undo_calibration=False`` the
+record keeps the corrected field and ``mag_input`` is ``applied`` (the correction's Poisson
+equivalent ``raw = (s M)⁻¹ logged − OFS``, motor offsets neglected), for an export composed with
+it.  Older firmware added ``MO`` before the matrix; the difference is ``(M − I)·MO``, negligible
+unless motor compensation is large.
 
 Rates and timing: see :func:`magheading.io.generic.assemble_on_mag_stamps` (attitude
 interpolated onto the MAG stamps, heading rate from the gyro by default).
@@ -38,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from magheading.io.generic import assemble_on_mag_stamps
+from magheading.onboard import APPLIED, META_KEY, RAW, UNKNOWN, MagInput
 from magheading.record import FlightRecord, RecordError
 
 __all__ = ["read_ardupilot", "compass_param_names", "MG_TO_NT"]
@@ -62,6 +69,19 @@ def compass_param_names(compass_index: int = 1) -> dict[str, str]:
             names[f"{kind.lower()}_{ax.lower()}"] = f"COMPASS_{kind}{sfx}_{ax}"
     names["scale"] = f"COMPASS_SCALE{sfx}"
     return names
+
+
+def _changed_during(param_log: list[tuple[float, str, float]], names: set[str], t0_us: float,
+                    t1_us: float) -> str:
+    """The first of ``names`` whose value changes between ``t0_us`` and ``t1_us`` ("" if none)."""
+    last: dict[str, float] = {}
+    for t, name, value in param_log:
+        if name not in names:
+            continue
+        if name in last and value != last[name] and t0_us <= t <= t1_us:
+            return f"{name} ({last[name]:g} -> {value:g} at {t * 1e-6:.1f} s)"
+        last[name] = value
+    return ""
 
 
 def _open(path: Path) -> Any:
@@ -123,6 +143,7 @@ def read_ardupilot(
     mag_name = "MAG" if compass_instance == 0 else f"MAG{compass_instance + 1}"
     rows: dict[str, list] = {"MAG": [], "ATT": [], "IMU": [], "GYR": [], "GPS": []}
     params: dict[str, float] = {}
+    param_log: list[tuple[float, str, float]] = []
     sink = io.StringIO()
     try:
         with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
@@ -133,6 +154,7 @@ def read_ardupilot(
                 typ = m.get_type()
                 if typ == "PARM":
                     params[str(m.Name)] = float(m.Value)
+                    param_log.append((float(getattr(m, "TimeUS", 0)), str(m.Name), float(m.Value)))
                     continue
                 if typ in ("MAG", mag_name):
                     inst = getattr(m, "I", 0 if typ == "MAG" else compass_instance)
@@ -195,33 +217,64 @@ def read_ardupilot(
     names = compass_param_names(compass_instance + 1)
     found = {k: params[v] for k, v in names.items() if v in params}
     meta["compass_params"] = {names[k]: v for k, v in found.items()}
-    if undo_calibration:
-        diag = np.array([found.get(f"dia_{a}", 0.0) for a in "xyz"])
-        if not np.any(diag):
-            diag = np.ones(3)  # ArduPilot treats all-zero diagonals as identity
-        odi = np.array([found.get(f"odi_{a}", 0.0) for a in "xyz"])
-        mat = np.array(
-            [[diag[0], odi[0], odi[1]], [odi[0], diag[1], odi[2]], [odi[1], odi[2], diag[2]]]
+    diag = np.array([found.get(f"dia_{a}", 0.0) for a in "xyz"])
+    if not np.any(diag):
+        diag = np.ones(3)  # ArduPilot treats all-zero diagonals as identity
+    odi = np.array([found.get(f"odi_{a}", 0.0) for a in "xyz"])
+    mat = np.array(
+        [[diag[0], odi[0], odi[1]], [odi[0], diag[1], odi[2]], [odi[1], odi[2], diag[2]]]
+    )
+    scale = found.get("scale", 0.0)
+    scale = scale if 0.0 < scale else 1.0
+    missing = [names[k] for k in (*(f"dia_{a}" for a in "xyz"), *(f"odi_{a}" for a in "xyz"))
+               if k not in found]
+    unknown = ""
+    if missing:
+        meta["calibration_note"] = (
+            "COMPASS_DIA/ODI parameters missing: matrix taken as identity"
         )
-        scale = found.get("scale", 0.0)
-        scale = scale if 0.0 < scale else 1.0
-        if not all(f"dia_{a}" in found for a in "xyz"):
-            meta["calibration_note"] = (
-                "COMPASS_DIA/ODI parameters missing: matrix taken as identity"
-            )
-        try:
-            inv = np.linalg.inv(mat)
-        except np.linalg.LinAlgError as exc:
-            raise RecordError(f"{path}: singular COMPASS_DIA/ODI matrix {mat.tolist()}") from exc
+        unknown = (f"{', '.join(missing)} not in the log's PARM messages: the matrix applied on "
+                   "board is unknown")
+    elif _changed_during(param_log, set(names.values()), mag[0, 0], mag[-1, 0]):
+        unknown = (f"{_changed_during(param_log, set(names.values()), mag[0, 0], mag[-1, 0])} "
+                   "changed during the log")
+    try:
+        inv = np.linalg.inv(mat)
+    except np.linalg.LinAlgError as exc:
+        raise RecordError(f"{path}: singular COMPASS_DIA/ODI matrix {mat.tolist()}") from exc
+    primary = params.get("COMPASS_PRIMARY")
+    mag_notes: list[str] = []
+    if primary is not None and int(primary) != compass_instance:
+        mag_notes.append(f"compass instance {compass_instance} is not the primary "
+                         f"(COMPASS_PRIMARY = {int(primary)})")
+    used = {names[k]: v for k, v in found.items()}
+    is_primary = primary is not None and int(primary) == compass_instance
+    base: dict[str, Any] = dict(autopilot="ardupilot", topic="MAG", instance=int(compass_instance),
+                                index=compass_instance + 1, params=used,
+                                primary="COMPASS_PRIMARY" if is_primary else "")
+    if undo_calibration:
         field = (field - mot) @ inv.T / scale - ofs
         conversions.append(
             "raw field reconstructed: M^-1 (Mag - MO) / COMPASS_SCALE - Ofs "
             f"(M = {mat.tolist()}, scale = {scale:g})"
         )
         meta["calibration_undone"] = True
+        mag_in = MagInput(state=UNKNOWN if unknown else RAW, reason=unknown,
+                          notes=tuple(mag_notes), **base)
     else:
         meta["calibration_undone"] = False
         conversions.append("field kept as logged (ArduPilot calibration applied)")
+        if unknown or np.ptp(ofs, axis=0).max() > 0.0:
+            why = unknown or "the logged offsets OfsX/Y/Z change during the log"
+            mag_in = MagInput(state=UNKNOWN, reason=why, notes=tuple(mag_notes), **base)
+        else:
+            # logged = s M (raw + OFS) + MO  <=>  raw = (s M)^-1 logged - OFS (MO neglected)
+            if np.any(mot):
+                mag_notes.append("motor-interference offsets MO are not composed")
+            mag_in = MagInput(state=APPLIED, onboard_A=inv / scale - np.eye(3),
+                              onboard_p_nT=-ofs[0], notes=tuple(mag_notes),
+                              **base)
+    meta[META_KEY] = mag_in.to_dict()
 
     att = np.asarray(rows["ATT"], float)
     t_att = att[:, 0] * 1e-6
