@@ -30,6 +30,7 @@ difference (``field_weight``, relative to the field) so that what heading alone 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,7 +89,8 @@ def euler321_matrix(roll_deg: float, pitch_deg: float, yaw_deg: float) -> NDArra
 def euler321_angles(matrix: ArrayLike) -> tuple[float, float, float]:
     """``(roll, pitch, yaw)`` in degrees with ``euler321_matrix(roll, pitch, yaw) == matrix``.
 
-    Roll and yaw in ``(−180, 180]``, pitch in ``[−90, 90]``.
+    Roll and yaw in ``(−180, 180]``, pitch in ``[−90, 90]`` (at ±90° roll is set to 0 and yaw
+    takes the whole rotation about the vertical).
 
     Raises
     ------
@@ -96,7 +98,10 @@ def euler321_angles(matrix: ArrayLike) -> tuple[float, float, float]:
         If ``matrix`` is not a proper rotation.
     """
     m = _rotation(matrix)
-    yaw, pitch, roll = Rotation.from_matrix(m).as_euler("ZYX", degrees=True)
+    with warnings.catch_warnings():
+        # at pitch ±90° scipy sets roll to 0 and warns; the angles still give the matrix
+        warnings.filterwarnings("ignore", message="Gimbal lock", category=UserWarning)
+        yaw, pitch, roll = Rotation.from_matrix(m).as_euler("ZYX", degrees=True)
     return float(roll), float(pitch), float(yaw)
 
 

@@ -297,3 +297,20 @@ def test_export_flight_validation_and_json(tmp_path):
     d = export_ardupilot(_sym_a(np.random.default_rng(3)), P).to_dict()
     json.dumps(d)
     assert d["rotation"] == "custom" and d["flight_check"] is None
+
+
+def test_custom_rotation_near_gimbal_lock_is_still_exact():
+    import warnings
+
+    from magheading.autopilot_chain import ardupilot_rotation_matrix
+    from magheading.calibration_export import export_ardupilot
+
+    rng = np.random.default_rng(24)
+    a, _ = _rotated_carrier(rng, axis=(0.0, 0.0, 1.0))  # keeps pitch exactly at 90°
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ex = export_ardupilot(a, P, orientation=24)      # PITCH_90 mount
+    assert ex.custom_euler_deg is not None and abs(ex.custom_euler_deg[1] - 90.0) < 1e-6
+    h = _fields(rng)
+    raw = (h @ (np.eye(3) + a).T + P) @ ardupilot_rotation_matrix(24)
+    assert np.abs(apply_ardupilot(ex.params, raw) - h).max() < 1e-6
