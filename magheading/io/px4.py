@@ -310,6 +310,9 @@ def select_magnetometer(log: Px4Topics, *, mag_source: str = "auto",
             if dev is not None:
                 notes.append(f"primary magnetometer {dev} ({how}) not logged: {topic} "
                              f"instance {inst} used instead")
+            else:
+                notes.append(f"primary magnetometer not named in the log: {topic} instance "
+                             f"{inst} used")
             dev, how = None, ""
     else:
         topic = mag_source
