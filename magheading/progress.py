@@ -191,20 +191,26 @@ class ProgressLine:
         pct = 100.0 * frac
         text = self._text(int(done), int(total), pct, now)
         if self.is_tty:
-            if done >= total or now - self._last_draw >= 0.1:
+            if done >= total:
+                if self._next_pct < math.inf:
+                    self._write("\r" + text + "\x1b[K\n")
+                    self._open = False
+                    self.lines += 1
+                    self._next_pct = math.inf
+            elif now - self._last_draw >= 0.1:
                 self._write("\r" + text + "\x1b[K")
                 self._open = True
                 self._last_draw = now
-                if done >= total:
-                    self._end_line()
-                    self.lines += 1
             return
-        if pct + 1e-9 >= self._next_pct or done >= total:
+        if done >= total:
+            if self._next_pct < math.inf:  # the final line once
+                self._write(text + "\n")
+                self.lines += 1
+                self._next_pct = math.inf
+        elif pct + 1e-9 >= self._next_pct:
             self._write(text + "\n")
             self.lines += 1
             self._next_pct = (math.floor(pct / self.step + 1e-9) + 1) * self.step
-            if done >= total:
-                self._next_pct = math.inf
 
     def _text(self, done: int, total: int, pct: float, now: float) -> str:
         unit = f" {self.unit}" if self.unit else ""

@@ -87,7 +87,7 @@ def settle_time(time_s: np.ndarray, settle_s: float | None = None,
             raise ValueError(
                 f"only {left} sample(s) after settle_s = {settle:g} s of a {span:.0f}-s flight: "
                 f"at least {MIN_SAMPLES} are needed; give a smaller settle time (or none: "
-                f"{SHORT_FLIGHT_SHARE:g} of a short flight is used)")
+                f"{SHORT_FLIGHT_SHARE:.0%} of a short flight is used)")
         return settle, notes
     settle = DEFAULT_SETTLE_S
     if span < 2.0 * DEFAULT_SETTLE_S:

@@ -53,10 +53,10 @@ _HEALTH = {"ok": 0, "degraded": 1, "lost": 2}
 
 
 def _figure(rows: int, cols: int = 1, height: float = 2.4, width: float = 9.0,
-            sharex: bool = True) -> tuple[Any, Any]:
+            sharex: bool = True, constrained: bool = True) -> tuple[Any, Any]:
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width, height * rows), layout="constrained")
+    fig = Figure(figsize=(width, height * rows), layout="constrained" if constrained else None)
     axes = fig.subplots(rows, cols, squeeze=False, sharex=sharex)
     return fig, axes
 
@@ -212,7 +212,9 @@ def _nis_figure(frame: pd.DataFrame, gate: float | None, dof: int = 3) -> Any:
 def _coefficient_figure(t: np.ndarray, values: dict[str, np.ndarray],
                         sigmas: dict[str, np.ndarray], truth: dict[str, np.ndarray],
                         title: str, t_label: str = "time [min]") -> Any:
-    fig, axes = _figure(4, 3, height=2.0, width=11.0)
+    # a fixed grid: the constrained layout of 12 axes costs more than drawing them
+    fig, axes = _figure(4, 3, height=2.0, width=11.0, constrained=False)
+    fig.subplots_adjust(left=0.06, right=0.985, bottom=0.06, top=0.92, hspace=0.42, wspace=0.22)
     for i, c in enumerate(COEFFS):
         ax = axes[i // 3, i % 3]
         k, unit = _scaled(c)

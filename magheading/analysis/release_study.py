@@ -134,9 +134,10 @@ def resolve_event_time(cfg: ReleaseStudyConfig) -> tuple[float, str | None]:
 
     The change must leave the start window of the filters plus :data:`MIN_BEFORE_S` before
     it and :data:`MIN_AFTER_S` of flight after it.  A scenario change that does not (typically
-    after the end of a flight shortened by ``minutes``) is moved to the latest time that does;
-    a given ``event_time_s`` that does not, a scenario without a change event, or a flight
-    too short for any, raise :class:`ValueError` with what to change.
+    after the end of a flight shortened by ``minutes``) is moved to the latest time that leaves
+    the whole last metric window (300 s) after it, or the earliest allowed when the flight is
+    shorter; a given ``event_time_s`` that does not, a scenario without a change event, or a
+    flight too short for any, raise :class:`ValueError` with what to change.
     """
     from ..estimation.switching import SwitchingConfig
     from ..trajectory import plan_duration_s
@@ -166,7 +167,7 @@ def resolve_event_time(cfg: ReleaseStudyConfig) -> tuple[float, str | None]:
     t0 = float(events[0].time_s)
     if lo <= t0 <= hi:
         return t0, None
-    t = min(max(t0, lo), hi)
+    t = max(lo, min(t0, duration - WINDOWS_S["after_60_300"][1]))
     return t, (f"the scenario's change at {t0:g} s leaves less than {MIN_AFTER_S:g} s of the "
                f"{duration / 60.0:.3g}-min flight after it: moved to {t:g} s")
 
