@@ -9,6 +9,17 @@ from typing import Any, NoReturn
 
 import typer
 
+from .cli_support import (
+    PLOT_HELP,
+    QUIET_HELP,
+    check_plot_dir,
+    command_line,
+    interruptible,
+    is_quiet,
+    progress_line,
+    write_plots,
+)
+
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
@@ -18,7 +29,7 @@ app = typer.Typer(
 
 #: Exit code of a command that finished and wrote its output, but whose result is unreliable
 #: (``estimate``: health verdict degraded or lost).  2 is an error (nothing or a partial
-#: result written), 0 a reliable result.
+#: result written), 0 a reliable result, 130 Ctrl-C (``cli_support.EXIT_INTERRUPTED``).
 EXIT_UNRELIABLE = 3
 
 
@@ -38,10 +49,13 @@ def _version_callback(value: bool) -> None:
 
 @app.callback()
 def _main(
+    ctx: typer.Context,
     version: bool = typer.Option(False, "--version", callback=_version_callback, is_eager=True,
                                  help="Print the version and exit."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help=QUIET_HELP + " For every command."),
 ) -> None:
     """Magnetic heading with in-flight identification of the carrier's own field."""
+    ctx.obj = {"quiet": quiet}
 
 
 #: The one spelling of a date on the command line (a decimal year is accepted too).
@@ -199,11 +213,13 @@ def scenarios_command() -> None:
 
 @app.command("simulate")
 def simulate_command(
+    ctx: typer.Context,
     scenario: str = typer.Argument(..., help="Bundled scenario name or path of a .toml file."),
     output: str = typer.Option(..., "-o", "--output", help="Output file: .csv, .parquet or .nc."),
     seed: int | None = typer.Option(None, "--seed", help="Override the scenario's seed."),
     minutes: float | None = typer.Option(None, "--minutes", help="Simulate only the first M minutes."),
     map_out: str = typer.Option(None, "--map-out", help="Also write the anomaly grid flown over (with its vector components) to GRID.nc, for estimate --anomaly-map."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help=QUIET_HELP),
 ) -> None:
     """Simulate a flight record from a scenario and write it."""
     import numpy as np
@@ -211,23 +227,31 @@ def simulate_command(
     from magheading.record import RecordError, table_format, write_record
     from magheading.scenario import ScenarioError, load_scenario, simulate_with_truth
 
+    bar = progress_line(ctx, "simulate", quiet)
     try:
-        table_format(output)  # before the simulation: a wrong suffix fails at once
-        scn = load_scenario(scenario)
-        record, truth = simulate_with_truth(scn, seed=seed, minutes=minutes)
-        if map_out and truth.anomaly_grid is None:
-            _fail(f"--map-out: scenario {scn.name} flies over no anomaly map "
-                  "([anomaly] kind = \"none\")")
-        path = write_record(record, output)
-        if map_out:
-            from magheading.field.anomaly import write_grid
+        with interruptible(bar, lambda: f"nothing was written ({output}); rerun: "
+                           f"{command_line(ctx)}"):
+            table_format(output)  # before the simulation: a wrong suffix fails at once
+            scn = load_scenario(scenario)
+            bar.stage(f"simulating {scn.name}"
+                      + (f" ({minutes:g} min)" if minutes is not None else ""))
+            record, truth = simulate_with_truth(scn, seed=seed, minutes=minutes)
+            if map_out and truth.anomaly_grid is None:
+                _fail(f"--map-out: scenario {scn.name} flies over no anomaly map "
+                      "([anomaly] kind = \"none\")")
+            bar.stage(f"writing {len(record)} rows to {output}")
+            path = write_record(record, output)
+            if map_out:
+                from magheading.field.anomaly import write_grid
 
-            write_grid(truth.anomaly_grid, map_out)
+                write_grid(truth.anomaly_grid, map_out)
     except (ScenarioError, RecordError) as exc:
         _fail(str(exc))
         return
     except ValueError as exc:  # errors of the composed models name their parameter
         _fail(f"{scenario}: {exc}")
+        return
+    if is_quiet(ctx, quiet):
         return
     d = record.data
     t = d["time_s"].to_numpy()
@@ -373,6 +397,7 @@ def _read_raw_log(path: str):  # noqa: ANN202 - FlightRecord or DataFrame
 
 @app.command("estimate")
 def estimate_command(
+    ctx: typer.Context,
     log: str = typer.Argument(..., help="Flight log (canonical CSV/Parquet/netCDF or a supported format)."),
     output: str = typer.Option(..., "-o", "--output", help="Output estimate file (.csv or .parquet)."),
     filter_kind: str = typer.Option("anchored", "--filter", help="anchored (default) | ekf | switching | cusum | glr | swing | batch (case-insensitive)."),
@@ -395,6 +420,8 @@ def estimate_command(
     fixed_calibration: bool = typer.Option(False, "--fixed-calibration", help="With --calibration: hold the saved coefficients instead of refining them."),
     attitude_noise_deg: float = typer.Option(0.05, "--attitude-noise-deg", help="Attitude reference noise, deg."),
     checkpoint: str = typer.Option(None, "--checkpoint", help="Checkpoint directory (anchored or ekf, clean logs): save progress every 60 s of log, resume an interrupted run."),
+    plot: str = typer.Option(None, "--plot", help=PLOT_HELP),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help=QUIET_HELP),
 ) -> None:
     """Estimate magnetic and true heading, the 12 Poisson coefficients, I and T over a log.
 
@@ -406,14 +433,46 @@ def estimate_command(
                   field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                   delay_s=delay_s, calibration=calibration,
-                  fixed_calibration=fixed_calibration)
+                  fixed_calibration=fixed_calibration, ctx=ctx, plot=plot, quiet=quiet)
+
+
+def _estimate_interrupted(ctx: Any, output: str, checkpoint: str | None, resumable: bool) -> str:
+    """What an interrupted ``estimate`` saved, and the command that resumes it."""
+    cmd = command_line(ctx) if ctx is not None else "the same command"
+    if checkpoint:
+        from .checkpoint import CheckpointError, read_checkpoint
+
+        try:
+            info = read_checkpoint(checkpoint)
+        except (CheckpointError, OSError, ValueError, KeyError):
+            return f"nothing was saved yet in the checkpoint {checkpoint}; rerun: {cmd}"
+        return (f"the checkpoint {checkpoint} holds {info.rows_done} of {info.rows_total} rows "
+                f"({len(info.parts)} parts); {output} was not written; resume with: {cmd}")
+    hint = (" (add --checkpoint DIR to keep the progress of a long run)" if resumable else "")
+    return f"nothing was saved ({output} was not written); rerun: {cmd}{hint}"
 
 
 def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  # type: ignore[no-untyped-def]
                   field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
-                  delay_s=None, calibration=None, fixed_calibration=False) -> None:
+                  delay_s=None, calibration=None, fixed_calibration=False, ctx=None,
+                  plot=None, quiet=False) -> None:
     """The body of ``estimate`` (and of its alias ``estimate-switching``)."""
+    bar = progress_line(ctx, "estimate", quiet, unit="rows")
+    with interruptible(bar, lambda: _estimate_interrupted(
+            ctx, output, checkpoint, resumable=not event_times and filter_kind.strip().lower()
+            in ("anchored", "ekf"))):
+        _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,
+                       field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
+                       yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
+                       delay_s, calibration, fixed_calibration, bar, plot,
+                       is_quiet(ctx, quiet))
+
+
+def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  # type: ignore[no-untyped-def]
+                   field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
+                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
+                   delay_s, calibration, fixed_calibration, bar, plot, quiet) -> None:
     import json
     from dataclasses import replace
     from pathlib import Path
@@ -441,7 +500,9 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
         table_format(path)
     except RecordError as exc:
         _fail(f"-o: {exc}")
+    plot_dir = check_plot_dir(plot)
     try:
+        bar.stage(f"reading {log}")
         record = _read_any_log(log) if checkpoint else _read_raw_log(log)
         _require_site(record, lat, lon, when, log)
         anomaly = None
@@ -466,25 +527,43 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
                                anomaly=anomaly, axis_map=axis_map,
                                swing=pd.read_csv(swing) if swing else None,
                                event_times_s=event_times)
+        n_rows = len(record)
+        bar.counting(f"{method.value} filter" if method.runs_engine else method.value)
         if checkpoint:
             from .checkpoint import estimate_checkpointed
 
-            out = estimate_checkpointed(record, opts, checkpoint, every_s=60.0)
+            out = estimate_checkpointed(record, opts, checkpoint, every_s=60.0, progress=bar)
             frame, summary, events = out.frame, out.summary, out.events
         else:
             from .pipeline import estimate_robust
 
-            res = estimate_robust(record, opts)
+            bar(0, n_rows)
+            res = estimate_robust(record, opts, progress=bar)
             frame, summary, events = res.frame, res.summary, res.events
     except (ValueError, KeyError, OSError) as exc:
         _fail(str(exc))
+    bar.stage(f"writing {len(frame)} rows to {path}")
     write_table(frame, path, {"source": str(log), "summary": summary}, float_format="%.9g")
     if method.follows_changes or event_times:
         ev_path = events_path(path)
         ev_path.write_text(json.dumps(events_to_json(events, method.value), indent=1),
                            encoding="utf-8")
         summary["events_file"] = str(ev_path)
-    typer.echo(json.dumps(summary, indent=2, default=str))
+    if plot_dir is not None:
+        from .analysis.flight_plots import estimate_figures
+
+        bar.stage(f"drawing the figures into {plot_dir}")
+        data = record.data if hasattr(record, "data") else record
+        figs, plot_notes = estimate_figures(frame, data, gate=opts.config.gate)
+        summary["plots"] = write_plots(figs, plot_dir, path.stem + "_")
+        for note in plot_notes:
+            typer.echo(f"note: --plot: {note}", err=True)
+        bar.stage("figures: " + ", ".join(summary["plots"]))
+    bar.close()
+    if not quiet:
+        from .record import _json_safe
+
+        typer.echo(json.dumps(_json_safe(summary), indent=2, default=str))
     verdict = summary.get("health_verdict", "ok")
     if verdict != "ok":
         counts = summary.get("health", {})
@@ -498,11 +577,15 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
 def evaluate_command(
     est: str = typer.Argument(..., help="Estimate file written by 'magheading estimate'."),
     truth: str = typer.Option(..., "--truth", help="The simulated flight (with truth columns)."),
-    settle_s: float = typer.Option(300.0, "--settle-s", help="Metrics after this time, s."),
-    as_json: bool = typer.Option(False, "--json", help="Print JSON."),
+    settle_s: float = typer.Option(None, "--settle-s", help="Metrics after this time, s (default 300 s; on a flight shorter than 10 min, half of it, with a note)."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON (NaN/inf as null)."),
     no_pcrb: bool = typer.Option(False, "--no-pcrb", help="Skip the PCRB (faster)."),
 ) -> None:
-    """Heading accuracy and consistency of an estimate against the simulated truth."""
+    """Heading accuracy and consistency of an estimate against the simulated truth.
+
+    Numbers that do not exist (no PCRB, never converged, no NIS) are NaN in the table and
+    null in ``--json``; notes (an adapted settle time) go to stderr.
+    """
     import json
 
     from .analysis.evaluate import evaluate
@@ -520,10 +603,14 @@ def evaluate_command(
         ev = evaluate(frame, rec, settle_s=settle_s, pcrb_heading_rad=bound)
     except (ValueError, KeyError, OSError) as exc:
         _fail(str(exc))
+    for note in ev.notes:
+        typer.echo(f"note: {note}", err=True)
     if as_json:
-        typer.echo(json.dumps(ev.as_dict()))
+        typer.echo(json.dumps(ev.as_dict(json_safe=True), allow_nan=False))
     else:
         for k, v in ev.as_dict().items():
+            if k == "notes":
+                continue
             typer.echo(f"{k:24s} {v:.6g}" if isinstance(v, float) else f"{k:24s} {v}")
 
 
@@ -577,6 +664,7 @@ def observability_command(
 # --- montecarlo, report (Monte Carlo campaigns and their HTML report) ----------------------
 @app.command("montecarlo")
 def montecarlo_command(
+    ctx: typer.Context,
     scenario: str = typer.Argument(..., help="Bundled scenario name or TOML path."),
     runs: int = typer.Option(..., "--runs", help="Number of runs."),
     output: str = typer.Option(..., "-o", "--output", help="Results file (.nc)."),
@@ -588,17 +676,28 @@ def montecarlo_command(
     store_every_s: float = typer.Option(1.0, "--store-every-s", help="Stored time spacing, s."),
     pcrb: bool = typer.Option(False, "--pcrb", help="Also store the PCRB along every run's truth."),
     truth: str = typer.Option("redraw", "--truth", help="redraw (default: coefficients, initial heading, map, INS errors, trajectory jitter per run) | noise-only (one truth, new noise)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help=QUIET_HELP),
 ) -> None:
     """Monte Carlo campaign: seeded runs of a scenario through a filter, saved as netCDF.
 
     By default every run redraws the truth (Monte Carlo over the truth); --truth noise-only
     keeps one truth.  Finished runs are kept in OUTPUT.parts/; rerunning the same command
-    resumes.
+    resumes (Ctrl-C says how many are kept).
     """
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
-    from magheading.analysis.montecarlo import CampaignSpec, Engine, run_campaign
+    from magheading.analysis.montecarlo import (
+        CampaignSpec,
+        Engine,
+        finished_runs,
+        parts_dir_for,
+        run_campaign,
+    )
     from magheading.scenario import ScenarioError
+
+    def saved() -> str:
+        parts = parts_dir_for(output)
+        done = len(finished_runs(parts, runs)) if parts.is_dir() else 0
+        return (f"{done} of {runs} runs are kept in {parts}/ ({output} not written); resume "
+                f"with the same command: {command_line(ctx)}")
 
     if workers is not None and scheduler is not None:
         _fail("give either --workers or --scheduler, not both")
@@ -607,18 +706,19 @@ def montecarlo_command(
     try:
         spec = CampaignSpec(scenario, runs=runs, seed=seed, filter=filter_kind.lower(),
                             minutes=minutes, store_every_s=store_every_s, truth=truth.lower())
-        with Progress("[progress.description]{task.description}", BarColumn(),
-                      MofNCompleteColumn(), TimeRemainingColumn()) as bar:
-            task = bar.add_task(f"{scenario} ({engine.value})", total=runs)
+        bar = progress_line(ctx, "montecarlo", quiet, unit="runs").counting(
+            f"{scenario} ({engine.value})")
+        with interruptible(bar, saved):
             ds = run_campaign(spec, output, engine=engine, workers=workers, scheduler=scheduler,
-                              progress=lambda d, n: bar.update(task, completed=d, total=n),
-                              pcrb=pcrb)
+                              progress=bar, pcrb=pcrb)
+        bar.close()
     except (ScenarioError, ValueError, KeyError, OSError) as exc:
         _fail(str(exc))
         return
-    typer.echo(f"{output}: {ds.sizes['run']} runs × {ds.sizes['time']} times × "
-               f"{ds.sizes['state']} states ({spec.filter}, seed {ds.attrs['seed']}, "
-               f"truth {spec.truth})")
+    say = (lambda _text: None) if is_quiet(ctx, quiet) else typer.echo
+    say(f"{output}: {ds.sizes['run']} runs × {ds.sizes['time']} times × "
+        f"{ds.sizes['state']} states ({spec.filter}, seed {ds.attrs['seed']}, "
+        f"truth {spec.truth})")
     if "pcrb" in ds:
         import math
 
@@ -626,9 +726,9 @@ def montecarlo_command(
 
         full = pcrb_check(ds)
         chk = full["heading_mag"]
-        typer.echo(f"heading after {full['after_s']:.0f} s: pooled RMSE "
-                   f"{math.degrees(chk['rmse']):.4g}°, pooled PCRB "
-                   f"{math.degrees(chk['pcrb']):.4g}°, ratio {chk['ratio']:.3g}")
+        say(f"heading after {full['after_s']:.0f} s: pooled RMSE "
+            f"{math.degrees(chk['rmse']):.4g}°, pooled PCRB "
+            f"{math.degrees(chk['pcrb']):.4g}°, ratio {chk['ratio']:.3g}")
         if chk["warning"]:
             typer.echo(f"WARNING: {chk['warning']}", err=True)
 
@@ -696,6 +796,7 @@ def faults_command(
 # ---------------------------------------------------------------- abrupt carrier-field changes
 @app.command("estimate-switching")
 def estimate_switching_command(
+    ctx: typer.Context,
     log: str = typer.Argument(..., help="Flight log (canonical or a supported format)."),
     output: str = typer.Option(..., "-o", "--output", help="Estimate table (.csv or .parquet)."),
     filter_name: str = typer.Option(
@@ -713,7 +814,8 @@ def estimate_switching_command(
     typer.echo(f"note: estimate-switching is `magheading estimate --filter {filter_name}`",
                err=True)
     _run_estimate(log, output, filter_name, tuple(event_time or ()), date, lat, lon, alt,
-                  "auto", None, None, None, False, False, False, False, 10.0, 0.05, None)
+                  "auto", None, None, None, False, False, False, False, 10.0, 0.05, None,
+                  ctx=ctx)
 
 
 study_app = typer.Typer(no_args_is_help=True, help="Monte Carlo studies.")
@@ -722,26 +824,45 @@ app.add_typer(study_app, name="study")
 
 @study_app.command("payload-release")
 def study_payload_release_command(
+    ctx: typer.Context,
     runs: int = typer.Option(20, "--runs", help="Monte Carlo runs (each with and without change)."),
     output_dir: str = typer.Option("release-study", "-o", "--output", help="Output directory."),
     seed: int = typer.Option(2026, "--seed", help="Master seed."),
-    minutes: float = typer.Option(None, "--minutes", help="Truncate the flights."),
+    scenario: str = typer.Option("payload-release", "--scenario", help="Bundled scenario or .toml with one carrier change event ([[carrier.events]])."),
+    minutes: float = typer.Option(None, "--minutes", help="Truncate the flights (a change after the end is moved inside, with a note)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help=QUIET_HELP),
 ) -> None:
     """Switching filter vs plain filter, CUSUM, GLR and the known-time oracle; Markdown+JSON+PNG."""
     from magheading.analysis.release_study import (
         ReleaseStudyConfig,
+        resolve_event_time,
         run_release_study,
         study_markdown,
         write_study,
     )
+    from magheading.scenario import ScenarioError
 
     try:
-        cfg = ReleaseStudyConfig(runs=runs, master_seed=seed, minutes=minutes)
-    except ValueError as exc:
+        cfg = ReleaseStudyConfig(runs=runs, master_seed=seed, minutes=minutes, scenario=scenario)
+        _, note = resolve_event_time(cfg)  # fails now, not after the first run
+    except (ValueError, ScenarioError) as exc:
         _fail(str(exc))
         return
-    study = run_release_study(cfg, progress=lambda i, n: typer.echo(f"run {i}/{n}", err=True))
-    paths = write_study(study, output_dir)
+    if note:
+        typer.echo(f"note: {note}", err=True)
+    bar = progress_line(ctx, "study", quiet, unit="steps").counting(f"{runs} run(s)")
+    with interruptible(bar, lambda: f"nothing was written ({output_dir}/ is written at the "
+                       f"end); rerun (fewer --runs is quicker): {command_line(ctx)}"):
+        try:
+            study = run_release_study(cfg, progress=bar)
+        except (ValueError, ScenarioError) as exc:
+            bar.close()
+            _fail(str(exc))
+            return
+        bar.close()
+        paths = write_study(study, output_dir)
+    if is_quiet(ctx, quiet):
+        return
     typer.echo(study_markdown(study))
     typer.echo(f"written: {', '.join(str(p) for p in paths.values())}")
 
@@ -828,8 +949,38 @@ def advise_command(
 
 
 # ---------------------------------------------------------------- calibrate (issue 6: post-flight)
+def _calibrate_with_progress(ctx: Any, record: Any, opts: Any, bar: Any, output: str) -> Any:
+    """``calibrate(record, opts)`` with its smoother's progress on ``bar``; Ctrl-C says so."""
+    from magheading.calibrate import calibrate
+    from magheading.progress import reporting
+
+    bar.counting(f"identifying ({opts.method.value}, {len(record)} rows)")
+    with interruptible(bar, lambda: f"nothing was written ({output}); rerun: "
+                       f"{command_line(ctx)}"), reporting(bar):
+        cal = calibrate(record, opts)
+    bar.close()
+    return cal
+
+
+def _calibrate_plots(plot_dir: Any, record: Any, cal: Any, opts: Any, output: str,
+                     bar: Any) -> list[str]:
+    """``calibrate --plot DIR``: the figures of a calibration (also of a refused one)."""
+    if plot_dir is None:
+        return []
+    from pathlib import Path
+
+    from magheading.analysis.flight_plots import calibration_figures, calibration_trace
+
+    bar.stage(f"drawing the figures into {plot_dir}")
+    names = write_plots(calibration_figures(cal, calibration_trace(record, cal, opts)),
+                        plot_dir, Path(output).stem + "_")
+    bar.stage("figures: " + ", ".join(names))
+    return names
+
+
 @app.command("calibrate")
 def calibrate_command(
+    ctx: typer.Context,
     log: str = typer.Argument(..., help="Flight log in any supported format (raw magnetometer)."),
     export: str = typer.Option(..., "--export", help="ardupilot | px4 | json."),
     output: str = typer.Option(..., "-o", "--output", help="File to write."),
@@ -844,6 +995,8 @@ def calibrate_command(
     mag_index: int = typer.Option(0, "--mag-index", help="PX4 CAL_MAGn index 0-3."),
     min_information: float = typer.Option(100.0, "--min-information", help="Smallest information (x prior) accepted in every direction."),
     force: bool = typer.Option(False, "--force", help="Export even when the flight is not informative enough."),
+    plot: str = typer.Option(None, "--plot", help="Write PNG figures to this directory (heading with the calibration ±2σ, field residual, coefficients ±2σ, deviation curve); also for a refused calibration."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help=QUIET_HELP),
 ) -> None:
     """Compass calibration (A, p) from a flight, exported for ArduPilot, PX4 or as JSON."""
 
@@ -852,7 +1005,6 @@ def calibrate_command(
         CalibrationOptions,
         CalibrationRefused,
         ExportFormat,
-        calibrate,
         export_calibration,
     )
     from magheading.estimation.inputs import SiteOverride
@@ -862,14 +1014,18 @@ def calibrate_command(
     fmt = _choice(export, ExportFormat, "--export")
     meth = _choice(method, CalibrationMethod, "--method")
     when = _parse_date(date) if date else None
+    bar = progress_line(ctx, "calibrate", quiet, unit="steps")
+    plot_dir = check_plot_dir(plot)
     try:
+        bar.stage(f"reading {log}")
         record = read_log(log, column_map=column_map)
         _require_site(record, lat, lon, when, log)
         opts = CalibrationOptions(method=meth, site=SiteOverride(lat, lon, alt, when),
                                   axis_map=axis_map, min_information=min_information,
                                   refuse=not force)
-        cal = calibrate(record, opts)
+        cal = _calibrate_with_progress(ctx, record, opts, bar, output)
     except CalibrationRefused as exc:
+        _calibrate_plots(plot_dir, record, exc.calibration, opts, output, bar)
         _fail(f"calibration refused: {exc}", code=3)
         return
     except (RecordError, ValueError, KeyError, OSError) as exc:
@@ -880,6 +1036,9 @@ def calibrate_command(
                                   mag_index=mag_index)
     except (ValueError, OSError) as exc:
         _fail(str(exc))
+        return
+    _calibrate_plots(plot_dir, record, cal, opts, output, bar)
+    if is_quiet(ctx, quiet):
         return
     typer.echo(f"{log} -> {path} ({fmt.value}, method {meth.value}, {cal.n_samples} samples)")
     typer.echo(f"  residual rms of |compensated field| vs model: {cal.residual_rms_nT:.1f} nT")
