@@ -561,9 +561,9 @@ def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  
         bar.stage("figures: " + ", ".join(summary["plots"]))
     bar.close()
     if not quiet:
-        from .record import _json_safe
+        from .record import json_safe
 
-        typer.echo(json.dumps(_json_safe(summary), indent=2, default=str))
+        typer.echo(json.dumps(json_safe(summary), indent=2, default=str))
     verdict = summary.get("health_verdict", "ok")
     if verdict != "ok":
         counts = summary.get("health", {})
