@@ -48,6 +48,7 @@ __all__ = [
     "write_table",
     "table_format",
     "meta_path",
+    "json_safe",
     "TABLE_SUFFIXES",
 ]
 
@@ -304,12 +305,12 @@ def meta_path(path: str | Path) -> Path:
     return path.with_name(path.stem + ".meta.json")
 
 
-def _json_safe(obj: Any) -> Any:
+def json_safe(obj: Any) -> Any:
     """``obj`` with NaN/inf floats as ``None`` (strict JSON) and NumPy scalars as Python ones."""
     if isinstance(obj, Mapping):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
+        return {str(k): json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
+        return [json_safe(v) for v in obj]
     if isinstance(obj, np.generic):
         obj = obj.item()
     if isinstance(obj, float) and not np.isfinite(obj):
@@ -340,7 +341,7 @@ def write_table(frame: pd.DataFrame, path: str | Path, meta: Mapping[str, Any] |
     """
     path = Path(path)
     fmt = table_format(path)
-    meta = _json_safe(dict(meta or {}))
+    meta = json_safe(dict(meta or {}))
     meta_json = json.dumps(meta, default=str)
     path.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "csv":
