@@ -400,13 +400,16 @@ def plot_study(study: dict[str, Any], path: str | Path) -> Path:
         ax1.plot(t, tr["heading_error_deg"], label=name, lw=0.8)
         ax2.plot(t, tr["change_prob"], label=name, lw=0.8)
     if trace:
-        err = np.concatenate([np.asarray(tr["heading_error_deg"], float)
-                              for tr in trace.values()])
-        err = np.abs(err[np.isfinite(err)])
+        x0, x1 = max(-60.0, -(tc or 0.0)), min(300.0, t_end)
+        shown = [np.asarray(tr["heading_error_deg"], float)[
+            (np.asarray(tr["time_s"], float) - (tc or 0.0) >= x0)
+            & (np.asarray(tr["time_s"], float) - (tc or 0.0) <= x1)] for tr in trace.values()]
+        err = np.abs(np.concatenate(shown))
+        err = err[np.isfinite(err)]
         lim = float(np.percentile(err, 99)) * 1.2 if err.size else 1.0
         ax1.set_ylim(-max(lim, 0.1), max(lim, 0.1))
         ax1.legend(fontsize=8, ncol=len(trace))
-        ax1.set_xlim(max(-60.0, -(tc or 0.0)), min(300.0, t_end))
+        ax1.set_xlim(x0, x1)
         for ax in (ax1, ax2):
             ax.axvline(0.0, color="k", lw=0.6, ls="--")
             ax.grid(alpha=0.3)
