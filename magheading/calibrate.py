@@ -16,10 +16,33 @@ It reports
   calibration is applied: coefficient covariance mapped through the compensated heading, plus
   fluxgate and attitude noise.
 
+Plausibility (refused before observability, as :class:`CalibrationRefused` with
+``kind="implausible"``):
+
+* ``fit_residual_rms_nT`` — rms of ``|(I + A)⁻¹ (r − p)| − T̂`` against the *fitted* field
+  modulus ``T̂`` along the flight: what the model leaves unexplained.  A good flight leaves about
+  the magnetometer noise (10–90 nT on the simulated 10-nT flights); a field the Poisson model
+  cannot describe (a dead or swapped axis, a disturbed log) leaves thousands.  Limit
+  ``max_residual_nT``; default ``max(250 nT, 5 σ_mag)`` with ``σ_mag`` the noise measured on the
+  log (robust second differences, :func:`magnetometer_noise_nT`), so a MEMS log with 300 nT of
+  noise is allowed 1500 nT;
+* ``residual_rms_nT`` against the field model may exceed that limit by three σ of the field
+  prior (``3 × field_sigma0_nT``, 900 nT by default: an unmapped anomaly, the model's error, the
+  common scale the data cannot fix);
+* the coefficients: ``det(I + A) ≤ 0`` (a mirrored axis) or a common scale ``det(I + A)^⅓``
+  outside ``[0.5, 2]`` (the magnetometer's units are wrong) are refused.
+
 When the flight leaves some combination of coefficients weakly determined (information below
 ``min_information`` times the prior's in some direction — e.g. straight-and-level flight, where
 the heading offset trades against ``b − d`` and ``cZ + P`` … are inseparable) :func:`calibrate`
 raises :class:`CalibrationRefused` naming those combinations, unless ``refuse=False``.
+
+Logs calibrated on board (``record.meta["mag_input"]``, :mod:`magheading.onboard`): the fit
+describes the logged (corrected) field; :func:`export_calibration` composes it with the
+on-board correction so the autopilot parameters are relative to the raw sensor, writes them for
+the log's calibration slot, and refuses autopilot parameters (:class:`ExportRefused`) when the
+on-board parameters are unknown — JSON, for ``estimate --calibration`` on logs read the same
+way, is still written.
 
 Which coefficients are exported: the smoother's estimate at the **last** sample (the vehicle as
 it is after the flight) with the smoothed covariance there; for the batch fit the fitted
@@ -36,8 +59,13 @@ from typing import Any
 
 import numpy as np
 
+from .autopilot_chain import ExportFlight
 from .calibration_export import (
+    AutopilotExport,
     ParamFormat,
+    RotationHandling,
+    export_ardupilot,
+    export_px4,
     split_correction,
     to_ardupilot,
     to_px4,
@@ -46,8 +74,9 @@ from .calibration_export import (
 from .estimation.ekf import FilterConfig
 from .estimation.inputs import FilterInputs, SiteOverride, prepare_inputs
 from .estimation.layout import FIELD, HEADING, INCLINATION, INDUCED, N_CORE, PERMANENT
-from .frames import body_field, tilt_compensated_heading, wrap_angle
-from .record import COEFF_NAMES, FlightRecord
+from .frames import axis_map_matrix, body_field, tilt_compensated_heading, wrap_angle
+from .onboard import MagInput, mag_input_of
+from .record import COEFF_NAMES, FlightRecord, json_safe
 
 __all__ = [
     "CalibrationMethod",
@@ -55,8 +84,14 @@ __all__ = [
     "CalibrationOptions",
     "Calibration",
     "CalibrationRefused",
+    "ExportRefused",
+    "relative_to_raw",
+    "export_slot",
+    "magnetometer_noise_nT",
     "calibrate",
     "export_calibration",
+    "ExportOptions",
+    "autopilot_export",
     "calibration_prior",
 ]
 
@@ -95,7 +130,11 @@ class CalibrationOptions:
         Smallest acceptable eigenvalue of the prior-normalized information matrix: 100 means
         the flight must shrink the prior σ at least tenfold in every direction.
     refuse : bool
-        Raise :class:`CalibrationRefused` when the flight is not informative enough.
+        Raise :class:`CalibrationRefused` when the flight is not informative enough or the
+        result is implausible (False: return it, flagged).
+    max_residual_nT : float, optional
+        Largest accepted ``fit_residual_rms_nT`` (module docstring); None: ``max(250 nT,
+        5 σ_mag)``.  The limit on ``residual_rms_nT`` is this plus ``3 × field_sigma0_nT``.
     level_headings : int
         Headings over which the predicted level-flight heading σ is averaged.
     """
@@ -108,10 +147,13 @@ class CalibrationOptions:
     min_information: float = 100.0
     refuse: bool = True
     level_headings: int = 24
+    max_residual_nT: float | None = None
 
     def __post_init__(self) -> None:
         if not self.min_information > 0:
             raise ValueError("CalibrationOptions.min_information must be > 0")
+        if self.max_residual_nT is not None and not self.max_residual_nT > 0:
+            raise ValueError("CalibrationOptions.max_residual_nT must be > 0 nT")
         if self.level_headings < 4:
             raise ValueError("CalibrationOptions.level_headings must be >= 4")
 
@@ -142,6 +184,19 @@ class Calibration:
     rotation_angle_deg, heading_offset_deg : float
         What an autopilot's symmetric matrix drops (:func:`~.calibration_export.split_correction`).
     notes : tuple of str
+    fit_residual_rms_nT : float
+        Compensated field magnitude minus the *fitted* modulus, rms (what the model leaves).
+    noise_nT : float
+        Magnetometer noise measured on the log (:func:`magnetometer_noise_nT`), nT.
+    max_residual_nT, max_model_residual_nT : float
+        The limits applied to ``fit_residual_rms_nT`` and ``residual_rms_nT``.
+    implausible : tuple of str
+        Why the result is implausible (empty when plausible).
+    mag_input : MagInput or None
+        The magnetometer the log gave and the on-board correction in it (None: raw).
+    flight : ExportFlight or None
+        The flight's raw body-axis field and attitude, to fit and check autopilot exports on
+        (:func:`autopilot_export`); not part of :meth:`to_dict`.
     """
 
     A: np.ndarray
@@ -157,6 +212,23 @@ class Calibration:
     rotation_angle_deg: float
     heading_offset_deg: float
     notes: tuple[str, ...] = ()
+    fit_residual_rms_nT: float = float("nan")
+    noise_nT: float = float("nan")
+    max_residual_nT: float = float("nan")
+    max_model_residual_nT: float = float("nan")
+    implausible: tuple[str, ...] = ()
+    mag_input: MagInput | None = None
+    flight: ExportFlight | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def plausible(self) -> bool:
+        """Residuals and coefficients within their limits."""
+        return not self.implausible
+
+    @property
+    def reliable(self) -> bool:
+        """Plausible and observable: what an export without ``--force`` needs."""
+        return self.plausible and self.observable
 
     @property
     def sigma(self) -> np.ndarray:
@@ -176,6 +248,12 @@ class Calibration:
             "covariance": self.covariance.tolist(),
             "quality": {
                 "residual_rms_nT": self.residual_rms_nT,
+                "fit_residual_rms_nT": self.fit_residual_rms_nT,
+                "magnetometer_noise_nT": self.noise_nT,
+                "max_residual_nT": self.max_residual_nT,
+                "max_model_residual_nT": self.max_model_residual_nT,
+                "plausible": self.plausible,
+                "implausible": list(self.implausible),
                 "predicted_heading_sigma_deg": self.heading_sigma_deg,
                 "observable": self.observable,
                 "information_eigenvalues": self.eigenvalues.tolist(),
@@ -186,15 +264,70 @@ class Calibration:
                 "level_heading_offset_deg": self.heading_offset_deg,
             },
             "notes": list(self.notes),
+            "input": None if self.mag_input is None else self.mag_input.to_dict(),
         }
 
 
 class CalibrationRefused(ValueError):
-    """The flight does not make the coefficients observable; ``calibration`` has the details."""
+    """The calibration is not fit for export; ``calibration`` has the details.
 
-    def __init__(self, message: str, calibration: Calibration) -> None:
+    ``kind``: ``"implausible"`` (residual or coefficients out of their limits),
+    ``"unobservable"`` (the flight is not informative enough) or, for :class:`ExportRefused`,
+    ``"onboard"`` (autopilot parameters cannot be computed from this log).
+    """
+
+    def __init__(self, message: str, calibration: Calibration,
+                 kind: str = "unobservable") -> None:
         super().__init__(message)
         self.calibration = calibration
+        self.kind = kind
+
+
+class ExportRefused(CalibrationRefused):
+    """Autopilot parameters cannot be written for this calibration (on-board calibration of the
+    log unknown, or parameters for another autopilot or sensor than the log's)."""
+
+    def __init__(self, message: str, calibration: Calibration) -> None:
+        super().__init__(message, calibration, kind="onboard")
+
+
+def magnetometer_noise_nT(mag_nT: np.ndarray) -> float:
+    """White-noise level of a magnetometer log, nT per axis (rms over the axes).
+
+    Robust second differences: ``σ ≈ 1.4826 · MAD(Δ²r) / √6`` per axis (the field's own
+    variation between three samples is small next to the noise at the usual rates; where it is
+    not, the estimate is high, which only loosens the residual limit).
+    """
+    m = np.asarray(mag_nT, float)
+    m = m[np.all(np.isfinite(m), axis=1)]
+    if len(m) < 5:
+        return float("nan")
+    d2 = np.diff(m, 2, axis=0)
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
+    return float(np.sqrt(np.mean((1.4826 * mad / np.sqrt(6.0)) ** 2)))
+
+
+def _implausible(A: np.ndarray, fit_rms: float, model_rms: float, limit: float,
+                 model_limit: float, noise: float) -> list[str]:
+    out: list[str] = []
+    if not np.isfinite(fit_rms) or fit_rms > limit:
+        out.append(f"compensated-field residual {fit_rms:.0f} nT rms against the fitted field "
+                   f"modulus exceeds {limit:.0f} nT (magnetometer noise {noise:.0f} nT): the "
+                   "Poisson model does not describe this magnetometer (a dead, swapped or "
+                   "saturated axis, a disturbed log, wrong units)")
+    if not np.isfinite(model_rms) or model_rms > model_limit:
+        out.append(f"compensated-field residual {model_rms:.0f} nT rms against the field model "
+                   f"exceeds {model_limit:.0f} nT: wrong site or date, wrong units, a local field "
+                   "(indoors, near steel) or a field the coefficients do not explain")
+    det = float(np.linalg.det(np.eye(3) + A)) if np.all(np.isfinite(A)) else float("nan")
+    if not det > 0:
+        out.append(f"det(I + A) = {det:.3g} ≤ 0: a mirrored axis (check the axis map)")
+    else:
+        scale = det ** (1.0 / 3.0)
+        if not 0.5 <= scale <= 2.0:
+            out.append(f"common scale of I + A is {scale:.3g} (outside 0.5–2): the "
+                       "magnetometer's units are wrong")
+    return out
 
 
 def _core_path_smoother(inputs: FilterInputs, cfg: FilterConfig
@@ -293,6 +426,17 @@ def calibrate(record: FlightRecord, options: CalibrationOptions | None = None) -
     corrected = np.linalg.solve(np.eye(3) + A, (inputs.mag_nT[ok] - p).T).T
     resid = np.linalg.norm(corrected, axis=1) - inputs.prior.total_nT[ok]
     rms = float(np.sqrt(np.mean(resid**2))) if resid.size else float("nan")
+    # ... and against the fitted modulus: what the model leaves unexplained
+    fit_resid = np.linalg.norm(corrected, axis=1) - path[ok, FIELD]
+    fit_rms = float(np.sqrt(np.mean(fit_resid**2))) if fit_resid.size else float("nan")
+    noise = magnetometer_noise_nT(inputs.mag_nT)
+    limit = opt.max_residual_nT if opt.max_residual_nT is not None else max(
+        250.0, 5.0 * noise if np.isfinite(noise) else 0.0)
+    model_limit = limit + 3.0 * cfg.field_sigma0_nT
+    implausible = _implausible(A, fit_rms, rms, limit, model_limit, noise)
+    mag_in = mag_input_of(record.meta)
+    if mag_in is not None and opt.axis_map is not None:
+        mag_in = mag_in.with_axis_map(axis_map_matrix(opt.axis_map))
     # observability along the estimated path; T held at the model (never data-separable)
     prior_sigma = np.zeros(N_CORE)
     prior_sigma[HEADING] = np.radians(cfg.heading_sigma0_deg)
@@ -324,7 +468,9 @@ def calibrate(record: FlightRecord, options: CalibrationOptions | None = None) -
     tot0 = float(np.median(inputs.prior.total_nT))
     hs = _predicted_heading_sigma(A, p, cov, tot0, inc0, cfg, opt.level_headings)
     try:
-        split = split_correction(A)
+        # what an autopilot's symmetric matrix drops, of the correction relative to raw
+        split = split_correction(mag_in.to_raw(A, p)[0] if mag_in is not None
+                                 and mag_in.exportable else A)
         rot_deg, off_deg = split.rotation_angle_deg, split.heading_offset_deg
     except ValueError as exc:
         rot_deg = off_deg = float("nan")
@@ -333,9 +479,20 @@ def calibrate(record: FlightRecord, options: CalibrationOptions | None = None) -
                       residual_rms_nT=rms, heading_sigma_deg=hs, eigenvalues=live,
                       weak=weak, observable=observable, method=opt.method, n_samples=n,
                       rotation_angle_deg=rot_deg, heading_offset_deg=off_deg,
-                      notes=tuple(notes))
+                      notes=tuple(notes), fit_residual_rms_nT=fit_rms, noise_nT=noise,
+                      max_residual_nT=limit, max_model_residual_nT=model_limit,
+                      implausible=tuple(implausible), mag_input=mag_in,
+                      flight=ExportFlight.from_arrays(inputs.mag_nT, inputs.pitch_rad,
+                                                      inputs.roll_rad))
+    src = record.meta.get("source", "flight")
+    if opt.refuse and implausible:
+        raise CalibrationRefused(
+            f"{src}: the calibration is implausible: " + "; ".join(implausible)
+            + (". Raise --max-residual-nT only if the magnetometer is known to be that noisy "
+               "(or the local field that far from the model)"
+               if any("residual" in w for w in implausible) else "") + ".",
+            cal, kind="implausible")
     if opt.refuse and not observable:
-        src = record.meta.get("source", "flight")
         lines = "; ".join(weak) if weak else "information below the threshold"
         raise CalibrationRefused(
             f"{src}: the flight does not make the coefficients observable (smallest information "
@@ -346,6 +503,149 @@ def calibrate(record: FlightRecord, options: CalibrationOptions | None = None) -
     return cal
 
 
+@dataclass(frozen=True)
+class ExportOptions:
+    """How :func:`autopilot_export` / :func:`export_calibration` build autopilot parameters.
+
+    Attributes
+    ----------
+    compass_index : int
+        ArduPilot compass 1–3.
+    mag_index : int
+        PX4 ``CAL_MAGn`` index 0–3.
+    rotation : RotationHandling or None
+        None: ``CUSTOM_ROTATION`` for ArduPilot, ``HEADING_FIT`` for PX4 (``POLAR`` when the
+        calibration has no flight).
+    orientation : int or ndarray (3, 3) or None
+        The orientation in effect when the log was recorded: ArduPilot ``COMPASS_ORIENTn`` (or
+        ``AHRS_ORIENTATION`` of an internal compass), PX4 ``CAL_MAGn_ROT`` (an int is read in
+        the target's own enum; the two agree for 0–37, 39 and 40), or a sensor→body matrix
+        (PX4: also the ``sensor_to_body`` of the legacy JSON block).
+    internal : bool
+        ArduPilot: the compass is internal (see :func:`~.calibration_export.export_ardupilot`).
+    custom_slot : int
+        ArduPilot custom rotation 1 or 2.
+    """
+
+    compass_index: int = 1
+    mag_index: int = 0
+    rotation: RotationHandling | None = None
+    orientation: int | np.ndarray | None = None
+    internal: bool = False
+    custom_slot: int = 1
+
+
+def _export_refusal(cal: Calibration, fmt: ExportFormat) -> str:
+    """Why autopilot parameters of ``fmt`` cannot be written for ``cal`` ("" when they can)."""
+    mi = cal.mag_input
+    if mi is None:
+        return ""
+    if mi.autopilot != fmt.value:
+        return (f"the log's magnetometer is {mi.describe()}; {fmt.value} parameters would be "
+                f"applied by another chain to another raw field: export {mi.autopilot} or json")
+    if not mi.exportable:
+        return (f"{mi.describe()}: autopilot parameters relative to the raw sensor cannot be "
+                "computed (the fit describes the field after an unknown on-board correction). "
+                "Export json (for estimate --calibration on logs read the same way), or log the "
+                "raw sensor / the calibration parameters and calibrate again")
+    return ""
+
+
+def relative_to_raw(cal: Calibration) -> Calibration:
+    """The calibration relative to the raw sensor field (:mod:`magheading.onboard`).
+
+    For a log calibrated on board (``mag_input`` state ``applied``) the fit on the corrected
+    field ``c = (I + A) B + p`` is composed with the on-board correction
+    ``raw = (I + A₀) c + p₀``: ``I + A_tot = (I + A₀)(I + A)``, ``p_tot = (I + A₀) p + p₀``;
+    the covariance and the export flight follow.  Unchanged for raw inputs.
+
+    Raises
+    ------
+    ExportRefused
+        The on-board correction is unknown.
+    """
+    mi = cal.mag_input
+    if mi is None or mi.state == "raw":
+        return cal
+    if not mi.exportable:
+        raise ExportRefused(_export_refusal(cal, ExportFormat(mi.autopilot)), cal)
+    A, p = mi.to_raw(cal.A, cal.p_nT)
+    m0 = np.eye(3) + mi.onboard_A  # type: ignore[operator]
+    jac = np.zeros((12, 12))
+    jac[:9, :9] = np.kron(m0, np.eye(3))  # row-major vec(A): vec(M0 A) = (M0 ⊗ I) vec(A)
+    jac[9:, 9:] = m0
+    flight = cal.flight
+    if flight is not None:
+        flight = replace(flight, mag_body_nT=mi.raw_field(flight.mag_body_nT))
+    return replace(cal, A=A, p_nT=p, covariance=jac @ cal.covariance @ jac.T, flight=flight,
+                   mag_input=replace(mi, state="raw", onboard_A=None, onboard_p_nT=None))
+
+
+def _for_export(cal: Calibration, fmt: ExportFormat, o: ExportOptions
+                ) -> tuple[Calibration, ExportOptions]:
+    """Refuse, or compose with the on-board correction and fill the log's slot and rotation."""
+    why = _export_refusal(cal, fmt)
+    if why:
+        raise ExportRefused(why, cal)
+    mi = cal.mag_input
+    if mi is None:
+        return cal, o
+    if mi.index is not None:
+        o = replace(o, mag_index=mi.index) if fmt is ExportFormat.PX4 else replace(
+            o, compass_index=mi.index)
+    if fmt is ExportFormat.PX4 and o.orientation is None and mi.sensor_to_body is not None:
+        o = replace(o, orientation=mi.sensor_to_body)
+    return relative_to_raw(cal), o
+
+
+def export_slot(cal: Calibration, fmt: ExportFormat | str, requested: int | None) -> int:
+    """The calibration slot to write: the log's (``mag_input.index``) unless none is known.
+
+    ``requested`` (``--mag-index`` / ``--compass-index``; None when not given) must agree with
+    the log's slot: another slot would hold the calibration of another sensor.
+
+    Raises
+    ------
+    ExportRefused
+        ``requested`` differs from the log's slot.
+    """
+    fmt = ExportFormat(fmt)
+    default = 0 if fmt is ExportFormat.PX4 else 1
+    mi = cal.mag_input
+    if mi is None or mi.index is None or mi.autopilot != fmt.value:
+        return default if requested is None else requested
+    if requested is not None and requested != mi.index:
+        opt = "--mag-index" if fmt is ExportFormat.PX4 else "--compass-index"
+        raise ExportRefused(f"the log's magnetometer is {mi.describe()}; {opt} {requested} "
+                            "would write the calibration of another sensor", cal)
+    return mi.index
+
+
+def autopilot_export(cal: Calibration, fmt: ExportFormat | str,
+                     options: ExportOptions | None = None) -> AutopilotExport:
+    """ArduPilot or PX4 parameters of a calibration, checked on the calibration's flight.
+
+    The autopilot's own correction chain with the exported parameters is run on the flight
+    (:attr:`Calibration.flight`): :attr:`~.calibration_export.AutopilotExport.check` is the
+    heading error (mean, standard deviation, maximum) they give against the full model
+    ``(I + A)⁻¹ (r − p)``, with synthetic level and banked checks beside it.
+    """
+    fmt = ExportFormat(fmt)
+    cal, o = _for_export(cal, fmt, options or ExportOptions())
+    if fmt is ExportFormat.ARDUPILOT:
+        return export_ardupilot(cal.A, cal.p_nT, compass_index=o.compass_index,
+                                rotation=o.rotation or RotationHandling.CUSTOM_ROTATION,
+                                orientation=o.orientation, internal=o.internal,
+                                custom_slot=o.custom_slot, flight=cal.flight)
+    if fmt is ExportFormat.PX4:
+        if o.rotation is RotationHandling.CUSTOM_ROTATION:
+            raise ValueError("PX4 cannot carry a custom rotation (CAL_MAGn_ROT is an enum): "
+                             "use the heading fit or the polar factor")
+        return export_px4(cal.A, cal.p_nT, mag_index=o.mag_index, rotation=o.rotation,
+                          orientation=o.orientation, flight=cal.flight)
+    raise ValueError("autopilot_export: choose ardupilot or px4")
+
+
 def export_calibration(
     cal: Calibration,
     fmt: ExportFormat | str,
@@ -354,28 +654,56 @@ def export_calibration(
     compass_index: int = 1,
     mag_index: int = 0,
     sensor_to_body: np.ndarray | None = None,
+    options: ExportOptions | None = None,
 ) -> Path:
     """Write a calibration as an ArduPilot parameter file, PX4 parameters (QGC) or JSON.
 
-    ArduPilot: ``COMPASS_OFS/DIA/ODI/SCALE`` (:func:`~.calibration_export.to_ardupilot`, its own
-    ``M·(s·(raw + OFS))`` convention).  PX4: ``CAL_MAGn_*`` in a QGroundControl ``.params`` file
-    (:func:`~.calibration_export.to_px4`).  JSON: :meth:`Calibration.to_dict` plus both parameter
-    sets.
+    ArduPilot and PX4: the parameters of :func:`autopilot_export` (ArduPilot with the
+    rotational part in a custom sensor rotation, PX4 with the symmetric matrix fitted for the
+    heading over the flight).  JSON: :meth:`Calibration.to_dict`, the symmetric-polar parameter
+    sets ``ardupilot``/``px4`` of :func:`~.calibration_export.to_ardupilot` /
+    :func:`~.calibration_export.to_px4` (rotation dropped, as before), and ``exports``: both
+    autopilot exports with what they keep and lose (:meth:`AutopilotExport.to_dict`).
+    ``options`` overrides ``compass_index``/``mag_index`` (and ``sensor_to_body`` as the PX4
+    orientation) when given.
+
+    A log calibrated on board (:attr:`Calibration.mag_input`): the parameters are composed with
+    the on-board correction (:func:`relative_to_raw`) and written for the log's slot; when that
+    correction is unknown, or the log is another autopilot's, ArduPilot/PX4 parameters raise
+    :class:`ExportRefused` and the JSON holds null for them (``export_refused`` says why) beside
+    the coefficients of the logged field.  NaN and infinities are written as null.
     """
     fmt = ExportFormat(fmt)
     path = Path(path)
+    o = options or ExportOptions(compass_index=compass_index, mag_index=mag_index,
+                                 orientation=sensor_to_body)
     if fmt is ExportFormat.ARDUPILOT:
-        return write_param_file(to_ardupilot(cal.A, cal.p_nT, compass_index=compass_index),
-                                path, ParamFormat.ARDUPILOT)
+        return write_param_file(autopilot_export(cal, fmt, o).params, path, ParamFormat.ARDUPILOT)
     if fmt is ExportFormat.PX4:
-        return write_param_file(to_px4(cal.A, cal.p_nT, mag_index=mag_index,
-                                       sensor_to_body=sensor_to_body), path, ParamFormat.QGC)
+        return write_param_file(autopilot_export(cal, fmt, o).params, path, ParamFormat.QGC)
     d = cal.to_dict()
-    d["ardupilot"] = to_ardupilot(cal.A, cal.p_nT, compass_index=compass_index)
-    d["px4"] = to_px4(cal.A, cal.p_nT, mag_index=mag_index, sensor_to_body=sensor_to_body)
+    refused = {f.value: _export_refusal(cal, f) for f in (ExportFormat.ARDUPILOT,
+                                                          ExportFormat.PX4)}
+    if cal.mag_input is not None and cal.mag_input.exportable:
+        raw = relative_to_raw(cal)
+        d["relative_to_raw"] = {"A": raw.A.tolist(), "p_nT": raw.p_nT.tolist()}
+    d["export_refused"] = {k: (v or None) for k, v in refused.items()}
+    o_px4 = replace(o, rotation=None) if o.rotation is RotationHandling.CUSTOM_ROTATION else o
+    d["exports"] = {}
+    for f, of in ((ExportFormat.ARDUPILOT, o), (ExportFormat.PX4, o_px4)):
+        if refused[f.value]:
+            d[f.value] = d["exports"][f.value] = None
+            continue
+        c, of = _for_export(cal, f, of)
+        px4_rot = of.orientation if isinstance(of.orientation, np.ndarray) else None
+        d[f.value] = (to_ardupilot(c.A, c.p_nT, compass_index=of.compass_index)
+                      if f is ExportFormat.ARDUPILOT else
+                      to_px4(c.A, c.p_nT, mag_index=of.mag_index, sensor_to_body=px4_rot))
+        d["exports"][f.value] = autopilot_export(cal, f, of).to_dict()
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(d, indent=1, allow_nan=True), encoding="utf-8")
+    path.write_text(json.dumps(json_safe(d), indent=1, allow_nan=False), encoding="utf-8")
     return path
+
 
 
 def calibration_prior(path: str | Any, base: FilterConfig | None = None,

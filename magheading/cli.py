@@ -28,9 +28,15 @@ app = typer.Typer(
 
 
 #: Exit code of a command that finished and wrote its output, but whose result is unreliable
-#: (``estimate``: health verdict degraded or lost).  2 is an error (nothing or a partial
+#: (``estimate``: health verdict degraded or lost; ``calibrate``: written with ``--force``
+#: although implausible or not observable).  2 is an error (nothing or a partial
 #: result written), 0 a reliable result, 130 Ctrl-C (``cli_support.EXIT_INTERRUPTED``).
 EXIT_UNRELIABLE = 3
+#: Exit code of ``calibrate`` when it refuses to export (nothing written): the residual or the
+#: coefficients are implausible, the flight is not informative enough, or autopilot parameters
+#: cannot be computed from the log (on-board calibration unknown).  With ``--force`` the
+#: unreliable calibration is written and the exit code is :data:`EXIT_UNRELIABLE`.
+EXIT_REFUSED = 4
 
 
 def _fail(message: str, code: int = 2) -> NoReturn:
@@ -413,7 +419,7 @@ def estimate_command(
     fix_field: bool = typer.Option(False, "--fix-field", help="Hold T at the field model."),
     fix_inclination: bool = typer.Option(False, "--fix-inclination", help="Hold I at the field model."),
     yaw_rate_bias: bool = typer.Option(False, "--yaw-rate-bias", help="Estimate the heading-rate bias (INS heading correction); filters only."),
-    lag: bool = typer.Option(False, "--lag", help="Estimate the fluxgate time constant; filters only."),
+    lag: bool = typer.Option(None, "--lag/--no-lag", help="Lag/delay state (magnetometer delay plus sensor lag to first order; reported as delay_s): default on for the anchored filter, off for ekf; filters only."),
     mag_noise_nT: float = typer.Option(10.0, "--mag-noise-nT", help="Magnetometer noise, nT: the prior of its online estimate (anchored) or the fixed value (ekf)."),
     delay_s: float = typer.Option(None, "--delay-s", help="Magnetometer delay behind the attitude, s (applied to every row; default none)."),
     calibration: str = typer.Option(None, "--calibration", help="Start from a saved calibration (calibrate --export json): its coefficients and covariance are the prior."),
@@ -991,10 +997,15 @@ def calibrate_command(
     alt: float = typer.Option(None, "--alt", "--alt-m", help="Height above the ellipsoid, m."),
     axis_map: str = typer.Option(None, "--axis-map", help="Sensor-to-body axis map."),
     column_map: str = typer.Option(None, "--column-map", help="TOML column map for a CSV."),
-    compass_index: int = typer.Option(1, "--compass-index", help="ArduPilot compass 1-3."),
-    mag_index: int = typer.Option(0, "--mag-index", help="PX4 CAL_MAGn index 0-3."),
+    compass_index: int = typer.Option(None, "--compass-index", help="ArduPilot compass 1-3 (default: the log's compass, else 1)."),
+    mag_index: int = typer.Option(None, "--mag-index", help="PX4 CAL_MAGn index 0-3 (default: the log's primary magnetometer's slot, else 0)."),
+    orientation: int = typer.Option(None, "--orientation", help="Orientation in effect when the log was recorded: ArduPilot COMPASS_ORIENTn (AHRS_ORIENTATION for an internal compass) or PX4 CAL_MAGn_ROT; the custom rotation is composed with it."),
+    internal: bool = typer.Option(False, "--internal-compass", help="ArduPilot: the compass is internal (the export then forces it external so that its custom rotation applies)."),
+    rotation: str = typer.Option(None, "--rotation", help="custom (ArduPilot default: exact, custom sensor rotation) | fit (PX4 default: symmetric matrix fitted for heading over the flight) | polar (rotation dropped)."),
+    custom_slot: int = typer.Option(1, "--custom-rotation", help="ArduPilot custom rotation 1 or 2 (CUST_ROTn)."),
     min_information: float = typer.Option(100.0, "--min-information", help="Smallest information (x prior) accepted in every direction."),
-    force: bool = typer.Option(False, "--force", help="Export even when the flight is not informative enough."),
+    max_residual_nT: float = typer.Option(None, "--max-residual-nT", help="Largest accepted rms of |compensated field| - fitted modulus, nT (default max(250, 5 x the noise measured on the log); the limit against the field model is this + 900 nT)."),
+    force: bool = typer.Option(False, "--force", help="Export even when the flight is not informative enough or the residual is implausible (exit 3)."),
     plot: str = typer.Option(None, "--plot", help="Write PNG figures to this directory (heading with the calibration ±2σ, field residual, coefficients ±2σ, deviation curve); also for a refused calibration."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help=QUIET_HELP),
 ) -> None:
@@ -1005,7 +1016,16 @@ def calibrate_command(
         CalibrationOptions,
         CalibrationRefused,
         ExportFormat,
+        ExportOptions,
+        ExportRefused,
+        autopilot_export,
         export_calibration,
+        export_slot,
+    )
+    from magheading.calibration_export import (
+        ParamFormat,
+        RotationHandling,
+        write_param_file,
     )
     from magheading.estimation.inputs import SiteOverride
     from magheading.io import read_log
@@ -1013,6 +1033,7 @@ def calibrate_command(
 
     fmt = _choice(export, ExportFormat, "--export")
     meth = _choice(method, CalibrationMethod, "--method")
+    rot = None if rotation is None else _choice(rotation, RotationHandling, "--rotation")
     when = _parse_date(date) if date else None
     bar = progress_line(ctx, "calibrate", quiet, unit="steps")
     plot_dir = check_plot_dir(plot)
@@ -1022,33 +1043,103 @@ def calibrate_command(
         _require_site(record, lat, lon, when, log)
         opts = CalibrationOptions(method=meth, site=SiteOverride(lat, lon, alt, when),
                                   axis_map=axis_map, min_information=min_information,
-                                  refuse=not force)
+                                  refuse=not force, max_residual_nT=max_residual_nT)
         cal = _calibrate_with_progress(ctx, record, opts, bar, output)
     except CalibrationRefused as exc:
         _calibrate_plots(plot_dir, record, exc.calibration, opts, output, bar)
-        _fail(f"calibration refused: {exc}", code=3)
+        _calibrate_input_lines(exc.calibration, err=True)
+        _fail(f"calibration refused ({exc.kind}, nothing written): {exc}", code=EXIT_REFUSED)
         return
     except (RecordError, ValueError, KeyError, OSError) as exc:
         _fail(str(exc))
         return
+    exp = None
     try:
-        path = export_calibration(cal, fmt, output, compass_index=compass_index,
-                                  mag_index=mag_index)
+        xopt = ExportOptions(compass_index=export_slot(cal, ExportFormat.ARDUPILOT, compass_index),
+                             mag_index=export_slot(cal, ExportFormat.PX4, mag_index), rotation=rot,
+                             orientation=orientation, internal=internal, custom_slot=custom_slot)
+        if fmt is ExportFormat.JSON:
+            path = export_calibration(cal, fmt, output, options=xopt)
+        else:
+            exp = autopilot_export(cal, fmt, xopt)
+            path = write_param_file(exp.params, output, ParamFormat.ARDUPILOT
+                                    if fmt is ExportFormat.ARDUPILOT else ParamFormat.QGC)
+    except ExportRefused as exc:
+        _fail(f"export refused (nothing written): {exc}", code=EXIT_REFUSED)
+        return
     except (ValueError, OSError) as exc:
         _fail(str(exc))
         return
     _calibrate_plots(plot_dir, record, cal, opts, output, bar)
+    if not cal.reliable:
+        typer.echo(f"warning: {path} written with --force although the calibration is "
+                   + ("implausible" if cal.implausible else "not observable")
+                   + f"; exit code {EXIT_UNRELIABLE}", err=True)
     if is_quiet(ctx, quiet):
+        if not cal.reliable:
+            raise typer.Exit(EXIT_UNRELIABLE)
         return
-    typer.echo(f"{log} -> {path} ({fmt.value}, method {meth.value}, {cal.n_samples} samples)")
-    typer.echo(f"  residual rms of |compensated field| vs model: {cal.residual_rms_nT:.1f} nT")
+    _calibrate_summary(log, path, fmt, meth, cal)
     typer.echo(f"  predicted level-flight heading sigma: {cal.heading_sigma_deg:.3f} deg")
     typer.echo(f"  smallest information (x prior): {cal.eigenvalues[0]:.3g}"
                + ("" if cal.observable else "  NOT OBSERVABLE (exported with --force)"))
     for w in cal.weak:
         typer.echo(f"  weak: {w}")
-    typer.echo(f"  symmetric autopilot matrix drops a {cal.rotation_angle_deg:.3f} deg rotation "
-               f"(level heading offset {cal.heading_offset_deg:+.3f} deg)")
+    if exp is None:
+        typer.echo(f"  rotational part of the correction: {cal.rotation_angle_deg:.3f} deg "
+                   "(see exports in the JSON for what each autopilot keeps)")
+        _calibrate_exit(cal)
+    kept = ("carried by the custom rotation" if exp.rotation is RotationHandling.CUSTOM_ROTATION
+            else "not carried")
+    typer.echo(f"  rotational part of the correction: {exp.rotation_angle_deg:.3f} deg, {kept} "
+               f"({exp.rotation.value})")
+    if exp.custom_euler_deg is not None:
+        r_, p_, y_ = exp.custom_euler_deg
+        typer.echo(f"  custom rotation roll {r_:+.3f} pitch {p_:+.3f} yaw {y_:+.3f} deg")
+    for label, chk in (("this flight", exp.check), ("level flight, all headings", exp.level_check),
+                       ("±30° bank, all headings", exp.turn_check)):
+        if chk is not None:
+            h = chk.heading
+            typer.echo(f"  {fmt.value} chain vs full model, {label}: heading error std "
+                       f"{h.std_deg:.3f} deg, max {h.max_abs_deg:.3f} deg (mean {h.mean_deg:+.3f})")
+    for v in exp.limits:
+        typer.echo(f"  limit: {v.sentence()}")
+    for n in exp.notes:
+        typer.echo(f"  note: {n}")
+    _calibrate_exit(cal)
+
+
+def _calibrate_summary(log: str, path: Any, fmt: Any, meth: Any, cal: Any) -> None:
+    """The first lines of ``calibrate``'s summary: what was read, the residuals and limits."""
+    typer.echo(f"{log} -> {path} ({fmt.value}, method {meth.value}, {cal.n_samples} samples)")
+    mi = cal.mag_input
+    _calibrate_input_lines(cal)
+    if mi is not None and not mi.exportable and fmt.value == "json":
+        typer.echo("  autopilot parameters: none (on-board calibration unknown); the JSON's "
+                   "coefficients describe the logged field, for estimate --calibration")
+    typer.echo(f"  residual rms of |compensated field| vs fitted modulus: "
+               f"{cal.fit_residual_rms_nT:.1f} nT (limit {cal.max_residual_nT:.0f} nT; "
+               f"magnetometer noise {cal.noise_nT:.1f} nT)")
+    typer.echo(f"  residual rms of |compensated field| vs model: {cal.residual_rms_nT:.1f} nT "
+               f"(limit {cal.max_model_residual_nT:.0f} nT)")
+    for w in cal.implausible:
+        typer.echo(f"  IMPLAUSIBLE (exported with --force): {w}")
+
+
+def _calibrate_input_lines(cal: Any, err: bool = False) -> None:
+    """Which magnetometer the log gave and whether it was raw or calibrated on board."""
+    mi = cal.mag_input
+    typer.echo("  input: " + (mi.describe() if mi is not None
+                              else "magnetometer taken as raw (no on-board calibration known)"),
+               err=err)
+    for n in () if mi is None else mi.notes:
+        typer.echo(f"  input note: {n}", err=err)
+
+
+def _calibrate_exit(cal: Any) -> NoReturn:
+    """End ``calibrate``: 0 for a reliable calibration, :data:`EXIT_UNRELIABLE` otherwise."""
+    raise typer.Exit(0 if cal.reliable else EXIT_UNRELIABLE)
+
 
 @app.command("compare")
 def compare_command(
