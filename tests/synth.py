@@ -58,7 +58,10 @@ def synth_flight(
     att_sig = np.radians(attitude_noise_deg)
     pm = pitch + rng.normal(0, att_sig, n)
     rm = roll + rng.normal(0, att_sig, n)
-    rates = np.column_stack([rate_in, np.r_[0, np.diff(pm)] * rate_hz, np.r_[0, np.diff(rm)] * rate_hz])
+    # pitch and roll rates of the interval before each sample (the FilterInputs contract: the
+    # lag term must not share this sample's attitude error)
+    rates = np.column_stack([rate_in, np.r_[0, 0, np.diff(pm)[:-1]] * rate_hz,
+                             np.r_[0, 0, np.diff(rm)[:-1]] * rate_hz])
     rates[0] = 0.0
     prior = FieldPrior(np.zeros(n), np.full(n, inc), np.full(n, total_nT), "synthetic")
     inputs = FilterInputs(t, dt, r, pm, rm, rates, np.zeros((n, 3)), prior)

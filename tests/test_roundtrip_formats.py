@@ -116,7 +116,9 @@ def test_sgl_hdf5(base):
     assert got.meta["source_format"] == "sgl-hdf5"
     np.testing.assert_allclose(got.mag_nT, rec.mag_nT, rtol=0, atol=1e-9)
     out = estimate(got, _OPTS).frame
-    assert np.max(_heading_diff_deg(out, ref)) < 1e-6
+    # the float32 INS yaw moves the heading-rate input by ≤ 1e-6°/step; the lag term and the
+    # turn noise use that input, so the estimate moves by a few 1e-6° (σ is ~0.05°)
+    assert np.max(_heading_diff_deg(out, ref)) < 2e-5
     np.testing.assert_allclose(out["P_nT"], ref["P_nT"], rtol=1e-6, atol=1e-3)
 
 
@@ -268,7 +270,7 @@ def test_dataflash_estimate_equals_quantized_canonical(base, dataflash):
     ref_q = estimate(read_log(path), _OPTS).frame
     out = estimate(dataflash, _OPTS).frame
     assert len(out) == len(ref_q)
-    assert np.max(_heading_diff_deg(out, ref_q)) < 1e-4
+    assert np.max(_heading_diff_deg(out, ref_q)) < 5e-4
     np.testing.assert_allclose(out["heading_mag_sigma_deg"], ref_q["heading_mag_sigma_deg"],
                                rtol=1e-4)
     np.testing.assert_allclose(out["P_nT"], ref_q["P_nT"], rtol=1e-5, atol=0.1)

@@ -89,7 +89,8 @@ def test_fixed_linearization_equals_batch_information_form(short_inputs, bias):
                            "increments")})
     cfg = FilterConfig(gate_probability=1.0, jacobian_attitude_window_s=0.0, yaw_rate_bias=bias,
                        steady_tilt_deg=0.0, adaptive_noise=False,  # linear-Gaussian case
-                       heading_rw_deg_rts=0.5, induced_rw_rts=1e-3, permanent_rw_nT_rts=5.0)
+                       heading_rw_deg_rts=0.5, induced_rw_rts=1e-3, permanent_rw_nT_rts=5.0,
+                       lag=False, heading_turn_rw_deg_rtdeg=0.0)
     x0, P0 = initial_state(sub, cfg)
     res = smooth(sub, cfg, SmootherOptions(linearization=Linearization.FIXED,
                                            keep_covariance=True), x0=x0, P0=P0)

@@ -451,7 +451,7 @@ def pcrb(
     config : FilterConfig, optional
         Priors where the generator fixes nothing; the whole noise model for records without
         generator metadata.
-    jump_covariance : ndarray (15, 15), optional
+    jump_covariance : ndarray (15, 15) or larger, optional
         Covariance added at each known change (when ``true_event`` increments).
     model : BoundModel, optional
         The noise model (default :func:`bound_model` of the record).
@@ -623,7 +623,8 @@ def pcrb(
                 for ii, qb in blocks_q:
                     P[np.ix_(ii, ii)] += qb
         if k > 0 and jump_covariance is not None and events[k] != events[k - 1]:
-            P[:N_CORE, :N_CORE] += jump_covariance
+            # a filter layout's jump covariance may carry optional blocks: the core part
+            P[:N_CORE, :N_CORE] += jump_covariance[:N_CORE, :N_CORE]
         if mag_ok[k]:
             H = np.zeros((3, n))
             H[:, :N_CORE] = Hc[k]

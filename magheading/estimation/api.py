@@ -118,7 +118,7 @@ class EstimateOptions:
             if self.event_times_s:
                 bad.append("--event-time (known change times) needs a filter "
                            "(anchored, ekf, switching, cusum, glr)")
-            if self.config.lag:
+            if self.config.lag is True:
                 bad.append("--lag (fluxgate lag state) needs a filter")
             if self.config.yaw_rate_bias:
                 bad.append("--yaw-rate-bias (heading-rate bias state) needs a filter")
@@ -356,6 +356,11 @@ def estimate_inputs(record: FlightRecord | None, inputs: FilterInputs,
         frame = _run_swing(inputs, opt.config, swing)
     notes = list(inputs.notes) + (list(result.notes[len(inputs.notes):]) if result else [])
     summary = estimate_summary(opt, inputs, frame, notes)
+    if delay is None and "lag_s" in frame and np.isfinite(frame["lag_s"].iloc[-1]):
+        # the lag state is, to first order, the magnetometer's delay against the attitude
+        # plus the sensor's own first-order lag: the two are one term in the data
+        delay = (float(frame["lag_s"].iloc[-1]), "estimated (lag state: delay + sensor lag)")
+        summary["delay_sigma_s"] = float(frame["lag_s_sigma"].iloc[-1])
     if delay is not None:
         summary["delay_s"] = delay[0]
         summary["delay_source"] = delay[1]

@@ -183,6 +183,7 @@ def fit_window(
     knot_spacing_s: float | None = None,
     walk_rates: np.ndarray | None = None,
     accept_cost_factor: float = 1.5,
+    guess: np.ndarray | None = None,
 ) -> BatchFit:
     """Regularized nonlinear least-squares MAP fit (scipy's Levenberg–Marquardt), multi-start.
 
@@ -205,6 +206,10 @@ def fit_window(
     accept_cost_factor : float
         Stop trying further heading starts once the data cost is below this many times its
         expectation (3 per measurement).
+    guess : ndarray (n,) | None
+        A first start point at the window start (a previous fit of the same window's first
+        part); the heading starts of ``heading_offsets_rad`` follow only if its data cost is not
+        acceptable.
     """
     from scipy.optimize import least_squares
 
@@ -284,10 +289,15 @@ def fit_window(
     scale = np.concatenate([np.sqrt(np.diag(P0f))]
                            + [np.full(K, np.sqrt(q * max(float(tk[-1]), 1.0))) for q in walk_q])
     best: BatchFit | None = None
+    starts: list[np.ndarray] = []
+    if guess is not None and np.all(np.isfinite(guess)):
+        starts.append(np.concatenate([np.asarray(guess, float)[free], np.zeros(nk)]))
     for off in heading_offsets_rad:
         v0 = np.concatenate([theta0[free], np.zeros(nk)])
         if hcol >= 0:
             v0[hcol] = wrap_angle(v0[hcol] + off)
+        starts.append(v0)
+    for v0 in starts:
         sol = least_squares(fun, v0, jac=jacf, method="lm", x_scale=scale,
                             max_nfev=max_iterations * 5, xtol=1e-10, ftol=1e-12, gtol=1e-10)
         th = full(sol.x)

@@ -40,7 +40,23 @@ class FilterConfig:
     the default 1 keeps every output causal (a larger value makes the first rows depend on the
     samples after them).  The Jacobian's attitude smoother sizes its window from the first
     positive sampling interval (``jacobian_attitude_window_s`` of samples).  The start-window
-    fit uses at most ``window_fit_max_samples`` samples (decimated at higher rates).
+    fit uses at most ``window_fit_max_samples`` samples (decimated at higher rates).  Inside
+    the window the anchored filter does not wait for its end: the window so far is fitted at
+    ``start_window_s / 2^j`` (j = ``window_refits`` … 1; 7.5, 15, 30 and 60 s by default) and
+    the filter continues anchored at each fit, so the window's rows come from a fit of the
+    samples before them (causal) instead of the plain EKF, whose linearization at its moving
+    estimate made them overconfident.  Every fit starts from the prior at the window's first
+    sample (the previous fit only gives its first start point), so the end of the window is
+    fitted on the same terms with or without the refits; a different start can still end the
+    iterations at a slightly different point (measured: within 0.7 σ of each coefficient).
+
+    Lag/delay state (``lag``; None: on for the anchored filter, off for the paper's EKF): a
+    magnetometer sample that lags the attitude by a delay ``d`` and a sensor with first-order
+    time constant ``τ`` both read, to first order, ``h − (d + τ)·ḣ``: the data see one term,
+    estimated as one state (prior ``lag_prior_s`` ± ``lag_sigma0_s``) and reported as the
+    estimated delay.  Heading-rate input errors that grow with the angle turned (scale factor,
+    axis misalignment of a MEMS gyro) enter as a random walk of ``heading_turn_rw_deg_rtdeg``
+    degrees per √degree turned, on top of ``heading_rw_deg_rts`` per √s.
 
     Magnetometer delay against the attitude (``mag_delay_s``, s; :mod:`.timing`): a number
     applies it from the first row.  ``None`` with ``estimate_delay=True`` (experimental, off
@@ -60,6 +76,14 @@ class FilterConfig:
     forgetting towards that prior with time constant ``noise_time_constant_s``; an innovation
     counts at most ``noise_innovation_cap`` times its variance.  The same defaults then serve a
     1-nT fluxgate and a 500-nT MEMS magnetometer.
+
+    Time-correlated errors (``correlated_noise``, with the adaptive noise): a field the model
+    lacks (a laboratory's gradients, an unmapped anomaly), coefficients off or an unmodelled
+    lag leave innovations that persist, and a filter that takes them for white noise averages
+    them down as if every sample were independent (σ shrinks as 1/√rate).  Per axis, the
+    normalized innovation averaged over ``correlation_time_s`` is compared with what white
+    innovations give (its mean square over ``correlation_average_s``); the ratio, at most
+    ``correlation_max_inflation``, multiplies that axis's noise variance.
     """
 
     kind: FilterKind = FilterKind.ANCHORED
@@ -73,6 +97,7 @@ class FilterConfig:
     coefficient_covariance: tuple[float, ...] | None = None
     fix_coefficients: bool = False
     heading_rw_deg_rts: float = 0.02
+    heading_turn_rw_deg_rtdeg: float = 0.02
     inclination_rw_deg_rts: float = 0.01
     field_rw_nT_rts: float = 5.0
     induced_rw_rts: float = 1e-6
@@ -87,10 +112,11 @@ class FilterConfig:
     yaw_rate_bias: bool = False
     yaw_rate_bias_sigma0_dps: float = 0.05
     yaw_rate_bias_rw_dps_rts: float = 1e-5
-    lag: bool = False
+    lag: bool | None = None
     lag_prior_s: float = 0.0
-    lag_sigma0_s: float = 0.3
+    lag_sigma0_s: float = 0.05
     start_window_s: float = 120.0
+    window_refits: int = 7
     init_samples: int = 1
     jacobian_attitude_window_s: float = 40.0
     mag_delay_s: float | None = None
@@ -100,6 +126,10 @@ class FilterConfig:
     noise_time_constant_s: float = 30.0
     noise_prior_strength: float = 2.0
     noise_innovation_cap: float = 25.0
+    correlated_noise: bool = True
+    correlation_time_s: float = 10.0
+    correlation_average_s: float = 60.0
+    correlation_max_inflation: float = 1000.0
     window_knot_spacing_s: float = 5.0
     window_fit_max_samples: int = 2000
     steady_tilt_deg: float = 2.0
@@ -129,11 +159,17 @@ class FilterConfig:
                 and self.noise_innovation_cap > 1):
             raise ValueError("FilterConfig: noise_time_constant_s > 0, noise_prior_strength > 0"
                              " and noise_innovation_cap > 1")
+        if not (self.correlation_time_s > 0 and self.correlation_average_s > 0
+                and self.correlation_max_inflation >= 1):
+            raise ValueError("FilterConfig: correlation_time_s > 0, correlation_average_s > 0 "
+                             "and correlation_max_inflation >= 1")
         if not self.delay_max_s > 0:
             raise ValueError("FilterConfig.delay_max_s must be > 0")
         if self.mag_delay_s is not None and not abs(self.mag_delay_s) <= 10.0:
             raise ValueError(f"FilterConfig.mag_delay_s {self.mag_delay_s} s: expected a delay "
                              "of at most a few seconds (units?)")
+        if not 0 <= self.window_refits <= 10:
+            raise ValueError("FilterConfig.window_refits must be in 0…10")
         if self.window_fit_max_samples < 10:
             raise ValueError("FilterConfig.window_fit_max_samples must be >= 10")
         if self.init_samples < 1 or self.max_consecutive_gated < 1:
@@ -142,6 +178,15 @@ class FilterConfig:
             raise ValueError("FilterConfig.gated_recovery_s must be >= 0")
         if self.jacobian_attitude_window_s < 0:
             raise ValueError("FilterConfig.jacobian_attitude_window_s must be >= 0")
+
+    def next_window_fit_s(self, elapsed_s: float) -> float:
+        """Start-window time of the next window fit after ``elapsed_s``, s: the refits at
+        ``start_window_s / 2^j`` (j = ``window_refits`` … 1), then the window's end."""
+        for j in range(self.window_refits, 0, -1):
+            t = self.start_window_s / 2.0**j
+            if t > elapsed_s:
+                return t
+        return self.start_window_s
 
     def jacobian_attitude_samples(self, dt_s: float) -> int:
         """Samples of the attitude smoother for a sampling interval ``dt_s``."""
@@ -158,14 +203,26 @@ class FilterConfig:
 
     @property
     def noise_params(self) -> np.ndarray:
-        """``[on, tau_s, alpha0, beta0, cap]`` of the stepper's noise adaptation."""
+        """``[on, tau_s, alpha0, beta0, cap, corr_on, T_c, max_inflation, T_w, turn_q]`` of
+        the stepper's noise adaptation and turn noise (see :func:`~.stepper.run_steps`)."""
         a0 = self.noise_prior_strength
         return np.array([1.0 if self.noise_adaptive else 0.0, self.noise_time_constant_s, a0,
-                         a0 * self.mag_noise_nT**2, self.noise_innovation_cap])
+                         a0 * self.mag_noise_nT**2, self.noise_innovation_cap,
+                         1.0 if self.correlated_noise else 0.0, self.correlation_time_s,
+                         self.correlation_max_inflation, self.correlation_average_s,
+                         np.radians(self.heading_turn_rw_deg_rtdeg) ** 2 / np.radians(1.0)])
 
     @property
     def layout(self) -> StateLayout:
-        return StateLayout(yaw_rate_bias=self.yaw_rate_bias, lag=self.lag)
+        return StateLayout(yaw_rate_bias=self.yaw_rate_bias, lag=self.lag_on)
+
+    @property
+    def lag_on(self) -> bool:
+        """Whether the lag/delay state is in the layout (``lag``; None: for the anchored
+        filter, not for the paper's 15-state EKF)."""
+        if self.lag is None:
+            return self.kind is FilterKind.ANCHORED
+        return bool(self.lag)
 
     @property
     def gate(self) -> float:

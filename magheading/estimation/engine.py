@@ -149,6 +149,16 @@ def _append_window(st: FilterState, rows: np.ndarray) -> None:
     st.window_rows = need
 
 
+def _noise_state(saved: np.ndarray | None) -> np.ndarray:
+    """The adaptive-noise state (5, 3) from a saved one (states saved before the inflation
+    for correlated innovations hold only the two variance rows: its statistics start afresh)."""
+    out = np.r_[np.ones((2, 3)), np.zeros((2, 3)), np.ones((1, 3))]
+    if saved is not None:
+        a = np.asarray(saved, float).reshape(-1, 3)
+        out[: a.shape[0]] = a[:5]
+    return out
+
+
 def _to_list(a: np.ndarray | None) -> Any:
     return None if a is None else np.asarray(a).tolist()
 
@@ -178,8 +188,12 @@ class FilterState:
         ``window_rows`` rows are used; the buffer grows by doubling), else None.
     prior_x, prior_P : ndarray or None
         Prior at the first sample (needed by the start-window fit), else None.
-    noise_ab : ndarray (2, 3)
-        Posterior (α, β) of the per-axis magnetometer noise variance (β/α, nT²).
+    noise_ab : ndarray (5, 3)
+        Posterior (α, β) of the per-axis magnetometer noise variance (β/α, nT²), and the
+        statistics of correlated innovations with their inflation factor (rows 2–4, see
+        :func:`~.stepper.correlation_inflation`).
+    window_guess : ndarray (n,) or None
+        The last refit's state at the window's first sample (start point of the next fit).
     """
 
     x: np.ndarray
@@ -195,8 +209,9 @@ class FilterState:
     prior_x: np.ndarray | None = None
     prior_P: np.ndarray | None = None
     att_sums: np.ndarray = field(default_factory=lambda: np.zeros((2, 1, 2)))
-    noise_ab: np.ndarray = field(default_factory=lambda: np.ones((2, 3)))
+    noise_ab: np.ndarray = field(default_factory=lambda: _noise_state(None))
     window_rows: int = 0
+    window_guess: np.ndarray | None = None
 
     @property
     def n_steps(self) -> int:
@@ -231,8 +246,9 @@ class FilterState:
 
     @property
     def mag_noise_nT(self) -> np.ndarray:
-        """Current magnetometer noise σ per axis (adaptive filters), nT."""
-        return np.sqrt(self.noise_ab[1] / self.noise_ab[0])
+        """Current magnetometer noise σ per axis (adaptive filters), nT, including the
+        inflation for time-correlated innovations (1 when off)."""
+        return np.sqrt(self.noise_ab[1] / self.noise_ab[0] * self.noise_ab[4])
 
     def copy(self) -> FilterState:
         return FilterState(
@@ -242,7 +258,8 @@ class FilterState:
             None if self.window is None else self.window[: self.window_rows].copy(),
             None if self.prior_x is None else self.prior_x.copy(),
             None if self.prior_P is None else self.prior_P.copy(), self.att_sums.copy(),
-            self.noise_ab.copy(), int(self.window_rows))
+            self.noise_ab.copy(), int(self.window_rows),
+            None if self.window_guess is None else self.window_guess.copy())
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (floats written with full precision by ``json``)."""
@@ -253,6 +270,7 @@ class FilterState:
             "att_sized": bool(self.att_sized), "elapsed_s": float(self.elapsed_s),
             "window": _to_list(self.window_data), "prior_x": _to_list(self.prior_x),
             "prior_P": _to_list(self.prior_P), "att_sums": _to_list(self.att_sums),
+            "window_guess": _to_list(self.window_guess),
             "noise_ab": _to_list(self.noise_ab),
         }
 
@@ -277,8 +295,8 @@ class FilterState:
                        np.zeros(2) if ref is None else ref, bool(d["att_sized"]),
                        float(d["elapsed_s"]), window, arr("prior_x"), arr("prior_P"),
                        np.zeros((2, 1, 2)) if sums is None else sums.reshape(2, -1, 2),
-                       np.ones((2, 3)) if nab is None else nab.reshape(2, 3),
-                       0 if window is None else int(window.shape[0]))
+                       _noise_state(nab),
+                       0 if window is None else int(window.shape[0]), arr("window_guess"))
         except (KeyError, AssertionError, ValueError, TypeError) as exc:
             raise ValueError(f"not a saved filter state: {exc!r}") from exc
 
@@ -356,7 +374,9 @@ class Engine:
         st = FilterState(x0.copy(), P0.copy(), x0.copy(),
                          MODE_EKF if mode is None else int(mode))
         a0 = float(self.noise_params[2])
-        st.noise_ab = np.array([[a0] * 3, [float(self.noise_params[3])] * 3])
+        st.noise_ab = _noise_state(None)
+        st.noise_ab[0] = a0
+        st.noise_ab[1] = float(self.noise_params[3])
         if collect:
             st.window = np.zeros((0, _W_COLS))
             st.window_rows = 0
@@ -376,6 +396,7 @@ class Engine:
         if st.window is not None:
             st.window = None
             st.window_rows = 0
+            st.window_guess = None
             st.prior_x = st.prior_P = None
         st.counters[CTR_GATED_RUN] = 0
         return st
@@ -521,7 +542,8 @@ class Engine:
                 if st.n_steps == 0 and d.size:
                     d[0] = 0.0  # the first sample has no interval before it
                 el = st.elapsed_s + np.cumsum(d)
-                j = int(np.searchsorted(el, self.config.start_window_s, side="left"))
+                due = self.config.next_window_fit_s(st.elapsed_s)
+                j = int(np.searchsorted(el, due, side="left"))
                 if j < e - k:
                     e = k + j + 1
                     finish_window = True
@@ -547,7 +569,7 @@ class Engine:
                     rows[0, _W_DT] = 0.0
                 _append_window(st, rows)
                 if finish_window:
-                    self._anchor(st)
+                    self._anchor(st, final=st.elapsed_s >= self.config.start_window_s)
             k = e
 
     def _size_attitude(self, st: FilterState, dt: float) -> None:
@@ -576,19 +598,25 @@ class Engine:
                   float(cfg.gated_recovery_s), self._ws, self._wj, out.x[a:b], out.sigma[a:b],
                   out.nis[a:b], out.gated[a:b], out.loglik[a:b], out.noise[a:b])
 
-    def _anchor(self, st: FilterState) -> None:
-        """End of the start window: fit it and continue anchored (the state after the window's
-        last sample is replaced; no output row is rewritten)."""
+    def _anchor(self, st: FilterState, final: bool = True) -> None:
+        """Fit the start window so far and continue anchored at the fit (the state after the
+        last sample is replaced; no output row is rewritten).  At the window's end (``final``)
+        the window is dropped; before it (the refits of ``window_refits``) it keeps growing and
+        the next fit starts again from the prior at its first sample."""
         w = st.window_data
         assert w is not None and st.prior_x is not None and st.prior_P is not None
-        x, P = fit_start_window(
+        x, P, theta0 = fit_start_window(
             self.config, st.prior_x, st.prior_P, np.ascontiguousarray(w[:, _W_Z]),
             np.ascontiguousarray(w[:, _W_PITCH]), np.ascontiguousarray(w[:, _W_ROLL]),
             np.ascontiguousarray(w[:, _W_ATT]), np.ascontiguousarray(w[:, _W_RATES]),
             np.ascontiguousarray(w[:, _W_DT]), np.ascontiguousarray(w[:, _W_INC]),
-            st.mag_noise_nT if self.config.noise_adaptive else None)
+            st.mag_noise_nT if self.config.noise_adaptive else None, st.window_guess)
         st.x, st.P, st.x_lin = x, P, x.copy()
         st.mode = MODE_ANCHORED
+        if not final:
+            st.window_guess = theta0
+            return
+        st.window_guess = None
         st.window = None
         st.window_rows = 0
         st.prior_x = st.prior_P = None

@@ -67,7 +67,7 @@ class FilterInputs:
         Magnetometer in body axes (axis map applied).
     pitch_rad, roll_rad : ndarray (N,)
     rates_rad_s : ndarray (N, 3)
-        Heading-rate input (interval mean), pitch and roll rates.
+        Heading-rate input (interval mean); pitch and roll rates of the interval before (the lag term).
     increments : ndarray (N, 3)
         Known model increments over each interval: heading (−ΔD), inclination, field.
     prior : FieldPrior
@@ -156,6 +156,13 @@ def _interval_rate(angle: np.ndarray, dt: np.ndarray) -> np.ndarray:
     return out
 
 
+def _previous_interval(rate: np.ndarray) -> np.ndarray:
+    """The rate of the interval before each sample's own (row 0 and row 1: zero)."""
+    out = np.zeros_like(rate)
+    out[1:] = rate[:-1]
+    return out
+
+
 def prepare_inputs(
     record: FlightRecord,
     *,
@@ -201,8 +208,11 @@ def prepare_inputs(
         notes.append("heading rate from increments of ins_yaw_deg")
     else:  # validate_frame guarantees one of them
         raise RecordError("record has neither yaw_rate_dps nor ins_yaw_deg")
-    pitch_rate = _interval_rate(pitch, dt)
-    roll_rate = _interval_rate(roll, dt)
+    # pitch and roll rates (used only by the lag/delay term) from the previous interval: the
+    # current interval's difference shares this sample's attitude error with the measurement
+    # residual, which biased the lag estimate by a good part of dt/2 (errors in variables)
+    pitch_rate = _previous_interval(_interval_rate(pitch, dt))
+    roll_rate = _previous_interval(_interval_rate(roll, dt))
     bad_att = ~(np.isfinite(pitch) & np.isfinite(roll))
     if bad_att.any():
         notes.append(f"{int(bad_att.sum())} samples without attitude: measurement skipped")

@@ -87,7 +87,7 @@ def initial_state(inputs: FilterInputs, config: FilterConfig) -> tuple[np.ndarra
     var[PERMANENT] = config.permanent_sigma0_nT**2
     if config.yaw_rate_bias:
         var[lay.bias_index] = np.radians(config.yaw_rate_bias_sigma0_dps) ** 2
-    if config.lag:
+    if config.lag_on:
         x[lay.lag_index] = config.lag_prior_s
         var[lay.lag_index] = config.lag_sigma0_s**2
     P = np.diag(var)
@@ -112,7 +112,8 @@ def fit_start_window(
     dt: np.ndarray,
     inc: np.ndarray,
     mag_noise_nT: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+    guess: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fit the start window; covariance of the window from the Jacobians along the fit.
 
     The window is fitted with heading, inclination and field free to wander as random walks
@@ -136,18 +137,27 @@ def fit_start_window(
     mag_noise_nT : ndarray (3,), optional
         Magnetometer noise σ per axis estimated over the window (adaptive filters); default
         ``config.mag_noise_nT``.  The fit uses their root mean square.
+    guess : ndarray (n,), optional
+        First start point of the fit at the window's first sample (the ``theta0`` returned by
+        a fit of the window's first part).
 
     Returns
     -------
     x, P : ndarray (n,), (n, n)
         Mean and covariance at the window's last sample; ``x`` is also the new anchor.
+    theta0 : ndarray (n,)
+        The fitted state at the window's first sample (a start point for a later fit).
     """
     lay = config.layout
     cum, tk = cumulative_offsets(rates, dt, inc, 0)
     q = config.q_rate
-    walk = np.array([q[HEADING], q[INCLINATION], q[FIELD]])
+    turn_q = float(config.noise_params[9])  # heading variance per radian turned
+    w_abs = np.abs(np.nan_to_num(rates[:, 0]))
+    # the heading wanders with time and with the angle turned (mean rate over the window)
     n = x0.size
     N = z.shape[0]
+    walk = np.array([q[HEADING] + turn_q * float(np.mean(w_abs)) if N else q[HEADING],
+                     q[INCLINATION], q[FIELD]])
     mag_var = (config.mag_noise_nT**2 if mag_noise_nT is None
                else float(np.mean(np.asarray(mag_noise_nT, float) ** 2)))
     step = max(1, int(np.ceil(N / max(config.window_fit_max_samples, 2))))
@@ -157,19 +167,22 @@ def fit_start_window(
                      np.ascontiguousarray(rates[idx]), np.ascontiguousarray(cum[idx]),
                      np.ascontiguousarray(tk[idx]), mag_var * step,
                      config.att_var * step, lay.bias_index, lay.lag_index,
-                     knot_spacing_s=config.window_knot_spacing_s, walk_rates=walk)
+                     knot_spacing_s=config.window_knot_spacing_s, walk_rates=walk,
+                     guess=guess)
     # the walk offsets are piecewise linear in time: interpolate them to every sample
     offsets = np.column_stack([np.interp(tk, tk[idx], fit.offsets[:, c]) for c in range(3)])
     # covariance along the fitted path: known increments plus the fitted offsets
     inc_fit = np.array(inc, dtype=float, copy=True)
     inc_fit[1:] += np.diff(offsets, axis=0)
+    turn_par = np.zeros(10)
+    turn_par[9] = turn_q  # the covariance pass adds the turn noise too (no noise adaptation)
     x = fit.theta.copy()
     P = P0.copy()
     x_lin = fit.theta.copy()
     ctr = np.zeros(N_COUNTERS, dtype=np.int64)
     ws, wj = make_workspace(n)
     run_steps(x, P, x_lin, ctr, np.zeros((1, 2)), np.zeros((2, 1, 2)), np.zeros(2), np.zeros(3),
-              np.ones((2, 3)), np.zeros(5),
+              np.ones((5, 3)), turn_par,
               np.ascontiguousarray(z), np.ascontiguousarray(pitch), np.ascontiguousarray(roll),
               np.ascontiguousarray(rates), np.ascontiguousarray(dt),
               np.ascontiguousarray(inc_fit), np.zeros(N), np.zeros(N, dtype=np.bool_), False,
@@ -178,4 +191,4 @@ def fit_start_window(
               1 << 30, 0.0, ws, wj, np.empty((N, n)), np.empty((N, n)), np.empty(N),
               np.zeros(N, dtype=np.bool_), np.empty(N), np.empty((N, 3)))
     x_end = fit.state_at(len(idx) - 1, cum[idx], tk[idx], lay.bias_index)
-    return x_end, P
+    return x_end, P, fit.theta.copy()

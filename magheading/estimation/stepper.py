@@ -99,12 +99,16 @@ def run_steps(
         Attitude-smoother state (updated when ``compute_att``).
     att_params : ndarray (3,)
         From :func:`~.attitude.attitude_params`.
-    noise_ab : ndarray (2, 3)
-        Inverse-gamma shape α and scale β of the adaptive magnetometer noise variance per axis
-        (updated); the variance used is β/α.
-    noise_par : ndarray (5,)
+    noise_ab : ndarray (5, 3)
+        Rows 0, 1: inverse-gamma shape α and scale β of the adaptive magnetometer noise
+        variance per axis (updated); rows 2–4: the statistics of time-correlated innovations
+        and the inflation factor they give (:func:`correlation_inflation`).  The variance used
+        is β/α times that factor.
+    noise_par : ndarray (10,)
         ``[on, tau_s, alpha0, beta0, cap]`` of :func:`adapt_noise` (``on = 0``: the fixed
-        ``mag_var`` is used and ``noise_ab`` is left alone).
+        ``mag_var`` is used and ``noise_ab`` is left alone), then
+        ``[corr_on, T_c, max_inflation, T_w]`` of :func:`correlation_inflation`, then the
+        heading random walk per angle turned, rad²/rad.
     z : ndarray (N, 3)
         Magnetometer, nT (NaN: prediction only).
     pitch, roll, dt : ndarray (N,)
@@ -138,12 +142,13 @@ def run_steps(
     n = x.shape[0]
     nan_z = np.full(3, np.nan)
     extra_R = np.zeros((3, 3))
+    q_eff = q_rate.copy()
     for k in range(N):
         nis, gated, ll = policy_step(
             x, P, x_lin, ctr, att_buf, att_sums, att_ref, att_params, noise_ab, noise_par,
             z[k], pitch[k], roll[k], rates[k], dt[k], increments[k], extra_var[k], skip[k],
             compute_att, att[k], q_rate, mag_var, att_var, bias_idx, lag_idx, gate, mode,
-            max_gated, recovery_s, ws, wj, nan_z, extra_R, out_noise[k])
+            max_gated, recovery_s, ws, wj, nan_z, extra_R, out_noise[k], q_eff)
         out_nis[k] = nis
         out_gated[k] = gated
         out_loglik[k] = ll
@@ -188,12 +193,13 @@ def policy_step(
     nan_z: np.ndarray,
     extra_R: np.ndarray,
     noise_out: np.ndarray,
+    q_eff: np.ndarray,
 ) -> tuple[float, bool, float]:
     """One sample of :func:`run_steps` (the policy of the module docstring), in place.
 
     ``z``, ``rates``, ``increments`` (3,) and ``att`` (5,) are this sample's rows; ``nan_z``
-    (3,) NaN and ``extra_R`` (3, 3) zero off the diagonal are scratch; ``noise_out`` (3,)
-    receives the noise σ used.  Returns ``(nis, gated, loglik)`` of
+    (3,) NaN, ``extra_R`` (3, 3) zero off the diagonal and ``q_eff`` (n,) are scratch;
+    ``noise_out`` (3,) receives the noise σ used.  Returns ``(nis, gated, loglik)`` of
     :func:`~.kalman.ekf_step_ws`.
     """
     if compute_att:
@@ -211,10 +217,13 @@ def policy_step(
                 P[i, i] += q_rate[i] * recovery_s
                 x_lin[i] = x[i]
     adaptive = noise_par[0] > 0.5
+    correlated = noise_par[5] > 0.5
     if adaptive:
         forget_noise(noise_ab, noise_par, dt)
         for i in range(3):
             r = noise_ab[1, i] / noise_ab[0, i]
+            if correlated:
+                r *= correlation_inflation(noise_ab, noise_par, dt, i)
             extra_R[i, i] = extra_var + r
             noise_out[i] = np.sqrt(r)
         mv = 0.0
@@ -223,12 +232,21 @@ def policy_step(
             extra_R[i, i] = extra_var
             noise_out[i] = np.sqrt(mag_var)
         mv = mag_var
+    for i in range(q_rate.shape[0]):
+        q_eff[i] = q_rate[i]
+    # heading-rate errors that grow with the rotation (scale factor, misalignment): a random
+    # walk in the turned angle, noise_par[9] rad² per rad turned
+    w = rates[0]
+    if np.isfinite(w):
+        q_eff[0] += noise_par[9] * abs(w)
     zk = z if usable else nan_z
     nis, gated, ll = ekf_step_ws(x, P, x_lin, zk, pitch, roll, att, rates, dt, increments,
-                                 q_rate, mv, att_var, extra_R, bias_idx, lag_idx, g, mode,
+                                 q_eff, mv, att_var, extra_R, bias_idx, lag_idx, g, mode,
                                  ws, wj)
     if adaptive and np.isfinite(nis):
         adapt_noise(noise_ab, noise_par, ws, wj, x.shape[0])
+    if adaptive and correlated and np.isfinite(nis) and not gated:
+        adapt_correlation(noise_ab, noise_par, dt, ws, wj, x.shape[0])
     ctr[1] += 1
     if gated and np.isfinite(nis):
         ctr[0] += 1
@@ -267,9 +285,10 @@ def adapt_noise(noise_ab: np.ndarray, noise_par: np.ndarray, ws: np.ndarray, wj:
     """
     cap = noise_par[4]
     for i in range(3):
-        S = wj[i, 4 * n + i]
-        nu = ws[i, n + 6]
         r = noise_ab[1, i] / noise_ab[0, i]
+        # S without the inflation for correlated innovations (a factor of 1 when off)
+        S = wj[i, 4 * n + i] - r * (noise_ab[4, i] - 1.0)
+        nu = ws[i, n + 6]
         if not (S > 0.0):
             continue
         e2 = min(nu * nu, cap * S)
@@ -277,6 +296,49 @@ def adapt_noise(noise_ab: np.ndarray, noise_par: np.ndarray, ws: np.ndarray, wj:
         ev = r - r * q + q * q * e2
         noise_ab[0, i] += 0.5
         noise_ab[1, i] += 0.5 * ev
+
+
+@jit_kernel
+def correlation_inflation(noise_ab: np.ndarray, noise_par: np.ndarray, dt: float,
+                          axis: int) -> float:
+    """Inflation of axis ``axis``'s noise variance for time-correlated innovations (≥ 1).
+
+    Rows 2 and 3 of ``noise_ab`` hold, per axis, ``m`` (the normalized innovation averaged
+    with ``ρ = exp(−dt/T_c)``, ``T_c = noise_par[6]``) and ``w`` (``m²`` averaged over
+    ``T_w = noise_par[8]``).  White innovations of unit variance give ``E[m²] = (1−ρ)/(1+ρ)``;
+    errors that persist over ``T_c`` (a field the model lacks, coefficients off, lag) give
+    more.  The ratio is the variance-inflation factor of correlated errors (how many samples
+    count as one independent sample), capped at ``noise_par[7]``.
+    """
+    if not dt > 0.0:
+        return min(max(noise_ab[4, axis], 1.0), noise_par[7])
+    rho = np.exp(-dt / noise_par[6])
+    white = (1.0 - rho) / (1.0 + rho)
+    f = noise_ab[3, axis] / white
+    f = min(max(f, 1.0), noise_par[7])
+    noise_ab[4, axis] = f
+    return f
+
+
+@jit_kernel
+def adapt_correlation(noise_ab: np.ndarray, noise_par: np.ndarray, dt: float, ws: np.ndarray,
+                      wj: np.ndarray, n: int) -> None:
+    """Add this update's normalized innovations ``ν_i / √S⁰_ii`` (``S⁰``: S without the
+    inflation) to the statistics of :func:`correlation_inflation`."""
+    if not dt > 0.0:
+        return
+    rho = np.exp(-dt / noise_par[6])
+    rho_w = np.exp(-dt / noise_par[8])
+    for i in range(3):
+        r = noise_ab[1, i] / noise_ab[0, i]
+        S0 = wj[i, 4 * n + i] - r * (noise_ab[4, i] - 1.0)
+        if not (S0 > 0.0):
+            continue
+        e = ws[i, n + 6] / np.sqrt(S0)
+        e = min(max(e, -5.0), 5.0)
+        m = rho * noise_ab[2, i] + (1.0 - rho) * e
+        noise_ab[2, i] = m
+        noise_ab[3, i] = rho_w * noise_ab[3, i] + (1.0 - rho_w) * m * m
 
 
 @jit_parallel
@@ -314,8 +376,8 @@ def run_batch(
         ctr = np.zeros(N_COUNTERS, dtype=np.int64)
         buf = np.zeros((1, 2))
         sums = np.zeros((2, 1, 2))
-        noise_ab = np.ones((2, 3))
-        noise_par = np.zeros(5)
+        noise_ab = np.ones((5, 3))
+        noise_par = np.zeros(10)
         noise_out = np.zeros(3)
         ref = np.zeros(2)
         par = np.zeros(3)
@@ -323,6 +385,7 @@ def run_batch(
         att = np.zeros(5)
         nan_z = np.full(3, np.nan)
         extra_R = np.zeros((3, 3))
+        q_eff = q_rate.copy()
         ws, wj = make_workspace(n)
         for k in range(N):
             att[0] = pitch[b, k]
@@ -330,6 +393,6 @@ def run_batch(
             policy_step(x, P, x_lin, ctr, buf, sums, ref, par, noise_ab, noise_par, Z[b, k],
                         pitch[b, k], roll[b, k], rates[b, k], dt[b, k], inc, 0.0, False, False,
                         att, q_rate, mag_var, att_var, -1, -1, gate, MODE_EKF, max_gated, 0.0,
-                        ws, wj, nan_z, extra_R, noise_out)
+                        ws, wj, nan_z, extra_R, noise_out, q_eff)
             out_heading[b, k] = x[0]
             out_heading_sigma[b, k] = np.sqrt(max(P[0, 0], 0.0))
