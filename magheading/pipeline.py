@@ -579,8 +579,12 @@ def health_verdict(frame: pd.DataFrame) -> str:
     A log that ends inside its start window is ``degraded`` at best (plain-EKF outputs)."""
     health = frame["health"].to_numpy(object)
     warm = frame["warmup"].to_numpy(bool) if "warmup" in frame else np.zeros(len(frame), bool)
-    settled = np.flatnonzero(~warm)
-    rows = health[settled[0]:] if settled.size else health
+    # rows before the first start window (no estimate yet, e.g. leading rows without attitude)
+    # do not count: the verdict starts at the end of the first window
+    first_warm = np.flatnonzero(warm)
+    start = int(first_warm[0]) if first_warm.size else 0
+    settled = start + np.flatnonzero(~warm[start:])
+    rows = health[settled[0]:] if settled.size else health[start:]
     if rows.size == 0:
         return Health.LOST.value
     if np.mean(rows == Health.LOST.value) > 0.2:

@@ -139,3 +139,18 @@ def test_unreliable_result_exits_3_with_a_warning(flight, tmp_path):
     assert r.exit_code == EXIT_UNRELIABLE
     assert "warning" in r.stderr and summary["health_verdict"] in r.stderr
     assert out.exists() and len(pd.read_csv(out)) == len(df)
+
+
+def test_verdict_starts_after_the_first_start_window_not_at_leading_rows():
+    """Leading rows without an estimate (no attitude yet) do not pull the start window into the
+    verdict: a flight that is fine after its window is ``ok``."""
+    import pandas as pd
+
+    from magheading.pipeline import health_verdict
+
+    health = ["lost"] * 20 + ["degraded"] * 300 + ["ok"] * 300
+    warm = [False] * 20 + [True] * 300 + [False] * 300
+    assert health_verdict(pd.DataFrame({"health": health, "warmup": warm})) == "ok"
+    # and a flight that is bad after its window stays degraded
+    health_bad = ["lost"] * 20 + ["ok"] * 300 + ["degraded"] * 300
+    assert health_verdict(pd.DataFrame({"health": health_bad, "warmup": warm})) == "degraded"
