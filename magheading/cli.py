@@ -534,6 +534,7 @@ def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  
                                swing=pd.read_csv(swing) if swing else None,
                                event_times_s=event_times)
         n_rows = len(record)
+        preflight = _preflight_errors(record, lat, lon, alt, when, field_model)
         bar.counting(f"{method.value} filter" if method.runs_engine else method.value)
         if checkpoint:
             from .checkpoint import estimate_checkpointed
@@ -548,6 +549,8 @@ def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  
             frame, summary, events = res.frame, res.summary, res.events
     except (ValueError, KeyError, OSError) as exc:
         _fail(str(exc))
+    if preflight:
+        summary["preflight_errors"] = preflight
     bar.stage(f"writing {len(frame)} rows to {path}")
     write_table(frame, path, {"source": str(log), "summary": summary}, float_format="%.9g")
     if method.follows_changes or event_times:
@@ -570,13 +573,41 @@ def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  
         from .record import json_safe
 
         typer.echo(json.dumps(json_safe(summary), indent=2, default=str))
+    for msg in preflight:
+        typer.echo(f"warning: {msg}", err=True)
     verdict = summary.get("health_verdict", "ok")
+    if preflight and verdict == "ok":
+        typer.echo("warning: the estimate finished, but the log disagrees with the field model "
+                   f"or the conventions (see above and `magheading validate`); exit code "
+                   f"{EXIT_UNRELIABLE}", err=True)
+        raise typer.Exit(EXIT_UNRELIABLE)
     if verdict != "ok":
         counts = summary.get("health", {})
         typer.echo(f"warning: the estimate finished but is {verdict} (rows ok/degraded/lost: "
                    f"{counts.get('ok', 0)}/{counts.get('degraded', 0)}/{counts.get('lost', 0)}; "
                    f"see the health column); exit code {EXIT_UNRELIABLE}", err=True)
         raise typer.Exit(EXIT_UNRELIABLE)
+
+
+def _preflight_errors(record: Any, lat: float | None, lon: float | None, alt: float | None,
+                      when: Any, field_model: str) -> list[str]:
+    """The errors ``validate`` would report for this log (|B| or inclination against the field
+    model at the site and date, attitude in radians, ...): ``estimate`` runs anyway, says so
+    and exits :data:`EXIT_UNRELIABLE` (a filter fed wrong units or a wrong site still finishes
+    with a small σ)."""
+    import datetime as _dt
+
+    from magheading.preflight import Severity, check_flight
+
+    df = record.data if hasattr(record, "data") else record
+    meta = getattr(record, "meta", {}) or {}
+    try:
+        found = check_flight(df, meta, lat_deg=lat, lon_deg=lon, alt_m=alt,
+                             when=when if isinstance(when, _dt.date) else None,
+                             field_model=field_model)
+    except (ValueError, KeyError, TypeError):  # the estimate itself names what is missing
+        return []
+    return [f.problem for f in found if f.severity is Severity.ERROR]
 
 
 @app.command("evaluate")

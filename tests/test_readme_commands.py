@@ -167,6 +167,25 @@ def test_site_in_radians_given_as_degrees_is_named(frame, tmp_path) -> None:
     assert "median |B| 58502 nT is 1.83 × the model's" in res.stdout
 
 
+def test_estimate_with_a_site_in_radians_exits_3_naming_the_field_mismatch(frame, tmp_path):
+    """`estimate` runs the same checks as `validate`: the filter still finishes (it would
+    give a small σ), but stderr names the disagreement and the exit code is 3."""
+    path = tmp_path / "nopos.csv"
+    frame.drop(columns=["lat_deg", "lon_deg", "alt_m", "time_utc"]).to_csv(path, index=False)
+    res = run("estimate", path, "-o", tmp_path / "e.csv", "--lat", "0.973", "--lon", "0.6566",
+              "--date", "2026-05-15")
+    assert res.returncode == 3, res.stderr
+    assert "median |B| 58502 nT is 1.83 × the model's" in res.stderr
+    assert "disagrees with the field model or the conventions" in res.stderr
+    assert _strict_json(res.stdout)["preflight_errors"]
+    assert (tmp_path / "e.csv").exists()
+    # the same log at its real site: no preflight error, exit 0
+    ok = run("estimate", path, "-o", tmp_path / "e2.csv", "--lat", "55.75", "--lon", "37.62",
+             "--date", "2026-05-15")
+    assert ok.returncode == 0, ok.stderr
+    assert "preflight_errors" not in _strict_json(ok.stdout)
+
+
 def test_header_only_csv_is_one_clear_error(frame, tmp_path) -> None:
     path = tmp_path / "empty.csv"
     frame.iloc[:0].to_csv(path, index=False)
