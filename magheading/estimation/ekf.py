@@ -10,7 +10,9 @@ Both are :class:`~.engine.Engine` runs; this module is their whole-log and strea
     Gauss–Newton MAP with all residuals linearized at one point (multi-start in heading) and
     carries on causally with the Jacobians of the parameter blocks anchored at that fit
     (first-estimate Jacobians: the unobservable directions stay fixed, so the filter gains no
-    spurious information in them).  Outputs during the start window are the plain EKF's.
+    spurious information in them).  Inside the start window the window so far is refitted at
+    ``start_window_s / 2^j`` (``window_refits``) and the filter continues anchored at each
+    fit; only the rows before the first refit are the plain EKF's.
 
 Streaming (:class:`HeadingFilter`) and batch (:func:`run_filter`) run the same engine, so a log
 fed sample by sample gives the same estimates as the batch run.

@@ -18,9 +18,10 @@ place: the compiled :func:`~.stepper.run_steps` and :meth:`Engine._anchor` (the 
 fit of :mod:`.start`).  A run split into blocks anywhere — one sample at a time, checkpoint
 chunks, robust segments — gives the same numbers as one block.
 
-Causality: the output for sample ``k`` depends on samples ``0 … k`` only.  The anchored filter's
-start-window outputs are the plain EKF's; the window fit replaces the state *after* the window's
-last sample, never the rows already produced.
+Causality: the output for sample ``k`` depends on samples ``0 … k`` only.  Inside its start
+window the anchored filter refits the window so far at ``start_window_s / 2^j`` (the plain EKF
+gives only the rows before the first refit) and continues anchored at each fit; every fit
+replaces the state *after* its last sample, never the rows already produced.
 """
 
 from __future__ import annotations
