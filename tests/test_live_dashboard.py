@@ -126,7 +126,8 @@ def test_dashboard_renders_in_chromium_and_follows_a_replay(short_flight, tmp_pa
             time.sleep(0.1)
         assert int(text("refreshes")) >= 4
         float(text("sigma"))
-        assert "delay state" in text("delay")
+        # the default anchored filter carries the lag/delay state: its value ± σ in seconds
+        assert re.fullmatch(r"-?\d+\.\d{3} ± \d+\.\d{3} s", text("delay")), text("delay")
         assert driver.find_element("id", "plot-a").size["width"] > 100
         shot = tmp_path / "dash.png"
         driver.save_screenshot(str(shot))
