@@ -422,6 +422,25 @@ def _synthetic_flight(a: NDArray, p: NDArray, flight: ExportFlight, bank_deg: fl
 TURN_CHECK_BANK_DEG = 30.0
 
 
+def _symmetric_correction(rot: RotationHandling, am: NDArray, pv: NDArray, flight: ExportFlight | None,
+                          field_weight: float, notes: list[str]) -> tuple[NDArray, NDArray]:
+    """The symmetric matrix and offsets (nT) an autopilot without a free rotation gets: fitted
+    for heading over the flight (``HEADING_FIT``, a note added) or the symmetric factor of the
+    polar decomposition of (I + A)⁻¹ with the full model's offsets (``POLAR``)."""
+    if rot is RotationHandling.HEADING_FIT:
+        if flight is None:
+            raise ValueError("RotationHandling.HEADING_FIT needs the flight")
+        fit = fit_symmetric_for_heading(am, pv, flight, field_weight=field_weight)
+        notes.append(f"symmetric matrix fitted for heading over {fit.samples} samples "
+                     f"(rms {fit.start_heading_rms_deg:.3f} -> {fit.heading_rms_deg:.3f} deg "
+                     "against the full model)")
+        return fit.symmetric, fit.offset_nT
+    from scipy.linalg import polar
+
+    _, sym = polar(np.linalg.inv(np.eye(3) + am), side="right")
+    return sym, pv
+
+
 def export_ardupilot(
     a: ArrayLike,
     p_nT: ArrayLike,
@@ -504,17 +523,7 @@ def export_ardupilot(
         notes.append(f"custom rotation = correction rotation {split.rotation_angle_deg:.3f} deg "
                      f"composed with the orientation in effect ({_orientation_label(orientation)})")
     else:
-        if rot is RotationHandling.HEADING_FIT:
-            if flight is None:
-                raise ValueError("RotationHandling.HEADING_FIT needs the flight")
-            fit = fit_symmetric_for_heading(am, pv, flight, field_weight=field_weight)
-            sym_b, off_b = fit.symmetric, fit.offset_nT
-            notes.append(f"symmetric matrix fitted for heading over {fit.samples} samples "
-                         f"(rms {fit.start_heading_rms_deg:.3f} -> {fit.heading_rms_deg:.3f} deg "
-                         "against the full model)")
-        else:
-            _, sym_b = polar(w, side="right")
-            off_b = pv
+        sym_b, off_b = _symmetric_correction(rot, am, pv, flight, field_weight, notes)
         # the chain keeps the orientation in effect: M s (R0 raw + OFS) = sym_b (r_b - off_b)
         m, sc = _ap_split_scale(sym_b)
         params = _ap_symmetric_params(m, -off_b / _NT_PER_MG, sc, s)
@@ -700,7 +709,6 @@ def export_px4(
     field_weight : float
         See :func:`~magheading.autopilot_chain.fit_symmetric_for_heading`.
     """
-    from scipy.linalg import polar
 
     am, pv = _check(a, p_nT)
     if not 0 <= mag_index <= 3:
@@ -713,17 +721,7 @@ def export_px4(
     r = px4_rotation_matrix(orientation)
     split = split_correction(am)
     notes: list[str] = []
-    if rot is RotationHandling.HEADING_FIT:
-        if flight is None:
-            raise ValueError("RotationHandling.HEADING_FIT needs the flight")
-        fit = fit_symmetric_for_heading(am, pv, flight, field_weight=field_weight)
-        sym_b, off_b = fit.symmetric, fit.offset_nT
-        notes.append(f"symmetric matrix fitted for heading over {fit.samples} samples "
-                     f"(rms {fit.start_heading_rms_deg:.3f} -> {fit.heading_rms_deg:.3f} deg "
-                     "against the full model)")
-    else:
-        _, sym_b = polar(np.linalg.inv(np.eye(3) + am), side="right")
-        off_b = pv
+    sym_b, off_b = _symmetric_correction(rot, am, pv, flight, field_weight, notes)
     params = _px4_params(mag_index, r.T @ sym_b @ r, r.T @ off_b)
     if isinstance(orientation, (int, np.integer)):
         params[f"CAL_MAG{mag_index}_ROT"] = float(int(orientation))

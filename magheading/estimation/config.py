@@ -210,7 +210,12 @@ class FilterConfig:
                          a0 * self.mag_noise_nT**2, self.noise_innovation_cap,
                          1.0 if self.correlated_noise else 0.0, self.correlation_time_s,
                          self.correlation_max_inflation, self.correlation_average_s,
-                         np.radians(self.heading_turn_rw_deg_rtdeg) ** 2 / np.radians(1.0)])
+                         self.heading_turn_q])
+
+    @property
+    def heading_turn_q(self) -> float:
+        """Heading variance added per radian turned by the heading-rate input, rad²/rad."""
+        return float(np.radians(self.heading_turn_rw_deg_rtdeg) ** 2 / np.radians(1.0))
 
     @property
     def layout(self) -> StateLayout:

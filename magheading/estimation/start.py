@@ -151,7 +151,7 @@ def fit_start_window(
     lay = config.layout
     cum, tk = cumulative_offsets(rates, dt, inc, 0)
     q = config.q_rate
-    turn_q = float(config.noise_params[9])  # heading variance per radian turned
+    turn_q = config.heading_turn_q
     w_abs = np.abs(np.nan_to_num(rates[:, 0]))
     # the heading wanders with time and with the angle turned (mean rate over the window)
     n = x0.size

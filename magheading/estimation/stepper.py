@@ -220,10 +220,12 @@ def policy_step(
     correlated = noise_par[5] > 0.5
     if adaptive:
         forget_noise(noise_ab, noise_par, dt)
+        if correlated:
+            correlation_inflation(noise_ab, noise_par, dt)
         for i in range(3):
             r = noise_ab[1, i] / noise_ab[0, i]
             if correlated:
-                r *= correlation_inflation(noise_ab, noise_par, dt, i)
+                r *= noise_ab[4, i]
             extra_R[i, i] = extra_var + r
             noise_out[i] = np.sqrt(r)
         mv = 0.0
@@ -299,9 +301,9 @@ def adapt_noise(noise_ab: np.ndarray, noise_par: np.ndarray, ws: np.ndarray, wj:
 
 
 @jit_kernel
-def correlation_inflation(noise_ab: np.ndarray, noise_par: np.ndarray, dt: float,
-                          axis: int) -> float:
-    """Inflation of axis ``axis``'s noise variance for time-correlated innovations (≥ 1).
+def correlation_inflation(noise_ab: np.ndarray, noise_par: np.ndarray, dt: float) -> None:
+    """Inflation of each axis's noise variance for time-correlated innovations (≥ 1), into row 4
+    of ``noise_ab`` (kept when ``dt`` is not positive).
 
     Rows 2 and 3 of ``noise_ab`` hold, per axis, ``m`` (the normalized innovation averaged
     with ``ρ = exp(−dt/T_c)``, ``T_c = noise_par[6]``) and ``w`` (``m²`` averaged over
@@ -311,13 +313,11 @@ def correlation_inflation(noise_ab: np.ndarray, noise_par: np.ndarray, dt: float
     count as one independent sample), capped at ``noise_par[7]``.
     """
     if not dt > 0.0:
-        return min(max(noise_ab[4, axis], 1.0), noise_par[7])
+        return
     rho = np.exp(-dt / noise_par[6])
     white = (1.0 - rho) / (1.0 + rho)
-    f = noise_ab[3, axis] / white
-    f = min(max(f, 1.0), noise_par[7])
-    noise_ab[4, axis] = f
-    return f
+    for i in range(3):
+        noise_ab[4, i] = min(max(noise_ab[3, i] / white, 1.0), noise_par[7])
 
 
 @jit_kernel
