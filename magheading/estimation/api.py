@@ -26,10 +26,11 @@ import pandas as pd
 
 from ..frames import tilt_compensated_heading, wrap_angle, wrap_deg_360
 from ..record import FlightRecord
-from .ekf import FilterConfig, FilterKind, FilterResult, run_filter
+from .ekf import FilterConfig, FilterKind, FilterResult
 from .inputs import FilterInputs, SiteOverride, prepare_inputs
 from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
 from .output import COEFF_COLUMNS, OUTPUT_COLUMNS, estimate_frame
+from .ratelimit import run_filter_limited, update_rate_hz
 
 __all__ = [
     "Method",
@@ -329,6 +330,7 @@ def estimate_inputs(record: FlightRecord | None, inputs: FilterInputs,
     opt = options
     result: FilterResult | None = None
     events: list[Any] = []
+    block_rows = 1
     kind = opt.kind
     if kind.runs_engine and (kind.follows_changes or opt.event_times_s):
         from .switching import estimate_changes
@@ -339,7 +341,7 @@ def estimate_inputs(record: FlightRecord | None, inputs: FilterInputs,
     elif kind.runs_engine:
         cfg = replace(opt.config, kind=kind.filter_kind)
         inputs, delay = align_time(inputs, cfg)
-        result = run_filter(inputs, cfg)
+        result, block_rows = run_filter_limited(inputs, cfg)
         frame = estimate_frame(inputs, cfg.layout, result.x, result.sigma, result.nis,
                                result.gated, result.warmup)
     elif kind is Method.BATCH:
@@ -361,6 +363,9 @@ def estimate_inputs(record: FlightRecord | None, inputs: FilterInputs,
         # plus the sensor's own first-order lag: the two are one term in the data
         delay = (float(frame["lag_s"].iloc[-1]), "estimated (lag state: delay + sensor lag)")
         summary["delay_sigma_s"] = float(frame["lag_s_sigma"].iloc[-1])
+    if block_rows > 1:
+        summary["update_rate_hz"] = update_rate_hz(inputs, block_rows)
+        summary["update_block_samples"] = block_rows
     if delay is not None:
         summary["delay_s"] = delay[0]
         summary["delay_source"] = delay[1]

@@ -84,6 +84,12 @@ class FilterConfig:
     normalized innovation averaged over ``correlation_time_s`` is compared with what white
     innovations give (its mean square over ``correlation_average_s``); the ratio, at most
     ``correlation_max_inflation``, multiplies that axis's noise variance.
+
+    Update-rate limit (``max_update_rate_hz``, Hz; None or 0: off): a log sampled faster runs
+    its measurement updates on causal block means of ``ceil(rate / limit)`` rows (magnetometer,
+    pitch and roll averaged, heading and known increments summed) and every row gets the
+    estimate after the last completed block propagated to it (:mod:`.ratelimit`); at or below
+    the limit the run is unchanged.
     """
 
     kind: FilterKind = FilterKind.ANCHORED
@@ -134,6 +140,7 @@ class FilterConfig:
     window_fit_max_samples: int = 2000
     steady_tilt_deg: float = 2.0
     steady_reference_s: float = 30.0
+    max_update_rate_hz: float | None = 30.0
 
     def __post_init__(self) -> None:
         for name in ("heading_sigma0_deg", "inclination_sigma0_deg", "field_sigma0_nT",
@@ -176,6 +183,8 @@ class FilterConfig:
             raise ValueError("FilterConfig.init_samples and max_consecutive_gated must be >= 1")
         if not self.gated_recovery_s >= 0:
             raise ValueError("FilterConfig.gated_recovery_s must be >= 0")
+        if self.max_update_rate_hz is not None and not self.max_update_rate_hz >= 0:
+            raise ValueError("FilterConfig.max_update_rate_hz must be >= 0 Hz (None or 0: off)")
         if self.jacobian_attitude_window_s < 0:
             raise ValueError("FilterConfig.jacobian_attitude_window_s must be >= 0")
 

@@ -1,0 +1,506 @@
+"""Causal update-rate limit: the engine's updates on block means of a high-rate log.
+
+A log sampled faster than ``FilterConfig.max_update_rate_hz`` (a 285-Hz MEMS IMU, say) is run
+through the engine on **blocks** of ``m`` consecutive rows (:func:`block_factor`):
+
+* the block's measurement is the mean of its magnetometer rows (NaN when any row is NaN, the
+  rule of the BROAD reader's block means) and of its pitch and roll (roll averaged about the
+  block's first row, so ±180° does not average to 0);
+* the heading, inclination and field increments of the rows are **summed** between the
+  blocks' epochs (the mean time of a block's rows, where its mean measurement belongs): with
+  ``c_j`` the increments summed from the end of the previous block to row ``j``, the block's
+  epoch lies ``μ = mean_j c_j`` after that end, its last row ``tail = c_{m−1} − μ`` after the
+  epoch, and the interval from one epoch to the next is ``tail_{b−1} + μ_b`` (time, heading
+  rate × time, known increments alike; the heading-rate input of the block is that turned
+  angle divided by that time);
+* the pitch- and roll-rate inputs of the lag term are averaged.
+
+The first block starts at row 0 with no interval before it (``dt = 0``, as the first row).
+
+Outputs are mapped back to **every** row, causally: the row that completes block ``b`` gets
+the estimate after block ``b``; a row inside block ``b`` gets the estimate after block
+``b − 1``; either propagated from that block's epoch to the row by the increments in between
+(heading by the turned angle and −ΔD, less ``bias·Δt`` with the rate-bias state; inclination
+and field by their known increments), with each σ grown by its random walk over the time in
+between (and heading's by the turn noise over the angle turned).  Rows before the first block
+is complete get the engine's update of row 0 alone, propagated the same way; that update is
+not part of the state the blocks run on (row 0 enters once, in block 0).  ``nis`` is that of
+the completing row's block update (NaN on the other rows, so the NIS tests see each update
+once); ``gated``, ``warmup`` and the other per-update columns are those of the source block.
+
+The block factor is decided at row 1 (from its interval, as the attitude smoother sizes its
+window at the first positive interval); ``m = 1`` (a log at or below the limit, the limit off)
+is the plain engine run, number for number.
+
+One implementation for every path: :func:`run_rate_limited` (whole logs: ``estimate``) and
+:class:`BlockStream` (sample by sample: the live loop, checkpoints) call the same
+:func:`row_deltas`, :func:`block_samples`, :func:`row_offsets` and :func:`propagate_rows`;
+:func:`block_mean` is also the BROAD reader's block mean.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from ..frames import wrap_angle
+from .config import FilterConfig
+from .engine import Engine, FilterState, RunOutput, Sample, UpdateInfo
+from .inputs import FieldPrior, FilterInputs
+from .layout import FIELD, HEADING, INCLINATION, StateLayout
+
+__all__ = [
+    "block_mean",
+    "block_factor",
+    "row_deltas",
+    "BlockSamples",
+    "block_samples",
+    "row_offsets",
+    "propagate_rows",
+    "run_rate_limited",
+    "BlockStream",
+]
+
+# columns of the per-row deltas: time, turned angle (rate·dt), |rate·dt|, known increments
+D_TIME, D_TURN, D_ABS_TURN = 0, 1, 2
+D_INC = slice(3, 6)
+N_DELTA = 6
+
+
+def block_mean(x: np.ndarray, m: int) -> np.ndarray:
+    """Means of consecutive blocks of ``m`` rows (a trailing partial block is dropped).
+
+    Parameters
+    ----------
+    x : ndarray (N, ...)
+    m : int
+        Rows per block (≥ 1).
+
+    Returns
+    -------
+    ndarray (N // m, ...)
+        NaN where any row of the block is NaN.
+    """
+    m = int(m)
+    if m < 1:
+        raise ValueError(f"block of {m} rows: need at least 1")
+    x = np.asarray(x)
+    nb = len(x) // m
+    return x[: nb * m].reshape(nb, m, *x.shape[1:]).mean(axis=1)
+
+
+def block_factor(dt_s: float, max_rate_hz: float | None) -> int:
+    """Rows per block for a sampling interval ``dt_s`` (s) and an update-rate limit (Hz).
+
+    ``ceil(rate / max_rate_hz)``, so the update rate never exceeds the limit; 1 (no blocks)
+    when the limit is off (None or 0), the interval is not positive or the rate is within the
+    limit.
+    """
+    if not max_rate_hz or not (dt_s > 0 and math.isfinite(dt_s)):
+        return 1
+    return max(1, int(math.ceil((1.0 / dt_s) / float(max_rate_hz) - 1e-9)))
+
+
+def row_deltas(rates_rad_s: np.ndarray, dt_s: np.ndarray, increments: np.ndarray) -> np.ndarray:
+    """Per-row increments the blocks sum: ``[dt, rate·dt, |rate·dt|, ΔD-term, ΔI, ΔT]``.
+
+    Parameters
+    ----------
+    rates_rad_s : ndarray (N, 3)
+        Heading-rate input (column 0 used), rad/s.
+    dt_s : ndarray (N,)
+        Interval ending at each row, s.
+    increments : ndarray (N, 3)
+        Known increments of heading (−ΔD, rad), inclination (rad) and field (nT).
+
+    Returns
+    -------
+    ndarray (N, 6)
+    """
+    rates = np.asarray(rates_rad_s, float).reshape(-1, 3)
+    dt = np.asarray(dt_s, float).reshape(-1)
+    turn = rates[:, 0] * dt
+    out = np.empty((dt.size, N_DELTA))
+    out[:, D_TIME] = dt
+    out[:, D_TURN] = turn
+    out[:, D_ABS_TURN] = np.abs(turn)
+    out[:, D_INC] = np.asarray(increments, float).reshape(-1, 3)
+    return out
+
+
+@dataclass(frozen=True)
+class BlockSamples:
+    """Engine inputs of ``nb`` complete blocks (:func:`block_samples`).
+
+    Attributes
+    ----------
+    mag_nT : ndarray (nb, 3)
+    pitch_rad, roll_rad : ndarray (nb,)
+    rates_rad_s : ndarray (nb, 3)
+        Heading rate between the epochs; mean pitch and roll rates of the lag term.
+    dt_s : ndarray (nb,)
+        Time from the previous block's epoch (0 for the log's first block).
+    increments : ndarray (nb, 3)
+    tail : ndarray (nb, 6)
+        Deltas (:func:`row_deltas` columns) from each block's epoch to its last row.
+    """
+
+    mag_nT: np.ndarray
+    pitch_rad: np.ndarray
+    roll_rad: np.ndarray
+    rates_rad_s: np.ndarray
+    dt_s: np.ndarray
+    increments: np.ndarray
+    tail: np.ndarray
+
+
+def block_samples(mag_nT: np.ndarray, pitch_rad: np.ndarray, roll_rad: np.ndarray,
+                  rates_rad_s: np.ndarray, deltas: np.ndarray, m: int, tail_before: np.ndarray,
+                  first: bool) -> BlockSamples:
+    """The engine samples of the complete blocks of ``m`` rows (module docstring).
+
+    Parameters
+    ----------
+    mag_nT : ndarray (N, 3)
+    pitch_rad, roll_rad : ndarray (N,)
+    rates_rad_s : ndarray (N, 3)
+    deltas : ndarray (N, 6)
+        :func:`row_deltas` of the same rows.
+    m : int
+        Rows per block; the rows start a block (a trailing partial block is ignored).
+    tail_before : ndarray (6,)
+        Deltas from the previous block's epoch to the row before these (zeros at the log's
+        start).
+    first : bool
+        The first block is the log's first (no interval before it).
+    """
+    nb = len(deltas) // m
+    roll = np.asarray(roll_rad, float)[: nb * m].reshape(nb, m)
+    r0 = roll[:, :1]
+    c = np.cumsum(np.asarray(deltas, float)[: nb * m].reshape(nb, m, N_DELTA), axis=1)
+    mu = block_mean(c.reshape(nb * m, N_DELTA), m)
+    tail = c[:, -1, :] - mu
+    before = np.vstack([np.asarray(tail_before, float).reshape(1, N_DELTA), tail[:-1]])
+    step = before + mu
+    if first and nb:
+        step[0] = 0.0
+    dt = step[:, D_TIME]
+    rates = np.empty((nb, 3))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rates[:, 0] = np.where(dt > 0, step[:, D_TURN] / np.where(dt > 0, dt, 1.0), 0.0)
+    rates[:, 1:] = block_mean(np.asarray(rates_rad_s, float)[:, 1:], m)
+    return BlockSamples(
+        mag_nT=np.ascontiguousarray(block_mean(mag_nT, m)),
+        pitch_rad=np.ascontiguousarray(block_mean(pitch_rad, m)),
+        roll_rad=np.ascontiguousarray(wrap_angle(r0[:, 0] + block_mean(
+            wrap_angle(roll - r0).reshape(nb * m), m))),
+        rates_rad_s=rates, dt_s=np.ascontiguousarray(dt),
+        increments=np.ascontiguousarray(step[:, D_INC]), tail=tail)
+
+
+def row_offsets(tail_before: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+    """Deltas from a block's epoch to each of the following rows.
+
+    Parameters
+    ----------
+    tail_before : ndarray (nb, 6)
+        From each block's epoch to its last row.
+    deltas : ndarray (nb, k, 6)
+        The ``k`` rows after each block's last row.
+
+    Returns
+    -------
+    ndarray (nb, k, 6)
+    """
+    return np.asarray(tail_before, float)[:, None, :] + np.cumsum(deltas, axis=1)
+
+
+def propagate_rows(x: np.ndarray, sigma: np.ndarray, offsets: np.ndarray,
+                   config: FilterConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Estimates and σ carried from a block's epoch over ``offsets`` (module docstring).
+
+    Parameters
+    ----------
+    x, sigma : ndarray (R, n)
+        Source estimate and σ per row (engine units: rad, nT).
+    offsets : ndarray (R, 6)
+        :func:`row_offsets` per row.
+    config : FilterConfig
+        Random-walk intensities (``q_rate``, ``heading_turn_q``) and layout.
+
+    Returns
+    -------
+    x, sigma : ndarray (R, n)
+        New arrays.
+    """
+    lay: StateLayout = config.layout
+    off = np.asarray(offsets, float).reshape(-1, N_DELTA)
+    xo = np.array(x, dtype=float)
+    dt = off[:, D_TIME]
+    psi = xo[:, HEADING] + off[:, D_TURN] + off[:, 3]
+    if lay.yaw_rate_bias:
+        psi = psi - xo[:, lay.bias_index] * dt
+    xo[:, HEADING] = wrap_angle(psi)
+    xo[:, INCLINATION] += off[:, 4]
+    xo[:, FIELD] += off[:, 5]
+    var = np.asarray(sigma, float) ** 2 + np.maximum(dt, 0.0)[:, None] * config.q_rate[None, :]
+    var[:, HEADING] += config.heading_turn_q * off[:, D_ABS_TURN]
+    return xo, np.sqrt(var)
+
+
+def _block_inputs(inputs: FilterInputs, bs: BlockSamples, m: int) -> FilterInputs:
+    """The blocks as :class:`FilterInputs` (time = block epoch; prior and INS yaw of the last
+    row of each block, the values the increments end at)."""
+    nb = len(bs.dt_s)
+    last = np.arange(nb) * m + (m - 1)
+    pr = inputs.prior
+    prior = FieldPrior(pr.declination_rad[last], pr.inclination_rad[last], pr.total_nT[last],
+                       pr.model, None if pr.declination_sigma_rad is None
+                       else pr.declination_sigma_rad[last])
+    return FilterInputs(
+        time_s=block_mean(inputs.time_s, m), dt_s=bs.dt_s, mag_nT=bs.mag_nT,
+        pitch_rad=bs.pitch_rad, roll_rad=bs.roll_rad, rates_rad_s=bs.rates_rad_s,
+        increments=bs.increments, prior=prior,
+        ins_yaw_rad=None if inputs.ins_yaw_rad is None else inputs.ins_yaw_rad[last],
+        notes=inputs.notes)
+
+
+def run_rate_limited(engine: Engine, state: FilterState, inputs: FilterInputs,
+                     max_rate_hz: float | None) -> tuple[FilterState, RunOutput, int]:
+    """Run a whole log from ``state`` (its prior, untouched) under the update-rate limit.
+
+    Parameters
+    ----------
+    engine : Engine
+    state : FilterState
+        The state before row 0 (:meth:`Engine.initial_state`).
+    inputs : FilterInputs
+    max_rate_hz : float or None
+        Update-rate limit, Hz (None or 0: off).
+
+    Returns
+    -------
+    state : FilterState
+        After the last complete block (the rows of a trailing partial block are outputs only).
+    output : RunOutput
+        One row per input row.
+    m : int
+        Rows per block (1: the plain engine run).
+    """
+    n = len(inputs)
+    m = block_factor(float(inputs.dt_s[1]) if n > 1 else 0.0, max_rate_hz)
+    if m == 1:
+        st, out = engine.run(state, inputs)
+        return st, out, 1
+    lay = engine.layout
+    st0, out0 = engine.run(state, inputs, 0, 1)  # row 0 alone: the rows before block 0 ends
+    deltas = row_deltas(inputs.rates_rad_s, inputs.dt_s, inputs.increments)
+    bs = block_samples(inputs.mag_nT, inputs.pitch_rad, inputs.roll_rad, inputs.rates_rad_s,
+                       deltas, m, np.zeros(N_DELTA), True)
+    nb = len(bs.dt_s)
+    st = state.copy()
+    bout = engine.run_into(st, _block_inputs(inputs, bs, m)) if nb else None
+    # source of every row: −1 the row-0 update, b ≥ 0 block b; and the offsets from its epoch
+    src = np.empty(n, dtype=np.int64)
+    off = np.empty((n, N_DELTA))
+    full = nb * m
+    if nb:
+        blk = np.arange(full).reshape(nb, m)
+        before = np.vstack([np.zeros((1, N_DELTA)), bs.tail[:-1]])
+        inner = row_offsets(before, deltas[:full].reshape(nb, m, N_DELTA))
+        src[blk] = np.arange(nb)[:, None] - 1
+        off[:full] = inner.reshape(full, N_DELTA)
+        src[blk[:, -1]] = np.arange(nb)
+        off[blk[:, -1]] = bs.tail
+    if full < n:
+        tail = bs.tail[-1:] if nb else np.zeros((1, N_DELTA))
+        src[full:] = nb - 1
+        off[full:] = row_offsets(tail, deltas[None, full:])[0]
+    x_src = np.vstack([out0.x, bout.x]) if bout is not None else out0.x
+    s_src = np.vstack([out0.sigma, bout.sigma]) if bout is not None else out0.sigma
+    x, sigma = propagate_rows(x_src[src + 1], s_src[src + 1], off, engine.config)
+    res = RunOutput.empty(n, lay.size)
+    res.x[:] = x
+    res.sigma[:] = sigma
+
+    def pick(name: str) -> np.ndarray:
+        a = getattr(out0, name)
+        return np.concatenate([a, getattr(bout, name)]) if bout is not None else a
+
+    for name in ("gated", "warmup", "att", "noise"):
+        getattr(res, name)[:] = pick(name)[src + 1]
+    done = np.zeros(n, bool)
+    done[m - 1: full: m] = True
+    for name in ("nis", "loglik"):
+        a = pick(name)[src + 1]
+        getattr(res, name)[:] = np.where(done, a, np.nan)
+        getattr(res, name)[0] = getattr(out0, name)[0]
+    return st, res, m
+
+
+def _held_info(src: UpdateInfo, x: np.ndarray, sigma: np.ndarray) -> UpdateInfo:
+    """The record of a row without its own update: the source's flags, no innovation."""
+    return UpdateInfo(False, src.gated, math.nan, math.nan, src.att_jac.copy(), x, sigma)
+
+
+class BlockStream:
+    """The update-rate limit sample by sample (the live loop's and checkpoints' path).
+
+    Parameters
+    ----------
+    engine : Engine
+    state : FilterState
+        The state before the first row (the stream owns it from here: :attr:`state`).
+
+    Notes
+    -----
+    :meth:`advance` gives, row by row, what :func:`run_rate_limited` gives for the whole log
+    (the same functions on the same rows).  :attr:`state` is the engine state after the last
+    complete block; :meth:`to_dict` / :meth:`restore` save and restore everything else.
+    """
+
+    def __init__(self, engine: Engine, state: FilterState) -> None:
+        self.engine = engine
+        self.config = engine.config
+        self.max_rate_hz = getattr(self.config, "max_update_rate_hz", None)
+        self.state = state
+        self.m: int | None = None  # rows per block, decided at row 1
+        self.rows = 0
+        self._row0: FilterState | None = None  # state after row 0 alone (until m is known)
+        self._buf: list[np.ndarray] = []  # rows of the open block: mag3 pitch roll rates3 d6
+        self._tail = np.zeros(N_DELTA)
+        self._blocks = 0
+        self._src: UpdateInfo | None = None  # the last completed block's (or row 0's) record
+        self._src_warm = False
+        self._first = np.zeros(9 + N_DELTA)  # row 0 (it opens block 0 once m is known)
+
+    @property
+    def block_rows(self) -> int | None:
+        """Rows per block (None before row 1; 1: plain engine steps)."""
+        return self.m
+
+    def advance(self, sample: Sample) -> tuple[UpdateInfo, bool]:
+        """One row; returns its record (``x``, ``sigma`` are the row's output) and whether the
+        row's output belongs to the start window."""
+        k = self.rows
+        self.rows += 1
+        if k == 0:
+            warm = self.state.in_start_window
+            self._row0 = self.state.copy()
+            self._first = self._row_vector(sample)
+            info = self.engine.advance(self._row0, sample)
+            self._src, self._src_warm = info, warm
+            return info, warm
+        if self.m is None:
+            self.m = block_factor(float(sample.dt_s), self.max_rate_hz)
+            if self.m == 1:
+                assert self._row0 is not None
+                self.state = self._row0
+                self._row0 = None
+                self._src = None
+            else:
+                self._buf.append(self._first)
+        if self.m == 1:
+            warm = self.state.in_start_window
+            return self.engine.advance(self.state, sample), warm
+        self._row0 = None
+        self._buf.append(self._row_vector(sample))
+        rows = np.vstack(self._buf)
+        assert self._src is not None
+        if len(rows) < self.m:
+            off = row_offsets(self._tail[None, :], rows[None, :, 9:])[0, -1]
+            x, s = propagate_rows(self._src.x[None, :], self._src.sigma[None, :], off,
+                                  self.config)
+            return _held_info(self._src, x[0], s[0]), self._src_warm
+        bs = block_samples(rows[:, 0:3], rows[:, 3], rows[:, 4], rows[:, 5:8], rows[:, 9:],
+                           self.m, self._tail, self._blocks == 0)
+        self._buf = []
+        self._blocks += 1
+        warm = self.state.in_start_window
+        info = self.engine.advance(self.state, Sample(
+            bs.mag_nT[0], float(bs.pitch_rad[0]), float(bs.roll_rad[0]), bs.rates_rad_s[0],
+            float(bs.dt_s[0]), bs.increments[0]))
+        self._tail = bs.tail[0].copy()
+        self._src, self._src_warm = info, warm
+        x, s = propagate_rows(info.x[None, :], info.sigma[None, :], self._tail, self.config)
+        return replace(info, x=x[0], sigma=s[0]), warm
+
+    @staticmethod
+    def _row_vector(sample: Sample) -> np.ndarray:
+        """One row as the stream keeps it: mag(3) pitch roll rates(3) spare deltas(6)."""
+        d = row_deltas(np.asarray(sample.rates_rad_s, float)[None, :],
+                       np.array([float(sample.dt_s)]),
+                       np.asarray(sample.increments, float)[None, :])[0]
+        v = np.empty(9 + N_DELTA)
+        v[0:3] = sample.mag_nT
+        v[3], v[4] = sample.pitch_rad, sample.roll_rad
+        v[5:8] = sample.rates_rad_s
+        v[8] = 0.0
+        v[9:] = d
+        return v
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready state of the stream (the engine state included)."""
+        def info_d(i: UpdateInfo | None) -> Any:
+            if i is None:
+                return None
+            return {"gated": bool(i.gated), "att": i.att_jac.tolist(), "x": i.x.tolist(),
+                    "sigma": i.sigma.tolist()}
+
+        return {"filter": self.state.to_dict(), "m": self.m, "rows": self.rows,
+                "row0": None if self._row0 is None else self._row0.to_dict(),
+                "first": None if self.rows == 0 else self._first.tolist(),
+                "buf": [b.tolist() for b in self._buf], "tail": self._tail.tolist(),
+                "blocks": self._blocks, "src": info_d(self._src),
+                "src_warm": bool(self._src_warm)}
+
+    def restore(self, d: dict[str, Any]) -> None:
+        """Inverse of :meth:`to_dict`."""
+        self.state = FilterState.from_dict(d["filter"])
+        self.m = None if d.get("m") is None else int(d["m"])
+        self.rows = int(d["rows"])
+        self._row0 = None if d.get("row0") is None else FilterState.from_dict(d["row0"])
+        if d.get("first") is not None:
+            self._first = np.asarray(d["first"], float)
+        self._buf = [np.asarray(b, float) for b in d.get("buf", [])]
+        self._tail = np.asarray(d["tail"], float)
+        self._blocks = int(d["blocks"])
+        s = d.get("src")
+        self._src = None if s is None else UpdateInfo(
+            False, bool(s["gated"]), math.nan, math.nan, np.asarray(s["att"], float),
+            np.asarray(s["x"], float), np.asarray(s["sigma"], float))
+        self._src_warm = bool(d.get("src_warm", False))
+
+
+def run_filter_limited(inputs: FilterInputs, config: FilterConfig) -> tuple[Any, int]:
+    """:func:`~.ekf.run_filter` under ``config.max_update_rate_hz`` (whole log).
+
+    Returns
+    -------
+    result : FilterResult
+        One row per input row.
+    m : int
+        Rows per block (1: the limit was not applied).
+    """
+    from .ekf import FilterResult
+
+    engine = Engine(config)
+    state, out, m = run_rate_limited(engine, engine.initial_state(inputs), inputs,
+                                     config.max_update_rate_hz)
+    notes = list(inputs.notes)
+    if m > 1:
+        notes.append(f"update rate limited to {update_rate_hz(inputs, m):.4g} Hz (block means "
+                     f"of {m} samples)")
+    if state.in_start_window:
+        notes.append("log shorter than the start window: plain EKF output only")
+    return FilterResult.from_run(engine.layout, out, state, tuple(notes)), m
+
+
+def update_rate_hz(inputs: FilterInputs, m: int) -> float:
+    """Measurement-update rate of a run with ``m`` rows per block, Hz (from row 1's interval,
+    where the block factor is decided; NaN when unknown)."""
+    dt = float(inputs.dt_s[1]) if len(inputs) > 1 else 0.0
+    return 1.0 / (m * dt) if dt > 0 else math.nan
