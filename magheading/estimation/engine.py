@@ -542,7 +542,8 @@ class Engine:
                 d = np.array(dt_eff, dtype=float)
                 if st.n_steps == 0 and d.size:
                     d[0] = 0.0  # the first sample has no interval before it
-                el = st.elapsed_s + np.cumsum(d)
+                # sequential from the elapsed time: the sums of a one-sample-at-a-time run
+                el = np.cumsum(np.r_[st.elapsed_s, d])[1:]
                 due = self.config.next_window_fit_s(st.elapsed_s)
                 j = int(np.searchsorted(el, due, side="left"))
                 if j < e - k:

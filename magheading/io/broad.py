@@ -165,8 +165,11 @@ def _load(path: Path) -> dict[str, Any]:
 
 
 def _block_mean(x: np.ndarray, m: int) -> np.ndarray:
-    nb = len(x) // m
-    return x[: nb * m].reshape(nb, m, *x.shape[1:]).mean(axis=1)
+    """Block means of ``m`` rows: the one implementation the filter's update-rate limit uses
+    (:func:`magheading.estimation.ratelimit.block_mean`)."""
+    from ..estimation.ratelimit import block_mean
+
+    return block_mean(x, m)
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:

@@ -57,6 +57,7 @@ from ..estimation.engine import Engine, FilterState, Sample, UpdateInfo
 from ..estimation.inputs import FieldPrior, FilterInputs, field_prior
 from ..estimation.layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
 from ..estimation.output import COEFF_COLUMNS
+from ..estimation.ratelimit import BlockStream
 from ..frames import wrap_angle
 from .source import INPUT_COLUMNS, InputRow
 
@@ -476,7 +477,7 @@ class LiveEstimator:
         self.health = HealthMonitor(self.settings.health, self.engine.gate)
         self.columns = (*INPUT_COLUMNS, *estimate_columns(self.layout))
         self._on_event = on_event or (lambda kind, msg: None)
-        self.state: FilterState | None = None
+        self.stream: BlockStream | None = None  # the engine state and the update-rate blocks
         self.rows = 0
         self.t0_boot: float | None = None
         self.last_row: InputRow | None = None
@@ -530,7 +531,11 @@ class LiveEstimator:
         if saved is not None:
             n, nbytes = int(saved["rows"]), int(saved["bytes"])
             if n <= len(body) and int(offsets[n]) == nbytes:
-                self.state = FilterState.from_dict(saved["filter"])
+                self.stream = BlockStream(self.engine, FilterState.from_dict(saved["filter"]))
+                if saved.get("stream") is not None:
+                    self.stream.restore(saved["stream"])
+                else:  # saved before the update-rate limit: every row was one engine step
+                    self.stream.m, self.stream.rows = 1, n
                 self.inputs.restore(saved["inputs"])
                 self.health.restore(saved["health"])
                 self.t0_boot = saved["t0_boot"]
@@ -574,12 +579,14 @@ class LiveEstimator:
     # ------------------------------------------------------------------ stepping
     def _step(self, row: InputRow) -> LiveUpdate:
         sample, prior = self.inputs.sample(row)
-        if self.state is None:
-            self.state = self.engine.initial_state(self.inputs.first_inputs(sample, prior))
+        if self.stream is None:
+            self.stream = BlockStream(self.engine, self.engine.initial_state(
+                self.inputs.first_inputs(sample, prior)))
             self.t0_boot = row.time_boot_s
-        assert self.t0_boot is not None
-        warm = self.state.in_start_window
-        info = self.engine.advance(self.state, sample)
+        assert self.t0_boot is not None and self.state is not None
+        # FilterConfig.max_update_rate_hz: the stream runs the engine on block means and
+        # propagates the last block's estimate to this row (as estimate does)
+        info, warm = self.stream.advance(sample)
         t_s = row.time_boot_s - self.t0_boot
         health = self.health.update(t_s, info, self.state, warm)
         x, s = info.x, info.sigma
@@ -625,14 +632,20 @@ class LiveEstimator:
             self._last_ckpt_t = upd.time_s
         return upd
 
+    @property
+    def state(self) -> FilterState | None:
+        """The engine state (after the last complete update block), None before the first row."""
+        return None if self.stream is None else self.stream.state
+
     def checkpoint(self) -> None:
         """Save the state covering every row written so far (atomic)."""
-        if self.state is None:
+        if self.state is None or self.stream is None:
             return
         self._fh.flush()
         os.fsync(self._fh.fileno())
         d = {"format": _STATE_FORMAT, "rows": self.rows, "bytes": self._fh.tell(),
              "t0_boot": self.t0_boot, "filter": self.state.to_dict(),
+             "stream": self.stream.to_dict(),
              "inputs": self.inputs.to_dict(), "health": self.health.to_dict()}
         _atomic_write(self.state_path, json.dumps(d))
 
