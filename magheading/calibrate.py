@@ -7,7 +7,11 @@ It reports
 
 * ``residual_rms_nT`` — rms of ``|(I + A)⁻¹ (r − p)| − T_model`` over the flight (the
   compensated field magnitude against the main-field model; an unmapped crustal anomaly and the
-  daily variation are part of it);
+  daily variation are part of it).  The common scale of ``I + A`` is set from the field model
+  (:func:`_scale_by_field_model`): the magnetometer alone only sees the product of ``I + A``
+  and ``T``, and neither estimator keeps that flat direction at its prior by itself (the
+  smoother let it drift by 7–19 % on survey flights, which left µT of residual and coefficients
+  that disagree with the field model of the next flight they are applied on);
 * observability — the prior-normalized information spectrum along the *estimated* path
   (:func:`magheading.analysis.bounds.observability`) with the field modulus held at the model
   (``T`` and a common scale of ``I + A`` are never separable by the data: the field model is what
@@ -194,6 +198,9 @@ class Calibration:
         Why the result is implausible (empty when plausible).
     mag_input : MagInput or None
         The magnetometer the log gave and the on-board correction in it (None: raw).
+    field_scale : float
+        Factor by which the fit's ``I + A`` was rescaled so that the compensated field modulus
+        matches the field model over the flight (:func:`_scale_by_field_model`; 1: none).
     flight : ExportFlight or None
         The flight's raw body-axis field and attitude, to fit and check autopilot exports on
         (:func:`autopilot_export`); not part of :meth:`to_dict`.
@@ -218,6 +225,7 @@ class Calibration:
     max_model_residual_nT: float = float("nan")
     implausible: tuple[str, ...] = ()
     mag_input: MagInput | None = None
+    field_scale: float = 1.0
     flight: ExportFlight | None = field(default=None, repr=False, compare=False)
 
     @property
@@ -248,6 +256,7 @@ class Calibration:
             "covariance": self.covariance.tolist(),
             "quality": {
                 "residual_rms_nT": self.residual_rms_nT,
+                "field_model_scale": self.field_scale,
                 "fit_residual_rms_nT": self.fit_residual_rms_nT,
                 "magnetometer_noise_nT": self.noise_nT,
                 "max_residual_nT": self.max_residual_nT,
@@ -336,7 +345,7 @@ def _core_path_smoother(inputs: FilterInputs, cfg: FilterConfig
 
     res = smooth(inputs, cfg)
     x_end = res.x[-1]
-    cov = res.P_last[3:15, 3:15]
+    cov = res.P_last[FIELD:N_CORE, FIELD:N_CORE]  # T, a … k, P, Q, R at the last sample
     return res.x[:, :N_CORE], x_end[INDUCED].reshape(3, 3), x_end[PERMANENT], cov, list(
         res.notes)
 
@@ -361,7 +370,80 @@ def _core_path_batch(inputs: FilterInputs, cfg: FilterConfig
     path[:, FIELD] += cum[:, 2] + off[:, 2]
     notes = [f"batch fit over {idx.size} samples (every {step}-th), knots every {spacing:.0f} s"]
     return (path, fit.theta[INDUCED].reshape(3, 3), fit.theta[PERMANENT],
-            fit.covariance[3:15, 3:15], notes)
+            fit.covariance[FIELD:N_CORE, FIELD:N_CORE], notes)
+
+
+def _scale_by_field_model(mag_nT: np.ndarray, model_total_nT: np.ndarray, A: np.ndarray,
+                          p: np.ndarray, path: np.ndarray, cov13: np.ndarray, sigma_model_nT: float
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Fix the common scale of ``I + A`` by the main-field model.
+
+    ``r = (I + A) H + p`` is unchanged by ``I + A → c (I + A)``, ``H → H / c``: the
+    magnetometer alone never sees the scale, only the product of ``I + A`` and the field
+    modulus ``T``.  What fixes it is the prior on ``T`` (the field model, σ
+    ``sigma_model_nT`` ≈ 0.6 % of 50 µT, far tighter than the induced prior of 0.1).  The
+    estimators do not honour that prior along this flat direction: the relinearized smoother
+    linearizes every sample at its own point of a path whose ``T`` (and, in the start window,
+    ``A``) varies, which turns the exact degeneracy into spurious information of the data
+    that outweighs the prior, and the scale ends wherever the linearization left it (measured:
+    19 % on a simulated 20-minute survey flight, 7 % on a real one; the batch fit 8 %).  So
+    the scale is set here from the model, the MAP along that direction: ``c`` minimizes
+    ``Σ (|(c (I + A))⁻¹ (r − p)| − T_model)²`` over the flight.
+
+    Parameters
+    ----------
+    mag_nT : ndarray (N, 3)
+        Magnetometer, nT (rows with NaN are skipped).
+    model_total_nT : ndarray (N,)
+        Field modulus of the main-field model along the flight, nT.
+    A, p : ndarray (3, 3), (3,)
+        Fitted coefficients (p in nT).
+    path : ndarray (N, n_core)
+        Fitted core states; its field modulus is divided by ``c`` (a copy is returned).
+    cov13 : ndarray (13, 13)
+        Covariance of ``T, a … k, P, Q, R`` (nT², dimensionless, nT²).
+    sigma_model_nT : float
+        σ of the field model's modulus at the site (the ``T`` prior), nT.
+
+    Returns
+    -------
+    A_scaled : ndarray (3, 3)
+        ``c (I + A) − I``.
+    path_scaled : ndarray (N, n_core)
+    cov12 : ndarray (12, 12)
+        Covariance of ``a … k, P, Q, R``: the fitted one mapped through the normalization
+        (along the flat direction it cancels: the product of ``I + A`` and ``T`` is what the
+        data determine) plus ``(σ_model / T)²`` along ``vec(I + A)``, the scale the model
+        leaves open.
+    c : float
+        The factor applied (1 when nothing is left to scale).
+    """
+    ok = np.all(np.isfinite(mag_nT), axis=1) & np.isfinite(model_total_nT)
+    M = np.eye(3) + A
+    if not np.any(ok) or not np.all(np.isfinite(M)):
+        return A, path, cov13[1:, 1:], 1.0
+    corrected = np.linalg.solve(M, (mag_nT[ok] - p).T).T
+    mod = np.linalg.norm(corrected, axis=1)
+    tm = model_total_nT[ok]
+    den = float(np.sum(mod * tm))
+    if not den > 0:
+        return A, path, cov13[1:, 1:], 1.0
+    c = float(np.sum(mod**2) / den)
+    t_hat = float(np.median(path[ok, FIELD]))
+    t_model = float(np.median(tm))
+    M_new = c * M
+    # Jacobian of (vec(c (I + A)) − I, p) w.r.t. (T̂, vec A, p), c ∝ T̂ (the fitted modulus):
+    # zero along the flat direction (δT̂, δA) = (−T̂, I + A)·ε, whatever variance it had
+    G = np.zeros((12, 13))
+    G[:9, 0] = M.ravel() * (c / t_hat) if t_hat > 0 else 0.0
+    G[:9, 1:10] = c * np.eye(9)
+    G[9:, 10:] = np.eye(3)
+    v = M_new.ravel()
+    cov12 = G @ cov13 @ G.T
+    cov12[:9, :9] += (sigma_model_nT / t_model) ** 2 * np.outer(v, v)
+    out = path.copy()
+    out[:, FIELD] = path[:, FIELD] / c
+    return M_new - np.eye(3), out, 0.5 * (cov12 + cov12.T), c
 
 
 def _predicted_heading_sigma(A: np.ndarray, p: np.ndarray, cov: np.ndarray, total_nT: float,
@@ -421,6 +503,12 @@ def calibrate(record: FlightRecord, options: CalibrationOptions | None = None) -
         path, A, p, cov, notes = _core_path_smoother(inputs, cfg)
     else:
         path, A, p, cov, notes = _core_path_batch(inputs, cfg)
+    # the common scale of I + A: from the field model (the data cannot fix it)
+    A, path, cov, scale = _scale_by_field_model(inputs.mag_nT, inputs.prior.total_nT, A, p,
+                                                path, cov, cfg.field_sigma0_nT)
+    if abs(scale - 1.0) > 1e-3:
+        notes.append(f"common scale of I + A set by the field model: the fit's × {1 / scale:.4f} "
+                     "undone (the magnetometer alone cannot separate it from the field modulus)")
     # quality: compensated magnitude vs the field model
     ok = np.all(np.isfinite(inputs.mag_nT), axis=1)
     corrected = np.linalg.solve(np.eye(3) + A, (inputs.mag_nT[ok] - p).T).T
@@ -481,7 +569,7 @@ def calibrate(record: FlightRecord, options: CalibrationOptions | None = None) -
                       rotation_angle_deg=rot_deg, heading_offset_deg=off_deg,
                       notes=tuple(notes), fit_residual_rms_nT=fit_rms, noise_nT=noise,
                       max_residual_nT=limit, max_model_residual_nT=model_limit,
-                      implausible=tuple(implausible), mag_input=mag_in,
+                      implausible=tuple(implausible), mag_input=mag_in, field_scale=scale,
                       flight=ExportFlight.from_arrays(inputs.mag_nT, inputs.pitch_rad,
                                                       inputs.roll_rad))
     src = record.meta.get("source", "flight")
