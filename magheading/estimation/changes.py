@@ -17,11 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from .config import FilterConfig
+from .config import FilterConfig, FilterKind
 from .engine import Engine, FilterState, RunOutput, Sample, UpdateInfo
 from .inputs import FilterInputs
 from .layout import INDUCED, PERMANENT, StateLayout
 from .start import start_window_end
+from .stepper import CTR_GATED_RUN
 
 __all__ = [
     "ChangeMethod",
@@ -34,6 +35,7 @@ __all__ = [
     "ChangeSetup",
     "begin_change_run",
     "start_filter",
+    "drop_window",
     "jump_covariance",
     "body_rate",
     "motion_noise_var",
@@ -125,6 +127,37 @@ class SwitchingConfig:
         permanent coefficient's σ has fallen below this fraction of its jump σ (the new
         coefficients are identified); until then no change probability accumulates.
         ``inf`` (default): re-arm after ``rearm_s`` only.
+    detect_in_window : bool
+        Switching filter with the anchored start: test for changes inside the start window
+        too, from the window's first refit (``start_window_s / 2^window_refits``) on, on the
+        innovations of the filter anchored at the refits.  A change declared there restarts
+        the start window at the declaration (prior: the collapsed estimate), so the later
+        refits fit only samples after the change.  False: the switching filter starts at the
+        end of the start window (no change inside it).
+    rearm_nis_alpha : float
+        Model-fit condition of arming: the switching filter is armed (at the start and again
+        after each declaration) only once the nominal channel's mean gate-clipped NIS over the
+        last ``rearm_s`` is inside the upper ``1 − rearm_nis_alpha`` point of χ²(3n)/n and at
+        most ``rearm_gated_share`` of its updates were gated — the test of the ``health``
+        column.  A model that keeps failing after a declaration is therefore not declared
+        again and again; its rows show the failure in ``health``.  Once armed, the filter
+        stays armed until the next declaration.  0: no model-fit condition.
+    rearm_gated_share : float
+        Largest share of gated updates in the arming window (see ``rearm_nis_alpha``).
+    declare_nis_window_s : float
+        Model-failure condition of a declaration, s: a change is declared only when the
+        nominal channel's innovations over this trailing window fail the same test (mean
+        clipped NIS above its χ² band or more than ``rearm_gated_share`` gated) — a change of
+        the own field makes the old model fail; a slow misfit that the jump covariance merely
+        explains a little better (field gradients, timing) does not.  The window also fails
+        when its mean NIS exceeds ``declare_nis_ratio`` times the nominal channel's usual NIS
+        (an exponential average over ``declare_baseline_s``): with adaptive noise inflated for
+        time-correlated errors the NIS sits well below its χ² band, and the jump is then seen
+        relative to it.  0: no such condition (and none when ``rearm_nis_alpha`` is 0).
+    declare_nis_ratio : float
+        See ``declare_nis_window_s``.
+    declare_baseline_s : float
+        Time constant of the usual-NIS average, s (see ``declare_nis_window_s``).
     """
 
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -148,6 +181,12 @@ class SwitchingConfig:
     body_nav_ratio: float = math.inf
     confirm_rotation_deg: float = 45.0
     rearm_sigma_fraction: float = math.inf
+    detect_in_window: bool = False
+    rearm_nis_alpha: float = 1e-3
+    rearm_gated_share: float = 0.2
+    declare_nis_window_s: float = 2.0
+    declare_nis_ratio: float = 4.0
+    declare_baseline_s: float = 20.0
 
     def __post_init__(self) -> None:
         if not self.hazard_per_s > 0:
@@ -160,13 +199,19 @@ class SwitchingConfig:
                 raise ValueError(f"SwitchingConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.settle_s < 0 or self.rearm_s < 0:
             raise ValueError("SwitchingConfig.settle_s and rearm_s must be >= 0")
-        for name in ("rate_noise_s", "confirm_s", "confirm_rotation_deg"):
+        for name in ("rate_noise_s", "confirm_s", "confirm_rotation_deg", "declare_nis_window_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"SwitchingConfig.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("body_spread_max", "body_drift_max", "body_nav_ratio",
-                     "rearm_sigma_fraction"):
+                     "rearm_sigma_fraction", "declare_nis_ratio", "declare_baseline_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SwitchingConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.rearm_nis_alpha < 1:
+            raise ValueError("SwitchingConfig.rearm_nis_alpha must be in [0, 1), got "
+                             f"{self.rearm_nis_alpha}")
+        if not 0 < self.rearm_gated_share <= 1:
+            raise ValueError("SwitchingConfig.rearm_gated_share must be in (0, 1], got "
+                             f"{self.rearm_gated_share}")
 
 
 def body_rate(inputs: FilterInputs) -> np.ndarray:
@@ -325,9 +370,34 @@ class Channel:
         c.info = self.info
         return c
 
-    def assign(self, other: Channel) -> None:
-        """Take the whole state of ``other`` (a copy)."""
+    def assign(self, other: Channel, window: bool = True) -> None:
+        """Take the whole state of ``other`` (a copy).
+
+        ``window=False`` drops a start window in progress from the copy (the copy continues in
+        its current mode without refits; the changed channel of the switching filter).
+        """
         self.state = other.state.copy()
+        if not window:
+            drop_window(self.state)
+
+    def restart_window(self, x: np.ndarray, P: np.ndarray) -> None:
+        """Start a new start window from the prior ``x, P`` at the next sample.
+
+        The attitude smoother of the Jacobian, the step counters and the magnetometer noise
+        level are kept (the inflation for correlated innovations starts afresh); the window, its refits and the anchor start afresh (as at the first sample, but
+        with ``x, P`` as prior).  Only for the anchored kind (which has a start window).
+        """
+        old = self.state
+        st = self.engine.state_from_prior(x, P)
+        st.counters = old.counters.copy()
+        st.counters[CTR_GATED_RUN] = 0
+        st.att_buf, st.att_sums, st.att_ref = (old.att_buf.copy(), old.att_sums.copy(),
+                                               old.att_ref.copy())
+        st.att_sized = old.att_sized
+        # the noise level is kept; the statistics of correlated innovations (rows 2–4) were
+        # those of the model before the change and start afresh
+        st.noise_ab[:2] = old.noise_ab[:2]
+        self.state = st
 
     def reanchor(self) -> None:
         """Move the linearization anchor to the current estimate."""
@@ -370,6 +440,14 @@ class Channel:
         return self.info.PHt
 
 
+def drop_window(state: FilterState) -> None:
+    """Abandon a start window in progress (in place; mode, estimate and anchor kept)."""
+    state.window = None
+    state.window_rows = 0
+    state.window_guess = None
+    state.prior_x = state.prior_P = None
+
+
 # ------------------------------------------------------------------ start of all change filters
 @dataclass
 class StartedFilter:
@@ -378,22 +456,35 @@ class StartedFilter:
     start: int  # first sample the change filter handles
     output: RunOutput  # plain-filter outputs for samples [0, start)
     channel: Channel
+    window_end: int = -1  # first sample after the first start window (-1: ``start``)
+
+    @property
+    def after_window(self) -> int:
+        """First sample after the first start window."""
+        return self.start if self.window_end < 0 else self.window_end
 
 
-def start_filter(inputs: FilterInputs, config: FilterConfig) -> StartedFilter:
-    """Run the heading filter over its start window and return the channel after it.
+def start_filter(inputs: FilterInputs, config: FilterConfig,
+                 in_window: bool = False) -> StartedFilter:
+    """Run the heading filter over its start and return the channel after it.
 
-    The engine runs the start window (``start_window_s``) plus one sample; with
+    By default the engine runs the start window (``start_window_s``) plus one sample; with
     ``FilterKind.ANCHORED`` the returned channel is already anchored, with ``FilterKind.EKF``
-    it is the paper's EKF.  Change detection is armed after the start window in both cases
-    (the EKF's own convergence transient would look like changes).
+    it is the paper's EKF, and change detection is armed after the start window (the EKF's own
+    convergence transient would look like changes).  ``in_window=True`` (anchored kind only)
+    stops one sample after the window's first refit: the channel is anchored there but still
+    collects its window (the switching filter's test inside the window).
     """
     N = len(inputs)
     w_end = start_window_end(inputs.dt_s, config.start_window_s)
-    start = min(w_end + 2, N)
+    after = min(w_end + 2, N)
+    start = after
+    if in_window and config.kind is FilterKind.ANCHORED:
+        first_fit = config.next_window_fit_s(0.0)
+        start = min(start_window_end(inputs.dt_s, first_fit) + 2, after)
     engine = Engine(config)
     state, out = engine.run(engine.initial_state(inputs), inputs, 0, start)
-    return StartedFilter(start, out, Channel(engine, state))
+    return StartedFilter(start, out, Channel(engine, state), after)
 
 
 class ChangeOutputs:
@@ -456,16 +547,17 @@ class ChangeSetup:
 
 def begin_change_run(inputs: FilterInputs, config: SwitchingConfig | None,
                      started: StartedFilter | None,
-                     event_times_s: tuple[float, ...]) -> ChangeSetup:
+                     event_times_s: tuple[float, ...], in_window: bool = False) -> ChangeSetup:
     """The common start of the change followers: configuration, output buffers filled over the
     start window, the known event rows (validated), the jump covariance and a channel copied
-    from the start (``started`` is shared, never modified)."""
+    from the start (``started`` is shared, never modified).  ``in_window``: the start stops
+    after the window's first refit (:func:`start_filter`) when ``started`` is not given."""
     cfg = config or SwitchingConfig()
     lay = cfg.filter.layout
     out = ChangeOutputs(len(inputs), lay.size)
-    sf = started or start_filter(inputs, cfg.filter)
+    sf = started or start_filter(inputs, cfg.filter, in_window)
     out.fill_start(sf)
-    known = known_indices(inputs, sf.start, tuple(event_times_s))
+    known = known_indices(inputs, sf.after_window, tuple(event_times_s))
     return ChangeSetup(cfg, lay, out, sf, known, jump_covariance(lay, cfg), sf.channel.copy())
 
 

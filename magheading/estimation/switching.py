@@ -21,18 +21,28 @@ Entry point: :func:`estimate_switching` (record in; the estimate table of
 of :class:`~.changes.ChangeEvent`).  The comparators (EKF + CUSUM, GLR, known change time)
 live in :mod:`.detectors`; both share the machinery of :mod:`.changes`.
 
-Assumption: no change occurs inside the start window of the anchored filter (its first
-``start_window_s``); the structure probabilities start after it.
+Changes inside the start window: with the anchored start the test runs from the window's
+first refit on, on the innovations of the filter anchored at the refits (each refit fits only
+samples before it, so this stays causal); a change declared there restarts the start window at
+the declaration, with the collapsed estimate as prior (``SwitchingConfig.detect_in_window``;
+off: the structure probabilities start after the window).
+
+Arming: the filter is armed — at the start and again after every declaration — only once the
+nominal channel fits its data (the NIS band and gated share of the ``health`` column over the
+last ``rearm_s``); a model that still fails after a declaration is left to ``health`` instead of
+being declared again every ``rearm_s``.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pandas as pd
+from scipy.stats import chi2
 
 from ..frames import dcm_body_to_nav, wrap_angle
 from .changes import (
@@ -44,6 +54,7 @@ from .changes import (
     SwitchingConfig,
     begin_change_run,
     body_rate,
+    drop_window,
     jump_covariance,
     motion_noise_var,
     start_filter,
@@ -124,11 +135,13 @@ def run_switching(
     -------
     ChangeRun
     """
-    su = begin_change_run(inputs, config, started, event_times_s)
+    cfg0 = config or SwitchingConfig()
+    su = begin_change_run(inputs, cfg0, started, event_times_s, cfg0.detect_in_window)
     cfg, lay, out, sf, known, Qj, ch0 = (su.config, su.layout, su.out, su.started, su.known,
                                          su.jump_cov, su.channel)
     N = len(inputs)
     ch1 = ch0.copy()
+    drop_window(ch1.state)
     log_mu0, log_mu1 = 0.0, -np.inf
     detections: list[tuple[int, float]] = []
     monitor = (DisturbanceMonitor(inputs, lay, cfg.disturbance_config) if cfg.disturbance
@@ -141,10 +154,15 @@ def run_switching(
     pending: int | None = None  # onset index of a change awaiting confirmation
     buf: list[tuple[np.ndarray, np.ndarray]] = []
     onsets: list[int] = []
+    fit = _FitWindow(cfg.rearm_s, cfg.filter.gate, cfg.rearm_nis_alpha, cfg.rearm_gated_share)
+    latched = False  # armed by the model-fit test (until the next declaration)
+    failing = (_FitWindow(cfg.declare_nis_window_s, cfg.filter.gate, cfg.rearm_nis_alpha,
+                          cfg.rearm_gated_share, cfg.declare_baseline_s)
+               if cfg.declare_nis_window_s > 0 else None)
     for k in range(sf.start, N):
         if k in known:
             ch0.restore(Qj)
-            ch1.assign(ch0)
+            ch1.assign(ch0, window=False)
             log_mu0, log_mu1 = 0.0, -np.inf
             detections.append((k, 1.0))
             onsets.append(k)
@@ -155,9 +173,16 @@ def run_switching(
         if not converged:
             converged = _coefficients_converged(ch0.P, qj_diag, cfg.rearm_sigma_fraction)
             if not converged:
-                ch1.assign(ch0)
+                ch1.assign(ch0, window=False)
                 log_mu0, log_mu1 = 0.0, -np.inf
-        armed = converged and t[k] - last_det >= cfg.rearm_s
+        if not latched and t[k] - last_det >= cfg.rearm_s and fit.fits():
+            latched = True
+        if not latched and pending is None and np.isfinite(log_mu1):
+            # not armed yet: no change probability accumulates
+            ch1.assign(ch0, window=False)
+            log_mu0, log_mu1 = 0.0, -np.inf
+        armed = latched and converged and t[k] - last_det >= cfg.rearm_s
+        mu1_prev = math.exp(log_mu1) if np.isfinite(log_mu1) else 0.0
         dt = inputs.dt_s[k]
         pi = -math.expm1(-cfg.hazard_per_s * dt) if dt > 0 else 0.0
         # prediction of the structure probabilities (absorbing change structure)
@@ -176,22 +201,37 @@ def run_switching(
             ch1.P[:] = P1
             ch1.x_lin[:] = ch0.x_lin
         skip = monitor.check(k, ch0.x) if monitor is not None else False
+        in_window = ch0.state.in_start_window
+        due = cfg.filter.next_window_fit_s(ch0.state.elapsed_s) if in_window else np.inf
         if pending is None:
             nis0, g0, l0 = ch0.step(inputs, k, skip, extra_var=xvar[k])
         else:
             # confirmation window: the nominal channel only predicts (its innovation is the
             # residual of the pre-change coefficients); its likelihood comes from a copy
             probe = ch0.copy()
+            drop_window(probe.state)
             nis0, g0, l0 = probe.step(inputs, k, skip, extra_var=xvar[k])
             if np.isfinite(l0):
                 buf.append((probe.nu.copy(), np.array([ch0.x[HEADING], inputs.pitch_rad[k],
                                                        inputs.roll_rad[k]])))
             ch0.step(inputs, k, True)
-        _, _, l1 = ch1.step(inputs, k, skip, extra_var=xvar[k])
+        refit = in_window and (not ch0.state.in_start_window or ch0.state.elapsed_s >= due)
+        if refit and pending is None:
+            # the window was refitted after this sample: the changed channel restarts from the
+            # refit (the change test goes on from the new nominal estimate)
+            ch1.assign(ch0, window=False)
+            log_mu0, log_mu1 = 0.0, -np.inf
+        else:
+            _, _, l1 = ch1.step(inputs, k, skip, extra_var=xvar[k])
+        fit.add(t[k], nis0, g0)
+        if failing is not None:
+            failing.add(t[k], nis0, g0, baseline=pending is None and mu1_prev < 0.5)
         out.nis[k] = nis0
         out.gated[k] = g0
         out.disturbed[k] = skip
-        if np.isfinite(l0) and np.isfinite(l1):
+        if refit and pending is None:
+            a0, a1 = 0.0, -np.inf
+        elif np.isfinite(l0) and np.isfinite(l1):
             a0, a1 = lp0 + l0, lp1 + l1
         else:
             a0, a1 = lp0, lp1
@@ -200,6 +240,12 @@ def run_switching(
         mu1 = math.exp(log_mu1)
         out.prob[k] = mu1
         declare = False
+        if (mu1 > cfg.threshold and pending is None and armed and failing is not None
+                and failing.fits(min_samples=1, ratio=cfg.declare_nis_ratio)):
+            # the nominal model still fits its data: no change of the own field
+            ch1.assign(ch0, window=False)
+            log_mu0, log_mu1 = 0.0, -np.inf
+            mu1 = 0.0
         if pending is not None:
             if t[k] - t[pending] >= cfg.confirm_s:
                 body_fixed = _body_fixed(buf, cfg.body_spread_max, cfg.body_drift_max,
@@ -210,7 +256,7 @@ def run_switching(
                     # the disagreement did not persist as a body-fixed jump: no own-field change
                     if not body_fixed:
                         out.disturbed[pending:k + 1] = True
-                    ch1.assign(ch0)
+                    ch1.assign(ch0, window=False)
                     log_mu0, log_mu1 = 0.0, -np.inf
                     pending = None
                     buf = []
@@ -221,7 +267,7 @@ def run_switching(
             buf = []
         elif mu1 > cfg.threshold and monitor is not None and monitor.world_fixed():
             # an external source explains the disagreement: no change of the own field
-            ch1.assign(ch0)
+            ch1.assign(ch0, window=False)
             log_mu0, log_mu1 = 0.0, -np.inf
             out.disturbed[k] = True
         elif mu1 > cfg.threshold and armed:
@@ -233,10 +279,16 @@ def run_switching(
             pending = None
             buf = []
             last_det = t[k]
+            ch0_in_window = ch0.state.in_start_window
             ch0.assign(ch1)
             ch0.reanchor()
-            ch1.assign(ch0)
+            if ch0_in_window:
+                # the window's later refits must not mix samples from before the change
+                ch0.restart_window(ch0.x, ch0.P)
+            ch1.assign(ch0, window=False)
             log_mu0, log_mu1 = 0.0, -np.inf
+            latched = False
+            fit.clear()
             converged = not math.isfinite(cfg.rearm_sigma_fraction)
             if monitor is not None:
                 monitor.rearm(k)
@@ -253,6 +305,74 @@ def run_switching(
     if progress is not None:
         progress(1.0)
     return out.finish(inputs, lay, detections, cfg.settle_s, ChangeMethod.SWITCHING, onsets)
+
+
+class _FitWindow:
+    """Trailing window of the nominal channel's NIS: does the model fit (the arming test)?
+
+    Over the last ``window_s`` (samples since the last :meth:`clear` only): the mean NIS of the
+    taken updates, each clipped at ``gate``, against the upper ``1 − alpha`` point of
+    χ²(3n)/n, and the share of gated updates against ``max_gated_share`` (the rule of the
+    ``health`` column).  ``alpha = 0`` disables the test (always fits).  With
+    ``baseline_s`` the window also keeps an exponential average of the clipped NIS (time
+    constant ``baseline_s``, over the samples added with ``baseline=True``): the usual NIS.
+    """
+
+    def __init__(self, window_s: float, gate: float, alpha: float,
+                 max_gated_share: float, baseline_s: float = math.inf) -> None:
+        self.window_s = float(window_s)
+        self.gate = float(gate) if np.isfinite(gate) else np.inf
+        self.alpha = float(alpha)
+        self.max_share = float(max_gated_share)
+        self.rows: deque[tuple[float, float, bool]] = deque()
+        self.sum_nis = 0.0
+        self.n_taken = 0
+        self.n_gated = 0
+        self.t_last = -np.inf
+        self.baseline_s = float(baseline_s)
+        self.baseline = math.nan
+
+    def clear(self) -> None:
+        self.rows.clear()
+        self.sum_nis, self.n_taken, self.n_gated = 0.0, 0, 0
+
+    def add(self, t: float, nis: float, gated: bool, baseline: bool = False) -> None:
+        """Add one sample (``nis`` NaN: no measurement, ignored); ``baseline``: it also enters
+        the usual-NIS average."""
+        dt = float(t) - self.t_last
+        self.t_last = float(t)
+        if self.alpha > 0 and np.isfinite(nis):
+            v = 0.0 if gated else min(float(nis), self.gate)
+            if baseline and not gated and math.isfinite(self.baseline_s):
+                if not math.isfinite(self.baseline):
+                    self.baseline = v
+                elif dt > 0:
+                    w = -math.expm1(-dt / self.baseline_s)
+                    self.baseline += w * (v - self.baseline)
+            self.rows.append((float(t), v, bool(gated)))
+            self.sum_nis += v
+            self.n_taken += int(not gated)
+            self.n_gated += int(gated)
+        while self.rows and self.rows[0][0] <= self.t_last - self.window_s:
+            _, v, g = self.rows.popleft()
+            self.sum_nis -= v
+            self.n_taken -= int(not g)
+            self.n_gated -= int(g)
+
+    def fits(self, min_samples: int = 5, ratio: float = math.inf) -> bool:
+        """Whether the window's innovations are inside their χ² band (and, with a finite
+        ``ratio``, their mean within ``ratio`` times the usual NIS)."""
+        if self.alpha <= 0:
+            return True
+        n = self.n_taken
+        if n < min_samples:
+            return False
+        if self.n_gated > self.max_share * (n + self.n_gated):
+            return False
+        mean = self.sum_nis / n
+        if math.isfinite(ratio) and math.isfinite(self.baseline) and mean > ratio * self.baseline:
+            return False
+        return mean <= float(chi2.ppf(1.0 - self.alpha, 3 * n)) / n
 
 
 def _coefficients_converged(P: np.ndarray, qj_diag: np.ndarray, fraction: float) -> bool:

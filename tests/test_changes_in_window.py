@@ -1,0 +1,114 @@
+"""Issue 11 item 6: a carrier-field change inside the anchored filter's start window is detected
+like a later one (synthetic flights, no data needed), and the arming rule of the switching
+filter (the model must fit before a change can be declared)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from magheading.analysis.release_study import release_scenario
+from magheading.estimation.changes import SwitchingConfig, start_filter
+from magheading.estimation.config import FilterConfig, FilterKind
+from magheading.estimation.inputs import prepare_inputs
+from magheading.estimation.switching import _FitWindow, estimate_changes
+from magheading.scenario import simulate
+
+T_CHANGE = 50.0  # s, inside the default 120-s start window
+MINUTES = 2.5
+
+
+def _inputs(seed: int, events: tuple[float, ...]):
+    rec = simulate(release_scenario("payload-release", events, keep_events=bool(events)),
+                   seed=seed, minutes=MINUTES)
+    return prepare_inputs(rec)
+
+
+@pytest.fixture(scope="module")
+def in_window_runs():
+    cfg = SwitchingConfig(detect_in_window=True)  # anchored start, test inside the window
+    assert cfg.filter.start_window_s > T_CHANGE + 10
+    out = []
+    for seed in (21, 22):
+        inp = _inputs(seed, (T_CHANGE,))
+        frame, events = estimate_changes(inp, "switching", cfg)
+        out.append((inp, frame, events))
+    return out
+
+
+@pytest.mark.slow
+def test_change_inside_start_window_declared_within_3_s(in_window_runs):
+    for _inp, _frame, events in in_window_runs:
+        times = [e.time_s for e in events]
+        assert any(T_CHANGE <= t <= T_CHANGE + 3.0 for t in times), times
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="issue 11 item 6 open: the early refits (before ~30 s) still give "
+                   "false declarations inside the window on the payload-release flight",
+                   strict=False)
+def test_change_inside_start_window_no_other_declaration(in_window_runs):
+    for _inp, _frame, events in in_window_runs:
+        times = [e.time_s for e in events]
+        assert len(times) == 1 and T_CHANGE <= times[0] <= T_CHANGE + 3.0, times
+
+
+@pytest.mark.slow
+def test_switching_without_window_detection_is_blind_there(in_window_runs):
+    inp = in_window_runs[0][0]
+    cfg = SwitchingConfig()  # default: detect_in_window=False
+    assert not cfg.detect_in_window
+    _frame, events = estimate_changes(inp, "switching", cfg)
+    assert all(e.time_s >= cfg.filter.start_window_s for e in events)
+
+
+def test_in_window_start_stops_after_first_refit():
+    inp = _inputs(23, ())
+    cfg = FilterConfig()
+    sf = start_filter(inp, cfg, in_window=True)
+    first_fit = cfg.next_window_fit_s(0.0)
+    t = inp.time_s
+    assert t[sf.start] - t[0] == pytest.approx(first_fit, abs=3 * float(np.median(inp.dt_s)))
+    assert sf.channel.state.in_start_window
+    assert t[sf.after_window] - t[0] >= cfg.start_window_s
+    ekf = start_filter(inp, FilterConfig(kind=FilterKind.EKF), in_window=True)
+    assert ekf.start == ekf.after_window  # the paper's EKF has no refits: old behaviour
+
+
+def test_fit_window_band_and_ratio():
+    rng = np.random.default_rng(5)
+    w = _FitWindow(5.0, 30.0, 1e-3, 0.2, baseline_s=20.0)
+    assert not w.fits()  # no samples yet
+    for k in range(500):  # 50 s of χ²(3) innovations at 10 Hz: the model fits
+        w.add(0.1 * k, float(rng.chisquare(3)), False, baseline=True)
+    assert w.fits()
+    for k in range(500, 520):  # 2 s of innovations 10 times too large
+        w.add(0.1 * k, 10.0 * float(rng.chisquare(3)), False)
+    assert not w.fits()
+    w.clear()
+    assert not w.fits()
+    w2 = _FitWindow(2.0, 30.0, 1e-3, 0.2, baseline_s=20.0)
+    for k in range(500):  # deflated NIS (noise overestimated): inside the band
+        w2.add(0.1 * k, 0.1 * float(rng.chisquare(3)), False, baseline=True)
+    for k in range(500, 520):  # a step to NIS ≈ 1.5: in the band, but 5× the usual
+        w2.add(0.1 * k, 0.5 * float(rng.chisquare(3)), False)
+    assert w2.fits()
+    assert not w2.fits(ratio=3.0)
+    w3 = _FitWindow(5.0, 30.0, 0.0, 0.2)
+    assert w3.fits()  # alpha 0: the test is off
+    w4 = _FitWindow(5.0, 30.0, 1e-3, 0.2)
+    for k in range(50):
+        w4.add(0.1 * k, 1.0, k % 2 == 0)  # half the updates gated
+    assert not w4.fits()
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="rearm_nis_alpha"):
+        SwitchingConfig(rearm_nis_alpha=1.0)
+    with pytest.raises(ValueError, match="rearm_gated_share"):
+        SwitchingConfig(rearm_gated_share=0.0)
+    with pytest.raises(ValueError, match="declare_nis_ratio"):
+        SwitchingConfig(declare_nis_ratio=0.0)
+    assert math.isfinite(SwitchingConfig().declare_nis_ratio)
