@@ -37,7 +37,8 @@ Decisions (documented once here)
   also at the start or the end of the log, and also on rows whose magnetometer sample is
   missing: both kinds are flagged): per row.
 * **Saturation**: an axis at or beyond ``saturation_limit_nT`` (per row), or a *rail*: an axis
-  holding exactly one value for ``rail_min_samples`` rows, flagged from the row where the value
+  holding exactly one value for ``rail_min_samples`` rows (and for ``rail_min_s``: a quantized
+  sensor sampled fast repeats its peaks), flagged from the row where the value
   has been held that many rows to the end of the hold, when at that row the value is within
   10 % of the largest magnitude of the axis so far (rows up to it, spikes left out) and the
   ``rail_min_samples`` samples before the hold exist, are finite and do not exceed it (a hold
@@ -147,6 +148,7 @@ class CleanConfig:
     reset_min_samples: int = 3
     saturation_limit_nT: float | None = None
     rail_min_samples: int = 3
+    rail_min_s: float = 0.1
     stuck_min_s: float = 3.0
     frozen_min_s: float = 2.0
     spike_threshold_nT: float = 3000.0
@@ -623,12 +625,15 @@ def clean_record(
     with np.errstate(invalid="ignore"):
         spike_axes = np.abs(mag - med5) > cfg.spike_threshold_nT
     sat = np.zeros(len(df), bool)
+    fin_step = step_at[np.isfinite(step_at) & (step_at > 0)]
+    rail_rows = max(cfg.rail_min_samples, int(round(cfg.rail_min_s / float(np.median(fin_step))))
+                    if fin_step.size else 0)
     for j in range(3):
         v = mag[:, j]
         with np.errstate(invalid="ignore"):
             if cfg.saturation_limit_nT is not None:
                 sat |= np.abs(v) >= cfg.saturation_limit_nT
-        sat |= _rail(v, cfg.rail_min_samples, spike_axes[:, j])
+        sat |= _rail(v, rail_rows, spike_axes[:, j])
     sat &= ~miss
     add(DataFault.SATURATION, kept[sat], "sample at the rail: prediction only")
     unusable |= sat

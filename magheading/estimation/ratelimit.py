@@ -3,17 +3,18 @@
 A log sampled faster than ``FilterConfig.max_update_rate_hz`` (a 285-Hz MEMS IMU, say) is run
 through the engine on **blocks** of ``m`` consecutive rows (:func:`block_factor`):
 
-* the block's measurement is the mean of its magnetometer rows (NaN when any row is NaN, the
-  rule of the BROAD reader's block means) and of its pitch and roll (roll averaged about the
-  block's first row, so ±180° does not average to 0);
+* the block's measurement is the mean of its rows with a usable magnetometer sample (finite,
+  with attitude; a cleaner's sporadic NaN rows would otherwise lose whole blocks) and of their
+  pitch and roll (roll averaged about the first of them, so ±180° does not average to 0);
 * the heading, inclination and field increments of the rows are **summed** between the
-  blocks' epochs (the mean time of a block's rows, where its mean measurement belongs): with
+  blocks' epochs (the mean over the rows averaged, where the mean measurement belongs): with
   ``c_j`` the increments summed from the end of the previous block to row ``j``, the block's
-  epoch lies ``μ = mean_j c_j`` after that end, its last row ``tail = c_{m−1} − μ`` after the
-  epoch, and the interval from one epoch to the next is ``tail_{b−1} + μ_b`` (time, heading
+  epoch lies ``μ = mean_j c_j`` (over the rows averaged) after that end, its last row
+  ``tail = c_{m−1} − μ`` after the epoch, and the interval from one epoch to the next is ``tail_{b−1} + μ_b`` (time, heading
   rate × time, known increments alike; the heading-rate input of the block is that turned
   angle divided by that time);
-* the pitch- and roll-rate inputs of the lag term are averaged.
+* the pitch- and roll-rate inputs of the lag term are those of the interval before the
+  block's own, between the mean attitudes of the blocks (the rule of ``prepare_inputs``).
 
 The first block starts at row 0 with no interval before it (``dt = 0``, as the first row).
 
@@ -70,7 +71,7 @@ D_INC = slice(3, 6)
 N_DELTA = 6
 
 
-def block_mean(x: np.ndarray, m: int) -> np.ndarray:
+def block_mean(x: np.ndarray, m: int, valid: np.ndarray | None = None) -> np.ndarray:
     """Means of consecutive blocks of ``m`` rows (a trailing partial block is dropped).
 
     Parameters
@@ -78,18 +79,33 @@ def block_mean(x: np.ndarray, m: int) -> np.ndarray:
     x : ndarray (N, ...)
     m : int
         Rows per block (≥ 1).
+    valid : ndarray (N,) bool, optional
+        Average only these rows of each block (a block without any: all its rows).
 
     Returns
     -------
     ndarray (N // m, ...)
-        NaN where any row of the block is NaN.
+        NaN where a row averaged is NaN.
     """
     m = int(m)
     if m < 1:
         raise ValueError(f"block of {m} rows: need at least 1")
     x = np.asarray(x)
     nb = len(x) // m
-    return x[: nb * m].reshape(nb, m, *x.shape[1:]).mean(axis=1)
+    xb = x[: nb * m].reshape(nb, m, *x.shape[1:])
+    if valid is None:
+        return xb.mean(axis=1)
+    w = _block_weights(valid, m)
+    w = w.reshape(nb, m, *([1] * (x.ndim - 1)))
+    return np.where(w > 0, xb, 0.0).sum(axis=1) / w.sum(axis=1)
+
+
+def _block_weights(valid: np.ndarray, m: int) -> np.ndarray:
+    """(nb, m) 0/1 weights of the rows averaged (every row of a block without a valid one)."""
+    nb = len(valid) // m
+    w = np.asarray(valid, bool)[: nb * m].reshape(nb, m).copy()
+    w[~w.any(axis=1)] = True
+    return w.astype(float)
 
 
 def block_factor(dt_s: float, max_rate_hz: float | None) -> int:
@@ -146,6 +162,10 @@ class BlockSamples:
     increments : ndarray (nb, 3)
     tail : ndarray (nb, 6)
         Deltas (:func:`row_deltas` columns) from each block's epoch to its last row.
+    att_after : ndarray (nb, 5)
+        What the next block's lag-term rates need: mean pitch and roll (rad), their rates over
+        the interval ending at this block's epoch (rad/s), and 1.0 if the block had a usable
+        measurement (else 0.0).
     """
 
     mag_nT: np.ndarray
@@ -155,11 +175,12 @@ class BlockSamples:
     dt_s: np.ndarray
     increments: np.ndarray
     tail: np.ndarray
+    att_after: np.ndarray
 
 
 def block_samples(mag_nT: np.ndarray, pitch_rad: np.ndarray, roll_rad: np.ndarray,
                   rates_rad_s: np.ndarray, deltas: np.ndarray, m: int, tail_before: np.ndarray,
-                  first: bool) -> BlockSamples:
+                  att_before: np.ndarray, first: bool) -> BlockSamples:
     """The engine samples of the complete blocks of ``m`` rows (module docstring).
 
     Parameters
@@ -174,14 +195,19 @@ def block_samples(mag_nT: np.ndarray, pitch_rad: np.ndarray, roll_rad: np.ndarra
     tail_before : ndarray (6,)
         Deltas from the previous block's epoch to the row before these (zeros at the log's
         start).
+    att_before : ndarray (5,)
+        The previous block's :attr:`BlockSamples.att_after` (zeros at the log's start).
     first : bool
         The first block is the log's first (no interval before it).
     """
     nb = len(deltas) // m
+    mag = np.asarray(mag_nT, float)
+    valid = np.all(np.isfinite(mag), axis=1)
+    w = _block_weights(valid, m)
     roll = np.asarray(roll_rad, float)[: nb * m].reshape(nb, m)
-    r0 = roll[:, :1]
+    r0 = roll[np.arange(nb), np.argmax(w, axis=1)][:, None]  # first averaged row
     c = np.cumsum(np.asarray(deltas, float)[: nb * m].reshape(nb, m, N_DELTA), axis=1)
-    mu = block_mean(c.reshape(nb * m, N_DELTA), m)
+    mu = block_mean(c.reshape(nb * m, N_DELTA), m, valid)  # the epoch of the mean measurement
     tail = c[:, -1, :] - mu
     before = np.vstack([np.asarray(tail_before, float).reshape(1, N_DELTA), tail[:-1]])
     step = before + mu
@@ -191,14 +217,28 @@ def block_samples(mag_nT: np.ndarray, pitch_rad: np.ndarray, roll_rad: np.ndarra
     rates = np.empty((nb, 3))
     with np.errstate(invalid="ignore", divide="ignore"):
         rates[:, 0] = np.where(dt > 0, step[:, D_TURN] / np.where(dt > 0, dt, 1.0), 0.0)
-    rates[:, 1:] = block_mean(np.asarray(rates_rad_s, float)[:, 1:], m)
+    pitch_b = block_mean(pitch_rad, m, valid)
+    roll_b = wrap_angle(r0[:, 0] + block_mean(wrap_angle(roll - r0).reshape(nb * m), m, valid))
+    # lag-term rates: those of the interval before the block's own, between block means (as
+    # prepare_inputs does between rows: this interval's rate shares the block's attitude error)
+    ok = valid[: nb * m].reshape(nb, m).any(axis=1)
+    prev = np.asarray(att_before, float).reshape(5)
+    att = np.column_stack([pitch_b, roll_b, np.zeros((nb, 2)), ok.astype(float)])
+    both = ok & np.r_[prev[4] > 0.5, ok[:-1]] & (dt > 0)
+    pp = np.r_[prev[0], pitch_b[:-1]]
+    rp = np.r_[prev[1], roll_b[:-1]]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        att[:, 2] = np.where(both, wrap_angle(pitch_b - pp) / np.where(dt > 0, dt, 1.0), 0.0)
+        att[:, 3] = np.where(both, wrap_angle(roll_b - rp) / np.where(dt > 0, dt, 1.0), 0.0)
+    rates[:, 1:] = np.vstack([prev[2:4].reshape(1, 2), att[:-1, 2:4]])
+    if first and nb:
+        rates[0, 1:] = 0.0
+    rates[~np.isfinite(rates)] = 0.0
     return BlockSamples(
-        mag_nT=np.ascontiguousarray(block_mean(mag_nT, m)),
-        pitch_rad=np.ascontiguousarray(block_mean(pitch_rad, m)),
-        roll_rad=np.ascontiguousarray(wrap_angle(r0[:, 0] + block_mean(
-            wrap_angle(roll - r0).reshape(nb * m), m))),
+        mag_nT=np.ascontiguousarray(block_mean(mag, m, valid)),
+        pitch_rad=np.ascontiguousarray(pitch_b), roll_rad=np.ascontiguousarray(roll_b),
         rates_rad_s=rates, dt_s=np.ascontiguousarray(dt),
-        increments=np.ascontiguousarray(step[:, D_INC]), tail=tail)
+        increments=np.ascontiguousarray(step[:, D_INC]), tail=tail, att_after=att)
 
 
 def row_offsets(tail_before: np.ndarray, deltas: np.ndarray) -> np.ndarray:
@@ -299,7 +339,7 @@ def run_rate_limited(engine: Engine, state: FilterState, inputs: FilterInputs,
     st0, out0 = engine.run(state, inputs, 0, 1)  # row 0 alone: the rows before block 0 ends
     deltas = row_deltas(inputs.rates_rad_s, inputs.dt_s, inputs.increments)
     bs = block_samples(inputs.mag_nT, inputs.pitch_rad, inputs.roll_rad, inputs.rates_rad_s,
-                       deltas, m, np.zeros(N_DELTA), True)
+                       deltas, m, np.zeros(N_DELTA), np.zeros(5), True)
     nb = len(bs.dt_s)
     st = state.copy()
     bout = engine.run_into(st, _block_inputs(inputs, bs, m)) if nb else None
@@ -372,6 +412,7 @@ class BlockStream:
         self._row0: FilterState | None = None  # state after row 0 alone (until m is known)
         self._buf: list[np.ndarray] = []  # rows of the open block: mag3 pitch roll rates3 d6
         self._tail = np.zeros(N_DELTA)
+        self._att = np.zeros(5)
         self._blocks = 0
         self._src: UpdateInfo | None = None  # the last completed block's (or row 0's) record
         self._src_warm = False
@@ -416,7 +457,7 @@ class BlockStream:
                                   self.config)
             return _held_info(self._src, x[0], s[0]), self._src_warm
         bs = block_samples(rows[:, 0:3], rows[:, 3], rows[:, 4], rows[:, 5:8], rows[:, 9:],
-                           self.m, self._tail, self._blocks == 0)
+                           self.m, self._tail, self._att, self._blocks == 0)
         self._buf = []
         self._blocks += 1
         warm = self.state.in_start_window
@@ -424,6 +465,7 @@ class BlockStream:
             bs.mag_nT[0], float(bs.pitch_rad[0]), float(bs.roll_rad[0]), bs.rates_rad_s[0],
             float(bs.dt_s[0]), bs.increments[0]))
         self._tail = bs.tail[0].copy()
+        self._att = bs.att_after[0].copy()
         self._src, self._src_warm = info, warm
         x, s = propagate_rows(info.x[None, :], info.sigma[None, :], self._tail, self.config)
         return replace(info, x=x[0], sigma=s[0]), warm
@@ -454,6 +496,7 @@ class BlockStream:
                 "row0": None if self._row0 is None else self._row0.to_dict(),
                 "first": None if self.rows == 0 else self._first.tolist(),
                 "buf": [b.tolist() for b in self._buf], "tail": self._tail.tolist(),
+                "att": self._att.tolist(),
                 "blocks": self._blocks, "src": info_d(self._src),
                 "src_warm": bool(self._src_warm)}
 
@@ -467,6 +510,7 @@ class BlockStream:
             self._first = np.asarray(d["first"], float)
         self._buf = [np.asarray(b, float) for b in d.get("buf", [])]
         self._tail = np.asarray(d["tail"], float)
+        self._att = np.asarray(d["att"], float)
         self._blocks = int(d["blocks"])
         s = d.get("src")
         self._src = None if s is None else UpdateInfo(
