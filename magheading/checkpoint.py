@@ -173,6 +173,7 @@ def estimate_checkpointed(
     from .estimation.engine import Engine, FilterState
     from .estimation.inputs import prepare_inputs, slice_inputs
     from .estimation.output import estimate_frame
+    from .estimation.ratelimit import BlockStream
 
     if not (np.isfinite(every_s) and every_s > 0):
         raise ValueError(f"every_s must be a positive number of seconds, got {every_s!r}")
@@ -228,27 +229,39 @@ def estimate_checkpointed(
         dt = inputs.dt_s
         dt_med = float(np.median(dt[1:])) if N > 1 else 1.0
         chunk = max(1, int(round(every_s / dt_med))) if dt_med > 0 else N
+        # the engine through the update-rate limit's stream (FilterConfig.max_update_rate_hz):
+        # the rows of estimate, whatever the chunks
         if resumed_from == 0:
-            fs = engine.initial_state(inputs)
+            stream = BlockStream(engine, engine.initial_state(inputs))
         else:
             try:
-                fs = FilterState.from_dict(state["filter"])
+                stream = BlockStream(engine, FilterState.from_dict(state["filter"]))
+                if state.get("stream") is not None:
+                    stream.restore(state["stream"])
+                else:  # saved before the limit: every row was one engine step
+                    stream.m, stream.rows = 1, resumed_from
             except (KeyError, ValueError) as exc:
                 raise CheckpointError(f"{state_path}: damaged filter state ({exc})") from exc
         k = resumed_from
         while k < N:
             e = min(k + chunk, N)
-            out = engine.run_into(fs, inputs, k, e)
+            out = stream.run_into(inputs, k, e)
             frame = estimate_frame(slice_inputs(inputs, slice(k, e)), engine.layout, out.x,
                                    out.sigma, out.nis, out.gated, out.warmup)
-            commit(k, e, frame, {"filter": fs.to_dict()})
+            commit(k, e, frame, {"filter": stream.state.to_dict(), "stream": stream.to_dict()})
             k = e
+        fs = stream.state
         if kind is FilterKind.ANCHORED and fs.in_start_window:
             notes.append("log shorter than the start window: plain EKF output only")
     frame = pd.concat([_read_part(d / p) for p in state["parts"]], ignore_index=True)
     if len(frame) != N:
         raise CheckpointError(f"{d}: parts hold {len(frame)} rows for a log of {N}")
     summary = estimate_summary(opt, inputs, frame, notes)
+    if filtered and stream.m is not None and stream.m > 1:
+        from .estimation.ratelimit import update_rate_hz
+
+        summary["update_rate_hz"] = update_rate_hz(inputs, stream.m)
+        summary["update_block_samples"] = stream.m
     summary["checkpoint"] = {"directory": str(d), "resumed_from_row": resumed_from,
                              "parts": len(state["parts"])}
     return EstimateOutput(frame, summary, inputs, None)

@@ -176,8 +176,12 @@ def _continue(engine: Any, state: Any, inputs: Any, heading_sigma_deg: float,
         st.P[HEADING, HEADING] = np.radians(heading_sigma_deg) ** 2
         inputs.rates_rad_s[0, 0] = 0.0
         inputs.increments[0, 0] = 0.0
-    out = engine.run_into(st, inputs)
-    return st, out
+    # through the update-rate limit (FilterConfig.max_update_rate_hz), as estimate runs
+    from .estimation.ratelimit import BlockStream
+
+    stream = BlockStream(engine, st, start_of_log=False)
+    out = stream.run_into(inputs)
+    return stream.state, out
 
 
 def _dead_reckon_gaps(frame: pd.DataFrame, data: pd.DataFrame, rw_deg_rts: float) -> pd.DataFrame:

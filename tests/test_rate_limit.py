@@ -115,6 +115,34 @@ def test_high_rate_limit_keeps_accuracy_and_sigma_honest():
     assert rms_on <= 1.5 * rms_off + 0.02, res
 
 
+def test_scattered_missing_rows_do_not_lose_their_blocks():
+    fl = _synth(100.0, 3.0)
+    inp = fl.inputs
+    mag = inp.mag_nT.copy()
+    rng = np.random.default_rng(2)
+    holes = rng.choice(np.arange(8, len(inp)), size=len(inp) // 25, replace=False)
+    mag[holes] = np.nan  # 4 % of rows, scattered: most blocks of 4 keep 3 usable rows
+    fr = estimate_inputs(None, replace(inp, mag_nT=mag), EstimateOptions()).frame
+    nis = fr["nis"].to_numpy(float)
+    ends = np.arange(3, len(inp) - 1, 4)
+    assert np.isfinite(nis[ends]).mean() > 0.99  # a block is lost only when all its rows are
+    late = fl.time_s > 130.0
+    e = _wrap180(fr["heading_mag_deg"].to_numpy() - np.degrees(fl.truth_x[:, 0]))[late]
+    s = fr["heading_mag_sigma_deg"].to_numpy()[late]
+    assert np.mean(np.abs(e) <= 2 * s) >= 0.85
+
+
+def test_checkpointed_run_equals_estimate_at_high_rate(tmp_path):
+    from magheading.checkpoint import estimate_checkpointed
+
+    rec = _high_rate_record()
+    ref = estimate(rec, EstimateOptions())
+    out = estimate_checkpointed(rec, EstimateOptions(), tmp_path / "ck", every_s=7.3)
+    assert out.summary["update_block_samples"] == 4
+    pd.testing.assert_frame_equal(out.frame, ref.frame, check_exact=False, rtol=1e-9,
+                                  atol=1e-9)
+
+
 # ----------------------------------------------------------------------------- live == batch
 @functools.lru_cache(maxsize=1)
 def _high_rate_record(rate_hz: float = 100.0, minutes: float = 1.5) -> FlightRecord:

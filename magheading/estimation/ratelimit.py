@@ -394,6 +394,10 @@ class BlockStream:
     engine : Engine
     state : FilterState
         The state before the first row (the stream owns it from here: :attr:`state`).
+    start_of_log : bool
+        The first row is the log's first (no interval before it).  False when a state is
+        carried across an interruption: the first block then also propagates over the first
+        row's interval, from the state taken as that of the row before.
 
     Notes
     -----
@@ -402,8 +406,9 @@ class BlockStream:
     complete block; :meth:`to_dict` / :meth:`restore` save and restore everything else.
     """
 
-    def __init__(self, engine: Engine, state: FilterState) -> None:
+    def __init__(self, engine: Engine, state: FilterState, start_of_log: bool = True) -> None:
         self.engine = engine
+        self.start_of_log = bool(start_of_log)
         self.config = engine.config
         self.max_rate_hz = getattr(self.config, "max_update_rate_hz", None)
         self.state = state
@@ -457,7 +462,8 @@ class BlockStream:
                                   self.config)
             return _held_info(self._src, x[0], s[0]), self._src_warm
         bs = block_samples(rows[:, 0:3], rows[:, 3], rows[:, 4], rows[:, 5:8], rows[:, 9:],
-                           self.m, self._tail, self._att, self._blocks == 0)
+                           self.m, self._tail, self._att,
+                           self._blocks == 0 and self.start_of_log)
         self._buf = []
         self._blocks += 1
         warm = self.state.in_start_window
@@ -469,6 +475,38 @@ class BlockStream:
         self._src, self._src_warm = info, warm
         x, s = propagate_rows(info.x[None, :], info.sigma[None, :], self._tail, self.config)
         return replace(info, x=x[0], sigma=s[0]), warm
+
+    def run_into(self, inputs: FilterInputs, start: int = 0,
+                 stop: int | None = None) -> RunOutput:
+        """Rows ``start … stop−1`` of ``inputs`` through :meth:`advance` (in place).
+
+        Once the block factor is known to be 1 the rows go to :meth:`Engine.run_into` in one
+        call (the same numbers, faster).
+
+        Returns
+        -------
+        RunOutput
+            ``stop − start`` rows, as :func:`run_rate_limited` gives them.
+        """
+        stop = len(inputs) if stop is None else int(stop)
+        lay = self.engine.layout
+        out = RunOutput.empty(stop - start, lay.size)
+        k = start
+        while k < stop:
+            if self.m == 1:
+                rest = self.engine.run_into(self.state, inputs, k, stop)
+                for name in ("x", "sigma", "nis", "gated", "loglik", "warmup", "att", "noise"):
+                    getattr(out, name)[k - start:] = getattr(rest, name)
+                self.rows += stop - k
+                break
+            info, warm = self.advance(Sample.from_inputs(inputs, k))
+            i = k - start
+            out.x[i], out.sigma[i] = info.x, info.sigma
+            out.nis[i], out.gated[i], out.loglik[i] = info.nis, info.gated, info.loglik
+            out.warmup[i] = warm
+            out.att[i] = info.att_jac
+            k += 1
+        return out
 
     @staticmethod
     def _row_vector(sample: Sample) -> np.ndarray:
@@ -496,7 +534,7 @@ class BlockStream:
                 "row0": None if self._row0 is None else self._row0.to_dict(),
                 "first": None if self.rows == 0 else self._first.tolist(),
                 "buf": [b.tolist() for b in self._buf], "tail": self._tail.tolist(),
-                "att": self._att.tolist(),
+                "att": self._att.tolist(), "start_of_log": self.start_of_log,
                 "blocks": self._blocks, "src": info_d(self._src),
                 "src_warm": bool(self._src_warm)}
 
@@ -511,6 +549,7 @@ class BlockStream:
         self._buf = [np.asarray(b, float) for b in d.get("buf", [])]
         self._tail = np.asarray(d["tail"], float)
         self._att = np.asarray(d["att"], float)
+        self.start_of_log = bool(d.get("start_of_log", True))
         self._blocks = int(d["blocks"])
         s = d.get("src")
         self._src = None if s is None else UpdateInfo(
