@@ -54,9 +54,13 @@ class FilterConfig:
     magnetometer sample that lags the attitude by a delay ``d`` and a sensor with first-order
     time constant ``τ`` both read, to first order, ``h − (d + τ)·ḣ``: the data see one term,
     estimated as one state (prior ``lag_prior_s`` ± ``lag_sigma0_s``) and reported as the
-    estimated delay.  Heading-rate input errors that grow with the angle turned (scale factor,
-    axis misalignment of a MEMS gyro) enter as a random walk of ``heading_turn_rw_deg_rtdeg``
-    degrees per √degree turned, on top of ``heading_rw_deg_rts`` per √s.
+    estimated delay.  The pitch and roll rates of that term are shrunk towards zero by their
+    noise measured in the data (``lag_rate_shrink_sigmas`` σ, noise averaged over
+    ``lag_rate_noise_tau_s``; 0 turns it off, see :mod:`.rates`): noisy attitude differences
+    otherwise pull the state towards zero (errors in variables).  Heading-rate input errors
+    that grow with the angle turned (scale factor, axis misalignment of a MEMS gyro) enter as
+    a random walk of ``heading_turn_rw_deg_rtdeg`` degrees per √degree turned, on top of
+    ``heading_rw_deg_rts`` per √s.
 
     Magnetometer delay against the attitude (``mag_delay_s``, s; :mod:`.timing`): a number
     applies it from the first row.  ``None`` with ``estimate_delay=True`` (experimental, off
@@ -121,6 +125,8 @@ class FilterConfig:
     lag: bool | None = None
     lag_prior_s: float = 0.0
     lag_sigma0_s: float = 0.05
+    lag_rate_shrink_sigmas: float = 3.0
+    lag_rate_noise_tau_s: float = 30.0
     start_window_s: float = 120.0
     window_refits: int = 7
     init_samples: int = 1
@@ -172,6 +178,9 @@ class FilterConfig:
                              "and correlation_max_inflation >= 1")
         if not self.delay_max_s > 0:
             raise ValueError("FilterConfig.delay_max_s must be > 0")
+        if not (self.lag_rate_shrink_sigmas >= 0 and self.lag_rate_noise_tau_s > 0):
+            raise ValueError("FilterConfig: lag_rate_shrink_sigmas >= 0 and "
+                             "lag_rate_noise_tau_s > 0")
         if self.mag_delay_s is not None and not abs(self.mag_delay_s) <= 10.0:
             raise ValueError(f"FilterConfig.mag_delay_s {self.mag_delay_s} s: expected a delay "
                              "of at most a few seconds (units?)")

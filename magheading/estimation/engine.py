@@ -36,6 +36,7 @@ from .config import FilterConfig, FilterKind
 from .inputs import FilterInputs
 from .kalman import MODE_ANCHORED, MODE_COVARIANCE, MODE_EKF, WS_H_NU, make_workspace
 from .layout import StateLayout
+from .rates import new_rate_noise_state, shrink_rates
 from .start import fit_start_window, initial_state
 from .stepper import (
     CTR_ATT,
@@ -195,6 +196,8 @@ class FilterState:
         :func:`~.stepper.correlation_inflation`).
     window_guess : ndarray (n,) or None
         The last refit's state at the window's first sample (start point of the next fit).
+    rate_noise : ndarray (2, 3)
+        Noise estimate of the pitch and roll rates of the lag term (:mod:`.rates`).
     """
 
     x: np.ndarray
@@ -213,6 +216,7 @@ class FilterState:
     noise_ab: np.ndarray = field(default_factory=lambda: _noise_state(None))
     window_rows: int = 0
     window_guess: np.ndarray | None = None
+    rate_noise: np.ndarray = field(default_factory=new_rate_noise_state)
 
     @property
     def n_steps(self) -> int:
@@ -260,7 +264,8 @@ class FilterState:
             None if self.prior_x is None else self.prior_x.copy(),
             None if self.prior_P is None else self.prior_P.copy(), self.att_sums.copy(),
             self.noise_ab.copy(), int(self.window_rows),
-            None if self.window_guess is None else self.window_guess.copy())
+            None if self.window_guess is None else self.window_guess.copy(),
+            self.rate_noise.copy())
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (floats written with full precision by ``json``)."""
@@ -272,7 +277,7 @@ class FilterState:
             "window": _to_list(self.window_data), "prior_x": _to_list(self.prior_x),
             "prior_P": _to_list(self.prior_P), "att_sums": _to_list(self.att_sums),
             "window_guess": _to_list(self.window_guess),
-            "noise_ab": _to_list(self.noise_ab),
+            "noise_ab": _to_list(self.noise_ab), "rate_noise": _to_list(self.rate_noise),
         }
 
     @classmethod
@@ -291,13 +296,15 @@ class FilterState:
             ref = arr("att_ref")
             sums = arr("att_sums")
             nab = arr("noise_ab")
+            rn = arr("rate_noise")  # absent from states saved before the rate shrinkage
             return cls(x, P, x_lin, int(d["mode"]), np.asarray(d["counters"], np.int64),
                        np.zeros((1, 2)) if buf is None else buf.reshape(-1, 2),
                        np.zeros(2) if ref is None else ref, bool(d["att_sized"]),
                        float(d["elapsed_s"]), window, arr("prior_x"), arr("prior_P"),
                        np.zeros((2, 1, 2)) if sums is None else sums.reshape(2, -1, 2),
                        _noise_state(nab),
-                       0 if window is None else int(window.shape[0]), arr("window_guess"))
+                       0 if window is None else int(window.shape[0]), arr("window_guess"),
+                       new_rate_noise_state() if rn is None else rn.reshape(2, -1))
         except (KeyError, AssertionError, ValueError, TypeError) as exc:
             raise ValueError(f"not a saved filter state: {exc!r}") from exc
 
@@ -527,6 +534,13 @@ class Engine:
         m = z.shape[0]
         if att is not None:
             out.att[o0: o0 + m] = att
+        if self.config.lag_on and self.config.lag_rate_shrink_sigmas > 0:
+            shrunk = np.empty((m, 3))
+            shrink_rates(np.ascontiguousarray(rates, dtype=float),
+                         np.ascontiguousarray(dt, dtype=float), st.rate_noise,
+                         float(self.config.lag_rate_shrink_sigmas),
+                         float(self.config.lag_rate_noise_tau_s), shrunk)
+            rates = shrunk
         k = 0
         while k < m:
             e = m
