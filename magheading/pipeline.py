@@ -308,6 +308,7 @@ def estimate_robust(
     healthy_end: int | None = None  # first failing row of the segment cut by a divergence
     field_model = opt.field_model
     delay_info: tuple[Any, Any] | None = None
+    rate_info: tuple[float, int] | None = None  # update-rate limit applied (Hz, rows per block)
     while k < len(queue):
         s, why = queue[k]
         e = queue[k + 1][0] if k + 1 < len(queue) else n
@@ -374,6 +375,9 @@ def estimate_robust(
                 field_model = out.summary.get("field_model", field_model)
                 if delay_info is None and "delay_s" in out.summary:
                     delay_info = (out.summary["delay_s"], out.summary.get("delay_source"))
+                if rate_info is None and "update_rate_hz" in out.summary:
+                    rate_info = (out.summary["update_rate_hz"],
+                                 out.summary["update_block_samples"])
                 events.extend(out.events)
                 if out.result is not None:
                     state_after = out.result.final_state
@@ -440,6 +444,8 @@ def estimate_robust(
     summary = _summary(opt, out_frame, rep, notes, events, cleaned, field_model)
     if delay_info is not None:
         summary["delay_s"], summary["delay_source"] = delay_info
+    if rate_info is not None:
+        summary["update_rate_hz"], summary["update_block_samples"] = rate_info
     return PipelineResult(out_frame, summary, rep, events)
 
 

@@ -16,7 +16,9 @@ the undisturbed ones (01, 03, 05, 07, 10, 15).  Rules of the suite (issue "Real 
 * Scored rows: finite estimate and reference with ``|pitch|`` and ``|roll|`` below 45° (near
   gimbal lock the Euler heading is ill-defined).
 
-Per trial: heading RMS and standard deviation of the error, share of errors inside 2σ, mean NIS
+Per trial: the measurement-update rate (the 30-Hz default limit of
+``FilterConfig.max_update_rate_hz`` runs the full 285.7 Hz on block means of 10 samples), heading
+RMS and standard deviation of the error, share of errors inside 2σ, mean NIS
 of the taken updates, share of usable measurements gated, estimated magnetometer delay (when
 the estimator reports one), health verdict, wall time and the real-time factor.
 ``python -m magheading.analysis.realdata`` (``make realdata``) writes ``docs/realdata.md`` and a
@@ -64,6 +66,7 @@ class TrialScore:
     health_verdict: str
     restarts: int
     wall_s: float
+    update_rate_hz: float | None = None  # measurement updates (FilterConfig.max_update_rate_hz)
 
     @property
     def realtime_factor(self) -> float:
@@ -117,7 +120,8 @@ def run_trial(path: str | Path, downsample_hz: float | None = None,
         median_sigma_deg=sc["median_sigma_deg"], mean_nis=res.summary.get("mean_nis"),
         gated_share=float(res.summary["gated_share"]), delay_s=res.summary.get("delay_s"),
         health_verdict=str(res.summary.get("health_verdict")),
-        restarts=len(res.report.restarts), wall_s=wall)
+        restarts=len(res.report.restarts), wall_s=wall,
+        update_rate_hz=res.summary.get("update_rate_hz"))
 
 
 def run_suite(data_dir: str | Path, downsample_hz: float | None = None,
@@ -165,13 +169,14 @@ def _table(title: str, scores: list[TrialScore]) -> list[str]:
         "",
         f"## {title}",
         "",
-        "| trial | rate Hz | duration s | heading RMS ° | error std ° | inside 2σ | median σ ° "
-        "| mean NIS | gated | delay ms | health | restarts | real-time × |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| trial | rate Hz | updates Hz | duration s | heading RMS ° | error std ° | inside 2σ "
+        "| median σ ° | mean NIS | gated | delay ms | health | restarts | real-time × |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in scores:
         lines.append(
-            f"| {s.trial} | {s.rate_hz:.1f} | {s.duration_s:.0f} | {s.heading_rms_deg:.2f} | "
+            f"| {s.trial} | {s.rate_hz:.1f} | {_fmt(s.update_rate_hz or s.rate_hz, '.1f')} | "
+            f"{s.duration_s:.0f} | {s.heading_rms_deg:.2f} | "
             f"{s.heading_std_deg:.2f} | {100 * s.inside_2sigma:.0f} % | "
             f"{s.median_sigma_deg:.2f} | {_fmt(s.mean_nis, '.2f')} | "
             f"{100 * s.gated_share:.0f} % | "
