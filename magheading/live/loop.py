@@ -8,7 +8,11 @@ unit conversions, interval rates of pitch and roll, NaN handling, field prior fr
 :func:`~magheading.estimation.inputs.field_prior` at the row's position and the date of the
 first row, known increments of declination, inclination and field), so that the batch
 ``estimate`` of the estimate log's input columns gives the live rows again.  The field model is
-evaluated once per distinct position (the source moves the position on in steps).
+evaluated once per distinct position (the source moves the position on in steps).  A source
+faster than ``FilterConfig.max_update_rate_hz`` goes through
+:class:`~magheading.estimation.ratelimit.BlockStream`, the sample-by-sample form of the update-rate
+limit that ``estimate`` applies: updates on causal block means, every row the last block's
+estimate propagated to it (its state is saved with the checkpoint).
 
 Health (the rule heading out obeys)
 -----------------------------------
