@@ -117,9 +117,10 @@ def test_sgl_hdf5(base):
     np.testing.assert_allclose(got.mag_nT, rec.mag_nT, rtol=0, atol=1e-9)
     out = estimate(got, _OPTS).frame
     # the float32 INS yaw moves the heading-rate input by ≤ 1e-6°/step; the lag term and the
-    # turn noise use that input, so the estimate moves by a few 1e-6° (σ is ~0.05°)
+    # turn noise use that input, so the estimate moves by a few 1e-6° (σ is ~0.05°) and the
+    # hard iron, free to walk at 0.5 nT/√s, by a few 1e-3 nT (σ is tens of nT)
     assert np.max(_heading_diff_deg(out, ref)) < 2e-5
-    np.testing.assert_allclose(out["P_nT"], ref["P_nT"], rtol=1e-6, atol=1e-3)
+    np.testing.assert_allclose(out["P_nT"], ref["P_nT"], rtol=1e-6, atol=1e-2)
 
 
 # ----------------------------------------------------------------------------- DataFlash

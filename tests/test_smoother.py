@@ -136,7 +136,10 @@ def test_smoothed_coefficients_beat_filter_at_start_and_are_consistent(tmp_path)
     """Over 6 seeds: smoothed coefficient errors at 10 s are much smaller than the filter's, and
     the smoothed NEES of (heading, a…k, P, Q, R) at the first sample lies in the χ²(13·6) band."""
     scn = _clean_scenario(tmp_path)
-    cfg = FilterConfig(inclination_rw_deg_rts=1e-4, field_rw_nT_rts=0.01, start_window_s=60.0)
+    # the clean scenario's coefficients are constant: a near-zero coefficient random walk is
+    # its model (the defaults let them drift as real installations do)
+    cfg = FilterConfig(inclination_rw_deg_rts=1e-4, field_rw_nT_rts=0.01, start_window_s=60.0,
+                       induced_rw_rts=1e-6, permanent_rw_nT_rts=0.05)
     seeds = range(1, 7)
     nees = 0.0
     sq_s = sq_f = 0.0

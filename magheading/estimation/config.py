@@ -50,6 +50,16 @@ class FilterConfig:
     fitted on the same terms with or without the refits; a different start can still end the
     iterations at a slightly different point (measured: within 0.7 σ of each coefficient).
 
+    Coefficient random walks (``induced_rw_rts`` per √s, ``permanent_rw_nT_rts`` nT per √s):
+    what the 12 coefficients look like from the magnetometer drifts during a flight.  A slowly
+    varying attitude-reference error (the Gauss–Markov and Schuler errors of an aided INS,
+    0.03° over minutes for a tactical unit) is a slowly varying misalignment, i.e. a drifting
+    ``A`` (≈ 4·10⁻⁵/√s for 0.03° with a 5-min time constant); temperature moves the scale by
+    10–40 ppm/K and the bias by about 1 nT/K.  With the earlier 10⁻⁶/√s and 0.05 nT/√s the
+    coefficients froze after the manoeuvres and the cruise σ did not grow: on seed-paper the
+    heading was inside its 2σ 28–65 % of the time with an RMSE at the bound; with 10⁻⁵ and
+    0.5 nT/√s 64–98 %, the RMSE unchanged (measured on seeds 0–5).
+
     Lag/delay state (``lag``; None: on for the anchored filter, off for the paper's EKF): a
     magnetometer sample that lags the attitude by a delay ``d`` and a sensor with first-order
     time constant ``τ`` both read, to first order, ``h − (d + τ)·ḣ``: the data see one term,
@@ -110,8 +120,8 @@ class FilterConfig:
     heading_turn_rw_deg_rtdeg: float = 0.02
     inclination_rw_deg_rts: float = 0.01
     field_rw_nT_rts: float = 5.0
-    induced_rw_rts: float = 1e-6
-    permanent_rw_nT_rts: float = 0.05
+    induced_rw_rts: float = 1e-5
+    permanent_rw_nT_rts: float = 0.5
     mag_noise_nT: float = 10.0
     attitude_noise_deg: float = 0.05
     gate_probability: float = 0.99999

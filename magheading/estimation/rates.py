@@ -27,12 +27,18 @@ Written by hand: it is a few scalar operations per sample inside the engine.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ._jit import jit
 
-__all__ = ["RATE_NOISE_COLS", "new_rate_noise_state", "shrink_rates"]
+if TYPE_CHECKING:
+    from .config import FilterConfig
+    from .inputs import FilterInputs
+
+__all__ = ["RATE_NOISE_COLS", "new_rate_noise_state", "shrink_rates", "shrunk_inputs"]
 
 #: Columns of the per-axis state: last rate (rad/s), mean |Δr| (rad/s), samples seen.
 RATE_NOISE_COLS = 3
@@ -92,3 +98,20 @@ def shrink_rates(rates: np.ndarray, dt: np.ndarray, state: np.ndarray, n_sigma: 
                 out[k, a + 1] = r * max(0.0, 1.0 - (n_sigma * sig) ** 2 / (r * r))
             else:
                 out[k, a + 1] = 0.0
+
+
+def shrunk_inputs(inputs: FilterInputs, config: FilterConfig) -> FilterInputs:
+    """``inputs`` with the lag term's rates shrunk over the whole log, as the engine does.
+
+    The shrinkage is causal and depends on the rates and intervals only, so this equals what
+    the engine's forward filter applies sample by sample; for callers that run the samples in
+    another order (the smoother's backward re-runs), which then use the rates as given
+    (``lag_rate_shrink_sigmas = 0``).
+    """
+    if not (config.lag_on and config.lag_rate_shrink_sigmas > 0):
+        return inputs
+    out = np.empty_like(inputs.rates_rad_s)
+    shrink_rates(np.ascontiguousarray(inputs.rates_rad_s, dtype=float),
+                 np.ascontiguousarray(inputs.dt_s, dtype=float), new_rate_noise_state(),
+                 float(config.lag_rate_shrink_sigmas), float(config.lag_rate_noise_tau_s), out)
+    return replace(inputs, rates_rad_s=out)

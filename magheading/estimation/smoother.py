@@ -50,6 +50,7 @@ from .engine import Engine, Mode, Sample
 from .inputs import FilterInputs
 from .layout import FIELD, HEADING, INCLINATION, StateLayout
 from .models import measurement_model, predict_state
+from .rates import shrunk_inputs
 from .start import initial_state
 from .stepper import CTR_GATED_RUN
 
@@ -503,6 +504,10 @@ def smooth(
         noise = float(np.sqrt(np.mean(filtered.final_state.mag_noise_nT ** 2)))
         config = replace(config, adaptive_noise=False, mag_noise_nT=noise)
         notes.append(f"magnetometer noise held at {noise:.3g} nT (estimated by the filter)")
+    # the lag term's rates shrunk once over the whole log (causal: what the forward filter
+    # does sample by sample); the passes and their checkpointed re-runs then take them as given
+    inputs = shrunk_inputs(inputs, config)
+    config = replace(config, lag_rate_shrink_sigmas=0.0)
     if opt.linearization is Linearization.FIXED:
         lin = prior_path(inputs, x0, config.layout.bias_index)
         res = _one_pass(inputs, config, x0, P0, lin, *args, opt.keep_covariance, work)
