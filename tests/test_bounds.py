@@ -194,8 +194,13 @@ def _pooled(scenario: str, seeds, minutes: float, kinds) -> dict[str, float]:
 
 @pytest.mark.parametrize("scenario", ["textbook", "seed-paper"])
 def test_no_estimator_beats_the_pooled_bound_short(scenario):
-    """Pooled over seeds, RMSE ≥ 0.85 × PCRB (the bound and the simulator agree)."""
-    ratios = _pooled(scenario, (1, 2, 3), 7.0, ("anchored", "ekf"))
+    """Pooled over seeds, RMSE ≥ 0.85 × PCRB (the bound and the simulator agree).
+
+    Twelve flights: a flight's heading error between 5 and 7 min is one slowly varying draw,
+    so three flights say little (the anchored filter pooled 0.70 × PCRB over seeds 1–3 of
+    seed-paper, 1.33 over seeds 1–12 and 1.60 over 20 full 30-min flights).
+    """
+    ratios = _pooled(scenario, range(1, 13), 7.0, ("anchored", "ekf"))
     assert all(r >= B.PCRB_WARNING_RATIO for r in ratios.values()), ratios
 
 

@@ -58,7 +58,7 @@ class FilterConfig:
     10–40 ppm/K and the bias by about 1 nT/K.  With the earlier 10⁻⁶/√s and 0.05 nT/√s the
     coefficients froze after the manoeuvres and the cruise σ did not grow: on seed-paper the
     heading was inside its 2σ 28–65 % of the time with an RMSE at the bound; with 10⁻⁵ and
-    0.5 nT/√s 64–98 %, the RMSE unchanged (measured on seeds 0–5).
+    0.5 nT/√s 61–98 %, the RMSE unchanged (measured on seeds 0–5).
 
     Lag/delay state (``lag``; None: on for the anchored filter, off for the paper's EKF): a
     magnetometer sample that lags the attitude by a delay ``d`` and a sensor with first-order
