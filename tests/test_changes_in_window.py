@@ -112,3 +112,65 @@ def test_config_validation():
     with pytest.raises(ValueError, match="declare_nis_ratio"):
         SwitchingConfig(declare_nis_ratio=0.0)
     assert math.isfinite(SwitchingConfig().declare_nis_ratio)
+
+
+def test_fit_window_fails_needs_band_and_ratio():
+    w = _FitWindow(2.0, 30.0, 1e-3, 0.2, baseline_s=20.0)
+    assert w.fails(4.0)  # no samples: not shown to fit
+    for k in range(500):  # usual NIS 3 (a fitting model)
+        w.add(0.1 * k, 3.0, False, baseline=True)
+    assert not w.fails(4.0)
+    for k in range(500, 520):  # twice the usual NIS: above the χ² band (≈ 5.0 for 20
+        w.add(0.1 * k, 6.0, False)  # updates), below 4× the usual
+    assert not w.fits() and not w.fails(4.0)
+    assert w.fails(1.5)
+    for k in range(520, 540):  # ten times the usual: fails
+        w.add(0.1 * k, 30.0, False)
+    assert w.fails(4.0)
+    g = _FitWindow(2.0, 30.0, 1e-3, 0.2, baseline_s=20.0)
+    for k in range(20):
+        g.add(0.1 * k, 1.0, k % 3 == 0)  # a third of the updates gated
+    assert g.fails(4.0)
+    assert not _FitWindow(2.0, 30.0, 0.0, 0.2).fails(4.0)  # alpha 0: the test is off
+
+
+def test_white_nis_takes_the_inflation_out_of_S():
+    from magheading.estimation.changes import white_nis
+    from magheading.estimation.engine import UpdateInfo
+
+    HPHt = np.diag([4.0e4, 1.0e4, 9.0e4])  # nT²
+    r = np.array([1.0e4, 2.5e4, 4.0e4])  # white-noise variances, nT²
+    c = np.array([100.0, 1.0, 30.0])  # correlation inflation
+    S = HPHt + np.diag(r * c)
+    nu = np.array([300.0, -200.0, 500.0])
+    info = UpdateInfo(True, False, float(nu @ np.linalg.solve(S, nu)), 0.0, np.zeros(5),
+                      np.zeros(3), np.zeros(3), innovation_nT=nu, S=S)
+    expect = float(nu @ np.linalg.solve(HPHt + np.diag(r), nu))
+    assert white_nis(info, r * (c - 1.0)) == pytest.approx(expect)
+    assert white_nis(info, np.zeros(3)) == pytest.approx(info.nis)
+    assert white_nis(info, r * (c - 1.0)) > 3 * info.nis  # the inflation hid the misfit
+    missing = UpdateInfo(False, False, math.nan, math.nan, np.zeros(5), np.zeros(3),
+                         np.zeros(3))
+    assert math.isnan(white_nis(missing, np.zeros(3)))
+
+
+def test_turned_since_integrates_the_body_rate():
+    from magheading.estimation.switching import _turned_since
+
+    inp = _inputs(24, ())
+    turned = _turned_since(inp, 2.0)
+    assert turned.shape == (len(inp),)
+    assert np.all(turned >= 0)
+    whole = _turned_since(inp, 1e9)
+    assert whole[-1] >= turned.max() - 1e-12
+    assert np.all(np.diff(whole) >= -1e-12)  # the integral since the start never decreases
+
+
+def test_config_new_fields_validated():
+    from magheading.estimation.changes import MisfitNis
+
+    assert SwitchingConfig(misfit_nis="inflated").misfit_nis is MisfitNis.INFLATED
+    assert SwitchingConfig().misfit_nis is MisfitNis.WHITE
+    for name in ("declare_still_deg", "declare_still_s", "declare_verified_deg"):
+        with pytest.raises(ValueError, match=name):
+            SwitchingConfig(**{name: -1.0})

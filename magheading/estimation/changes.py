@@ -26,6 +26,8 @@ from .stepper import CTR_GATED_RUN
 
 __all__ = [
     "ChangeMethod",
+    "MisfitNis",
+    "NisRule",
     "SwitchingConfig",
     "ChangeEvent",
     "ChangeRun",
@@ -36,6 +38,7 @@ __all__ = [
     "begin_change_run",
     "start_filter",
     "drop_window",
+    "white_nis",
     "jump_covariance",
     "body_rate",
     "motion_noise_var",
@@ -57,6 +60,20 @@ class ChangeMethod(str, enum.Enum):
     GLR = "glr"  # windowed Willsky–Jones GLR with state correction
     KNOWN_TIME = "known-time"  # covariance restoration at given event times (oracle)
     NONE = "none"  # the plain filter, no change handling
+
+
+class MisfitNis(str, enum.Enum):
+    """Which NIS of the nominal channel judges whether its model fits (arming, declaration)."""
+
+    INFLATED = "inflated"  # the filter's own NIS (S with the correlated-noise inflation)
+    WHITE = "white"  # S with the white-noise variances only (:func:`white_nis`)
+
+
+class NisRule(str, enum.Enum):
+    """How the declaration test combines the χ² band and the ratio to the usual NIS."""
+
+    EITHER = "either"  # the model fails above the band or above ratio × the usual NIS
+    BOTH = "both"  # the model fails only above both
 
 
 @dataclass(frozen=True)
@@ -146,18 +163,48 @@ class SwitchingConfig:
         Largest share of gated updates in the arming window (see ``rearm_nis_alpha``).
     declare_nis_window_s : float
         Model-failure condition of a declaration, s: a change is declared only when the
-        nominal channel's innovations over this trailing window fail the same test (mean
-        clipped NIS above its χ² band or more than ``rearm_gated_share`` gated) — a change of
-        the own field makes the old model fail; a slow misfit that the jump covariance merely
-        explains a little better (field gradients, timing) does not.  The window also fails
-        when its mean NIS exceeds ``declare_nis_ratio`` times the nominal channel's usual NIS
-        (an exponential average over ``declare_baseline_s``): with adaptive noise inflated for
-        time-correlated errors the NIS sits well below its χ² band, and the jump is then seen
-        relative to it.  0: no such condition (and none when ``rearm_nis_alpha`` is 0).
+        nominal channel's innovations over this trailing window fail (more than
+        ``rearm_gated_share`` gated, or a mean clipped NIS above its χ² band and/or above
+        ``declare_nis_ratio`` times the nominal channel's usual NIS, an exponential average
+        over ``declare_baseline_s``; see ``declare_nis_rule``) — a change of the own field
+        makes the old model fail; a slow misfit that the jump covariance merely explains a
+        little better (field gradients, timing) does not.  0: no such condition (and none
+        when ``rearm_nis_alpha`` is 0).
     declare_nis_ratio : float
         See ``declare_nis_window_s``.
     declare_baseline_s : float
         Time constant of the usual-NIS average, s (see ``declare_nis_window_s``).
+    declare_nis_rule : NisRule
+        ``BOTH`` (default): the declaration window fails only when its mean NIS exceeds both
+        the χ² band and ``declare_nis_ratio`` times the usual NIS (the un-inflated NIS of a
+        MEMS magnetometer in motion sits above its band much of the time); ``EITHER``: when it
+        exceeds either (with the inflated NIS far below its band).  More than
+        ``rearm_gated_share`` gated updates, or none taken, fail in both.
+    misfit_nis : MisfitNis
+        The NIS of the arming and declaration tests above.  ``WHITE`` (default): without the
+        inflation for correlated innovations (:func:`white_nis`), which after a change grows
+        until the misfit no longer shows in the filter's own NIS; ``INFLATED``: the filter's.
+    declare_verified_deg : float
+        Identification condition of a declaration while the carrier turns: a change is then
+        declared only once the nominal model has passed the arming test (see
+        ``rearm_nis_alpha``) over a window of ``rearm_s`` that starts after the carrier has
+        turned by this angle (the body rate, as mean rates over 0.5 s, integrated) since the
+        start (or, with ``declare_verify_after_change``, the last declaration).  A model fitted while still leaves the coefficients unidentified,
+        and the first rotations make it fail without any change of the own field (its
+        covariance shrinks at once with the first excitation, so σ cannot tell).  While the
+        carrier is still (``declare_still_deg``) no such condition applies.  0: none.
+    declare_verify_after_change : bool
+        Ask for the ``declare_verified_deg`` condition again after every declaration (not
+        only from the start).  Off by default: after a change the coefficients are uncertain by
+        about the jump covariance, not by the wide start prior, and on an S-turn flight (never
+        still) a false declaration would otherwise hide a real change that follows it.
+    declare_still_deg : float
+        A carrier that turned by less than this over the last ``declare_still_s`` (the
+        integrated body rate, as for ``declare_verified_deg``) is still: no coefficient error changes the
+        measurement then, so a jump of the measured field is a change even with the model
+        unidentified.
+    declare_still_s : float
+        Window of the stillness test, s.
     """
 
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -187,6 +234,12 @@ class SwitchingConfig:
     declare_nis_window_s: float = 2.0
     declare_nis_ratio: float = 4.0
     declare_baseline_s: float = 20.0
+    declare_nis_rule: NisRule = NisRule.BOTH
+    misfit_nis: MisfitNis = MisfitNis.WHITE
+    declare_verified_deg: float = 90.0
+    declare_verify_after_change: bool = False
+    declare_still_deg: float = 5.0
+    declare_still_s: float = 2.0
 
     def __post_init__(self) -> None:
         if not self.hazard_per_s > 0:
@@ -199,7 +252,10 @@ class SwitchingConfig:
                 raise ValueError(f"SwitchingConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.settle_s < 0 or self.rearm_s < 0:
             raise ValueError("SwitchingConfig.settle_s and rearm_s must be >= 0")
-        for name in ("rate_noise_s", "confirm_s", "confirm_rotation_deg", "declare_nis_window_s"):
+        object.__setattr__(self, "misfit_nis", MisfitNis(self.misfit_nis))
+        object.__setattr__(self, "declare_nis_rule", NisRule(self.declare_nis_rule))
+        for name in ("rate_noise_s", "confirm_s", "confirm_rotation_deg", "declare_nis_window_s",
+                     "declare_still_deg", "declare_still_s", "declare_verified_deg"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"SwitchingConfig.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("body_spread_max", "body_drift_max", "body_nav_ratio",
@@ -348,6 +404,7 @@ class Channel:
         self.engine = engine
         self.state = state
         self.info: UpdateInfo | None = None
+        self.nis_white = math.nan
 
     @property
     def x(self) -> np.ndarray:
@@ -368,6 +425,7 @@ class Channel:
     def copy(self) -> Channel:
         c = Channel(self.engine, self.state.copy())
         c.info = self.info
+        c.nis_white = self.nis_white
         return c
 
     def assign(self, other: Channel, window: bool = True) -> None:
@@ -413,10 +471,15 @@ class Channel:
         """Advance over sample ``k``; returns ``(nis, gated, loglik)``.
 
         ``extra_var`` (nT²) is added to every axis of the measurement noise of this sample.
+        The NIS without the inflation for correlated innovations is kept in
+        :attr:`nis_white` (see :func:`white_nis`).
         """
+        nab = self.state.noise_ab
+        white_var = nab[1] / nab[0] * (nab[4] - 1.0)  # the inflation's share of R, nT²
         info = self.engine.advance(self.state, Sample.from_inputs(inputs, k, extra_var,
                                                                   skip_update))
         self.info = info
+        self.nis_white = white_nis(info, white_var)
         return info.nis, info.gated, info.loglik
 
     @property
@@ -438,6 +501,39 @@ class Channel:
     def PHt(self) -> np.ndarray:
         assert self.info is not None and self.info.PHt is not None
         return self.info.PHt
+
+
+def white_nis(info: UpdateInfo, inflation_var_nT2: np.ndarray) -> float:
+    """NIS of an update with the inflation for correlated innovations taken out of S.
+
+    The adaptive noise multiplies each axis's white-noise variance ``β/α`` by an inflation
+    factor ``c ≥ 1`` when the innovations are time-correlated
+    (:func:`~.stepper.correlation_inflation`); after a change of the carrier field the
+    persistent misfit drives ``c`` up to hundreds and the NIS with the inflated S stays far
+    below its χ² band.  Here ``S⁰ = S − diag(β/α (c − 1))`` is the innovation covariance with
+    the white-noise variances only (as the update saw them), and the NIS is ``νᵀ S⁰⁻¹ ν``.
+
+    Parameters
+    ----------
+    info : UpdateInfo
+        The update record (NaN when no measurement was used).
+    inflation_var_nT2 : ndarray (3,)
+        ``β/α (c − 1)`` per axis before the update, nT² (zeros without inflation).
+
+    Returns
+    -------
+    float
+        The un-inflated NIS (NaN without a measurement, or if ``S⁰`` is not positive).
+    """
+    if not info.used or info.S is None or info.innovation_nT is None:
+        return math.nan
+    S0 = info.S - np.diag(inflation_var_nT2)
+    try:
+        L = np.linalg.cholesky(S0)
+    except np.linalg.LinAlgError:
+        return math.nan
+    y = np.linalg.solve(L, info.innovation_nT)
+    return float(y @ y)
 
 
 def drop_window(state: FilterState) -> None:

@@ -31,6 +31,17 @@ Arming: the filter is armed — at the start and again after every declaration �
 nominal channel fits its data (the NIS band and gated share of the ``health`` column over the
 last ``rearm_s``); a model that still fails after a declaration is left to ``health`` instead of
 being declared again every ``rearm_s``.
+
+Misfit: the arming and declaration tests judge the nominal channel's NIS without the
+engine's inflation for correlated innovations (``SwitchingConfig.misfit_nis``; the inflation
+grows after a change until the misfit no longer shows), and a declaration needs the window's
+mean NIS above both its χ² band and ``declare_nis_ratio`` times its usual level
+(``declare_nis_rule``).
+Identification: while the carrier turns, a change is declared only once the nominal model has
+fitted its data after the carrier had turned ``declare_verified_deg`` (a still start leaves the
+coefficients unidentified, and the first rotations make such a model fail without any change);
+while it is still, a jump of the measured field cannot come from coefficient errors and is
+declared as before.
 """
 
 from __future__ import annotations
@@ -50,6 +61,8 @@ from .changes import (
     ChangeMethod,
     ChangeRun,
     Channel,
+    MisfitNis,
+    NisRule,
     StartedFilter,
     SwitchingConfig,
     begin_change_run,
@@ -159,6 +172,13 @@ def run_switching(
     failing = (_FitWindow(cfg.declare_nis_window_s, cfg.filter.gate, cfg.rearm_nis_alpha,
                           cfg.rearm_gated_share, cfg.declare_baseline_s)
                if cfg.declare_nis_window_s > 0 else None)
+    white = cfg.misfit_nis is MisfitNis.WHITE
+    turned = _turned_since(inputs, cfg.declare_still_s)
+    rotation = _rotation_integral(inputs)
+    verify_rad = math.radians(cfg.declare_verified_deg)
+    verified = cfg.declare_verified_deg <= 0  # the model fitted after the carrier turned
+    rot_ref = rotation[sf.start]  # rotation at the start / the last declaration
+    t_turned = np.inf  # when the carrier had turned verify_rad since then
     for k in range(sf.start, N):
         if k in known:
             ch0.restore(Qj)
@@ -175,8 +195,16 @@ def run_switching(
             if not converged:
                 ch1.assign(ch0, window=False)
                 log_mu0, log_mu1 = 0.0, -np.inf
-        if not latched and t[k] - last_det >= cfg.rearm_s and fit.fits():
-            latched = True
+        fits_now = None
+        if not latched and t[k] - last_det >= cfg.rearm_s:
+            fits_now = fit.fits()
+            latched = fits_now
+        if not verified:
+            if not np.isfinite(t_turned) and rotation[k] - rot_ref >= verify_rad:
+                t_turned = t[k]
+            if t[k] - t_turned >= cfg.rearm_s and t[k] - last_det >= cfg.rearm_s:
+                # the whole arming window lies after the turn: the fit tests the coefficients
+                verified = fit.fits() if fits_now is None else fits_now
         if not latched and pending is None and np.isfinite(log_mu1):
             # not armed yet: no change probability accumulates
             ch1.assign(ch0, window=False)
@@ -223,9 +251,10 @@ def run_switching(
             log_mu0, log_mu1 = 0.0, -np.inf
         else:
             _, _, l1 = ch1.step(inputs, k, skip, extra_var=xvar[k])
-        fit.add(t[k], nis0, g0)
+        nis_fit = (probe.nis_white if pending is not None else ch0.nis_white) if white else nis0
+        fit.add(t[k], nis_fit, g0)
         if failing is not None:
-            failing.add(t[k], nis0, g0, baseline=pending is None and mu1_prev < 0.5)
+            failing.add(t[k], nis_fit, g0, baseline=pending is None and mu1_prev < 0.5)
         out.nis[k] = nis0
         out.gated[k] = g0
         out.disturbed[k] = skip
@@ -240,9 +269,13 @@ def run_switching(
         mu1 = math.exp(log_mu1)
         out.prob[k] = mu1
         declare = False
-        if (mu1 > cfg.threshold and pending is None and armed and failing is not None
-                and failing.fits(min_samples=1, ratio=cfg.declare_nis_ratio)):
-            # the nominal model still fits its data: no change of the own field
+        if (mu1 > cfg.threshold and pending is None and armed
+                and ((failing is not None
+                      and not failing.fails(cfg.declare_nis_ratio,
+                                            both=cfg.declare_nis_rule is NisRule.BOTH))
+                     or not (verified or turned[k] < math.radians(cfg.declare_still_deg)))):
+            # the nominal model still fits its data, or it was never identified and the
+            # carrier turns (its misfit is no news): no change of the own field
             ch1.assign(ch0, window=False)
             log_mu0, log_mu1 = 0.0, -np.inf
             mu1 = 0.0
@@ -288,6 +321,9 @@ def run_switching(
             ch1.assign(ch0, window=False)
             log_mu0, log_mu1 = 0.0, -np.inf
             latched = False
+            if cfg.declare_verify_after_change:
+                verified = cfg.declare_verified_deg <= 0
+                rot_ref, t_turned = rotation[k], np.inf
             fit.clear()
             converged = not math.isfinite(cfg.rearm_sigma_fraction)
             if monitor is not None:
@@ -373,6 +409,69 @@ class _FitWindow:
         if math.isfinite(ratio) and math.isfinite(self.baseline) and mean > ratio * self.baseline:
             return False
         return mean <= float(chi2.ppf(1.0 - self.alpha, 3 * n)) / n
+
+
+    def fails(self, ratio: float, both: bool = True) -> bool:
+        """Whether the window's innovations show a failing model: more than the largest
+        gated share, or a mean clipped NIS above both its χ² band and ``ratio`` times the
+        usual NIS (the band alone when the usual NIS is not known yet; ``both=False``: above
+        either, i.e. ``not fits(1, ratio)``).  With ``alpha`` 0 the
+        model never fails; without samples (every update skipped) it is not shown to fit, and
+        counts as failing (the earlier rule of the declaration test)."""
+        if self.alpha <= 0:
+            return False
+        n = self.n_taken
+        if n + self.n_gated == 0:
+            return True
+        if self.n_gated > self.max_share * (n + self.n_gated):
+            return True
+        if not both:
+            return not self.fits(min_samples=1, ratio=ratio)
+        mean = self.sum_nis / n
+        limit = float(chi2.ppf(1.0 - self.alpha, 3 * n)) / n
+        if math.isfinite(self.baseline):
+            limit = max(limit, ratio * self.baseline)
+        return mean > limit
+
+
+#: Interval of the attitude differences of the rotation integral, s.
+_TURN_STEP_S = 0.5
+
+
+def _rotation_integral(inputs: FilterInputs, step_s: float = _TURN_STEP_S) -> np.ndarray:
+    """Integral of the body rate up to each sample, rad (N,).
+
+    The rate at sample ``k`` is the rotation angle between the attitude at ``k`` and the one
+    ``step_s`` earlier, divided by the time between them (the mean rate over ``step_s``, a
+    lower bound of it).  Per-sample differences (:func:`~.changes.body_rate`) would integrate
+    the attitude noise: at 285 Hz, 0.05° of noise per sample reads as ~20°/s.
+    """
+    from scipy.spatial.transform import Rotation
+
+    t = inputs.time_s
+    dt = np.where(inputs.dt_s > 0, inputs.dt_s, 0.0)
+    inc = np.where(np.isfinite(inputs.rates_rad_s[:, 0]), inputs.rates_rad_s[:, 0], 0.0)
+    psi = np.cumsum(inc * dt)
+    ang = np.column_stack([psi, inputs.pitch_rad, inputs.roll_rad])
+    ok = np.all(np.isfinite(ang), axis=1)
+    rate = np.zeros(len(t))
+    if ok.sum() >= 2:
+        rot = Rotation.from_euler("ZYX", np.where(ok[:, None], ang, 0.0))
+        j = np.searchsorted(t, t - step_s, side="left")
+        span = t - t[j]
+        valid = ok & ok[j] & (span > 0)
+        angle = (rot * rot[j].inv()).magnitude()
+        rate[valid] = angle[valid] / span[valid]
+    return np.cumsum(rate * dt)
+
+
+def _turned_since(inputs: FilterInputs, window_s: float) -> np.ndarray:
+    """Angle the carrier turned over the trailing ``window_s`` at each sample, rad (N,): the
+    integral of the body rate over the window (:func:`_rotation_integral`)."""
+    c = np.concatenate([[0.0], _rotation_integral(inputs)])
+    t = inputs.time_s
+    j = np.searchsorted(t, t - window_s, side="left")
+    return c[1:] - c[j]
 
 
 def _coefficients_converged(P: np.ndarray, qj_diag: np.ndarray, fraction: float) -> bool:

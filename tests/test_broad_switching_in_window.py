@@ -1,0 +1,76 @@
+"""Issue 11 item 6 on real data: the switching filter with the change test inside the start
+window (``SwitchingConfig.detect_in_window``) on the BROAD trials, as ``magheading estimate
+--filter switching`` runs it (robust pipeline, gyro heading input, default tuning), averaged to
+28.6 Hz.
+
+Measured 2026-12-20 (28.6 Hz, in-window test on; declarations in trial time, s):
+
+* before the un-inflated NIS / identification rules: 01 → 34.9, 70.4, 156.7; 03 → 50.0;
+  05 → 37.2; 07 → 28.8, 48.2; 10 → 38.1, 51.0; 15 → 42.5; 30 → 32.6; 36 → 37.0;
+* after: nothing on 01, 03, 05, 07, 10, 15 and 30 (room magnet); 36 → 37.0 (attach at ~36.6 s),
+  the detach (~98.3 s) is not declared.
+
+The detach is missed because after the attach the nominal model is identified only loosely (the
+adaptive noise of the x axis grows to 1.7–2.7 µT with a correlation inflation of 100–300), so the
+detach raises the un-inflated NIS to only ~2.5 times its usual level and the likelihood ratio
+barely moves; that acceptance stays an expected failure (non-strict: it depends on the
+post-attach identification, which the engine's noise adaptation drives).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from magheading.analysis.broad_changes import BROAD_SITE
+from magheading.estimation.api import EstimateOptions, Method
+from magheading.estimation.changes import SwitchingConfig
+from magheading.io import read_log
+from magheading.pipeline import estimate_robust
+
+pytestmark = pytest.mark.shared_data
+
+RATE_HZ = 28.6
+T_ATTACH_S = 36.6
+T_DETACH_S = 98.3
+TOLERANCE_S = 3.0
+NO_OWN_FIELD_CHANGE = ("01", "03", "05", "07", "10", "15", "30")  # 30: magnet in the room
+
+
+@lru_cache(maxsize=4)
+def _declared(data: Path, trial: str) -> tuple[float, ...]:
+    hits = sorted(p for p in (data / "broad").glob(f"{trial}_*")
+                  if p.suffix in (".mat", ".hdf5"))
+    if not hits:
+        pytest.skip(f"BROAD trial {trial} not in ../shared/data")
+    rec = read_log(hits[0], downsample_hz=RATE_HZ)
+    opts = EstimateOptions(kind=Method.SWITCHING, site=BROAD_SITE,
+                           switching=SwitchingConfig(detect_in_window=True))
+    res = estimate_robust(rec, opts)
+    return tuple(float(e.time_s) for e in res.events)
+
+
+@pytest.mark.parametrize("trial", NO_OWN_FIELD_CHANGE)
+def test_no_declaration_without_an_own_field_change(shared_data, trial):
+    """Undisturbed trials and the room magnet (an external field): nothing declared, also
+    inside the start window (each took 35–70 s of false declarations before)."""
+    assert _declared(shared_data, trial) == ()
+
+
+def test_attached_magnet_declared_within_3_s_and_nothing_else(shared_data):
+    times = np.array(_declared(shared_data, "36"))
+    assert np.any(np.abs(times - T_ATTACH_S) <= TOLERANCE_S), times
+    near = ((np.abs(times - T_ATTACH_S) <= TOLERANCE_S)
+            | (np.abs(times - T_DETACH_S) <= TOLERANCE_S))
+    assert near.all(), times  # no declaration away from the attach and the detach
+
+
+@pytest.mark.xfail(reason="issue 11 acceptance not met: the detach of trial 36 is not "
+                   "declared (the model after the attach is identified only loosely; see the "
+                   "module docstring)", strict=False)
+def test_attached_magnet_detach_declared_within_3_s(shared_data):
+    times = np.array(_declared(shared_data, "36"))
+    assert np.any(np.abs(times - T_DETACH_S) <= TOLERANCE_S), times
