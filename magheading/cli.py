@@ -5,6 +5,7 @@ Each command parses options, calls one library function and prints or writes its
 
 from __future__ import annotations
 
+import math
 from typing import Any, NoReturn
 
 import typer
@@ -422,6 +423,7 @@ def estimate_command(
     lag: bool = typer.Option(None, "--lag/--no-lag", help="Lag/delay state (magnetometer delay plus sensor lag to first order; reported as delay_s): default on for the anchored filter, off for ekf; filters only."),
     mag_noise_nT: float = typer.Option(10.0, "--mag-noise-nT", help="Magnetometer noise, nT: the prior of its online estimate (anchored) or the fixed value (ekf)."),
     delay_s: float = typer.Option(None, "--delay-s", help="Magnetometer delay behind the attitude, s (applied to every row; default none)."),
+    max_update_rate_hz: float = typer.Option(30.0, "--max-update-rate-hz", help="A faster log runs its updates on causal block means at most this often, every row still estimated (0 = every sample)."),
     calibration: str = typer.Option(None, "--calibration", help="Start from a saved calibration (calibrate --export json): its coefficients and covariance are the prior."),
     fixed_calibration: bool = typer.Option(False, "--fixed-calibration", help="With --calibration: hold the saved coefficients instead of refining them."),
     attitude_noise_deg: float = typer.Option(0.05, "--attitude-noise-deg", help="Attitude reference noise, deg."),
@@ -439,7 +441,8 @@ def estimate_command(
                   field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                   delay_s=delay_s, calibration=calibration,
-                  fixed_calibration=fixed_calibration, ctx=ctx, plot=plot, quiet=quiet)
+                  fixed_calibration=fixed_calibration, ctx=ctx, plot=plot, quiet=quiet,
+                  max_update_rate_hz=max_update_rate_hz)
 
 
 def _estimate_interrupted(ctx: Any, output: str, checkpoint: str | None, resumable: bool) -> str:
@@ -462,7 +465,7 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
                   field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                   delay_s=None, calibration=None, fixed_calibration=False, ctx=None,
-                  plot=None, quiet=False) -> None:
+                  plot=None, quiet=False, max_update_rate_hz=30.0) -> None:
     """The body of ``estimate`` (and of its alias ``estimate-switching``)."""
     bar = progress_line(ctx, "estimate", quiet, unit="rows")
     with interruptible(bar, lambda: _estimate_interrupted(
@@ -472,13 +475,14 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
                        field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                        yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                        delay_s, calibration, fixed_calibration, bar, plot,
-                       is_quiet(ctx, quiet))
+                       is_quiet(ctx, quiet), max_update_rate_hz)
 
 
 def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  # type: ignore[no-untyped-def]
                    field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                    yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
-                   delay_s, calibration, fixed_calibration, bar, plot, quiet) -> None:
+                   delay_s, calibration, fixed_calibration, bar, plot, quiet,
+                   max_update_rate_hz=30.0) -> None:
     import json
     from dataclasses import replace
     from pathlib import Path
@@ -518,7 +522,8 @@ def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  
             anomaly = read_grid(anomaly_map)
         cfg = replace(FilterConfig(), fix_field=fix_field, fix_inclination=fix_inclination,
                       yaw_rate_bias=yaw_rate_bias, lag=lag, mag_noise_nT=mag_noise_nT,
-                      attitude_noise_deg=attitude_noise_deg, mag_delay_s=delay_s)
+                      attitude_noise_deg=attitude_noise_deg, mag_delay_s=delay_s,
+                      max_update_rate_hz=_update_rate_limit(max_update_rate_hz))
         if fixed_calibration and not calibration:
             _fail("--fixed-calibration needs --calibration CAL.json")
         if calibration:
@@ -587,6 +592,13 @@ def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  
                    f"{counts.get('ok', 0)}/{counts.get('degraded', 0)}/{counts.get('lost', 0)}; "
                    f"see the health column); exit code {EXIT_UNRELIABLE}", err=True)
         raise typer.Exit(EXIT_UNRELIABLE)
+
+
+def _update_rate_limit(hz: float) -> float | None:
+    """``--max-update-rate-hz``: None (off) for 0, else the limit; a clear error otherwise."""
+    if not math.isfinite(hz) or hz < 0:
+        _fail(f"--max-update-rate-hz {hz}: expected a rate in Hz >= 0 (0 = every sample)")
+    return None if hz == 0 else float(hz)
 
 
 def _preflight_errors(record: Any, lat: float | None, lon: float | None, alt: float | None,
