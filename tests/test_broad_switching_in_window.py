@@ -7,8 +7,10 @@ Measured 2026-12-20 (28.6 Hz, in-window test on; declarations in trial time, s):
 
 * before the un-inflated NIS / identification rules: 01 → 34.9, 70.4, 156.7; 03 → 50.0;
   05 → 37.2; 07 → 28.8, 48.2; 10 → 38.1, 51.0; 15 → 42.5; 30 → 32.6; 36 → 37.0;
-* after: nothing on 01, 03, 05, 07, 10, 15 and 30 (room magnet); 36 → 37.0 (attach at ~36.6 s),
-  the detach (~98.3 s) is not declared.
+* after (un-inflated NIS, both the χ² band and 5× the usual NIS, identification after a turn):
+  nothing on 01, 03, 05, 07, 10, 15 and 30 (room magnet); 36 → 37.0 (attach at ~36.6 s), the
+  detach (~98.3 s) is not declared.  With the test off (the default) all eight declare nothing.
+  At the full 285.7 Hz: 07 nothing, 36 nothing (the attach is missed there too).
 
 The detach is missed because after the attach the nominal model is identified only loosely (the
 adaptive noise of the x axis grows to 1.7–2.7 µT with a correlation inflation of 100–300), so the

@@ -69,7 +69,8 @@ def broad_switching_config(kind: FilterKind = FilterKind.EKF) -> SwitchingConfig
     return SwitchingConfig(filter=fc, jump_permanent_sigma_nT=5000.0, rearm_s=3.0,
                            disturbance_config=dist, rate_noise_s=0.004, confirm_s=1.5,
                            body_spread_max=0.6, body_nav_ratio=0.6, confirm_rotation_deg=45.0,
-                           rearm_sigma_fraction=0.1, declare_nis_rule=NisRule.EITHER)
+                           rearm_sigma_fraction=0.1, declare_nis_rule=NisRule.EITHER,
+                           declare_nis_ratio=4.0)
 
 
 def prepare_broad(record: Any) -> Any:

@@ -232,7 +232,7 @@ class SwitchingConfig:
     rearm_nis_alpha: float = 1e-3
     rearm_gated_share: float = 0.2
     declare_nis_window_s: float = 2.0
-    declare_nis_ratio: float = 4.0
+    declare_nis_ratio: float = 5.0
     declare_baseline_s: float = 20.0
     declare_nis_rule: NisRule = NisRule.BOTH
     misfit_nis: MisfitNis = MisfitNis.WHITE
