@@ -72,3 +72,14 @@ def synth_flight(
     truth[:, 3:12] = A.ravel()
     truth[:, 12:15] = p
     return SynthFlight(inputs, truth, t)
+
+
+def delayed_magnetometer(rec, delay_s: float):
+    """The same flight record with the magnetometer ``delay_s`` behind the attitude (s)."""
+    from magheading.record import FlightRecord
+
+    df = rec.data.copy()
+    t = df["time_s"].to_numpy()
+    for c in ("mag_x_nT", "mag_y_nT", "mag_z_nT"):
+        df[c] = np.interp(t - delay_s, t, df[c].to_numpy())
+    return FlightRecord(df, dict(rec.meta))

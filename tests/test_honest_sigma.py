@@ -11,6 +11,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from synth import delayed_magnetometer
 
 from magheading.estimation.api import EstimateOptions, estimate
 from magheading.estimation.config import FilterConfig, FilterKind
@@ -19,21 +20,10 @@ from magheading.estimation.inputs import prepare_inputs
 from magheading.record import FlightRecord
 from magheading.scenario import idealized, simulate
 
-MAG = ["mag_x_nT", "mag_y_nT", "mag_z_nT"]
-
 
 def _heading_error_deg(frame, rec) -> np.ndarray:
     d = frame["heading_mag_deg"].to_numpy() - rec.column("true_heading_mag_deg")
     return (d + 180.0) % 360.0 - 180.0
-
-
-def _delayed(rec: FlightRecord, delay_s: float) -> FlightRecord:
-    """The same flight with the magnetometer ``delay_s`` behind the attitude."""
-    df = rec.data.copy()
-    t = df["time_s"].to_numpy()
-    for c in MAG:
-        df[c] = np.interp(t - delay_s, t, df[c].to_numpy())
-    return FlightRecord(df, dict(rec.meta))
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +41,7 @@ def test_lag_state_is_unbiased_on_an_ideal_flight(textbook):
 
 
 def test_without_the_lag_state_a_delay_biases_the_heading(textbook):
-    rec = _delayed(textbook, 0.08)
+    rec = delayed_magnetometer(textbook, 0.08)
     late = estimate(rec).frame["time_s"] > 300
     e_on = _heading_error_deg(estimate(rec).frame, rec)[late]
     e_off = _heading_error_deg(

@@ -8,24 +8,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from synth import delayed_magnetometer
 
 from magheading.estimation.api import EstimateOptions, estimate
 from magheading.estimation.config import FilterConfig
 from magheading.estimation.engine import Engine
 from magheading.estimation.inputs import prepare_inputs
 from magheading.estimation.rates import new_rate_noise_state, shrink_rates
-from magheading.record import FlightRecord
 from magheading.scenario import simulate
-
-MAG = ["mag_x_nT", "mag_y_nT", "mag_z_nT"]
-
-
-def _delayed(rec: FlightRecord, delay_s: float) -> FlightRecord:
-    df = rec.data.copy()
-    t = df["time_s"].to_numpy()
-    for c in MAG:
-        df[c] = np.interp(t - delay_s, t, df[c].to_numpy())
-    return FlightRecord(df, dict(rec.meta))
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +74,7 @@ def test_shrinkage_is_causal_and_the_same_sample_by_sample():
 
 @pytest.mark.parametrize("delay_s", [0.03, 0.08])
 def test_lag_state_recovers_a_delay_on_noisy_attitude(textbook, delay_s):
-    rec = _delayed(textbook, delay_s)
+    rec = delayed_magnetometer(textbook, delay_s)
     f = estimate(rec).frame
     lag, sig = f["lag_s"].iloc[-1], f["lag_s_sigma"].iloc[-1]
     assert abs(lag - delay_s) < max(4.0 * sig, 0.05 * delay_s), (lag, sig)
