@@ -69,7 +69,10 @@ def test_known_time_is_oracle_and_validates(flights):
     run = run_known_time(inp, CFG, (T_CHANGE,), started=sf)
     assert [round(e.time_s, 1) for e in run.events] == [T_CHANGE]
     k = run.events[0].index
-    assert run.sigma[k, 12] > 10 * run.sigma[k - 1, 12]  # covariance restored
+    # covariance restored: the jump's σ is added at the change (the hard iron walks at
+    # 0.5 nT/√s, so its σ before is no longer near zero and a ratio to it says little)
+    assert run.sigma[k, 12] > 0.5 * CFG.jump_permanent_sigma_nT
+    assert run.sigma[k, 12] > 5 * run.sigma[k - 1, 12]
     plain = run_known_time(inp, CFG, (), started=sf)
     assert plain.events == []
     with pytest.raises(ValueError, match="start window"):
