@@ -36,7 +36,7 @@ from .config import FilterConfig, FilterKind
 from .inputs import FilterInputs
 from .kalman import MODE_ANCHORED, MODE_COVARIANCE, MODE_EKF, WS_H_NU, make_workspace
 from .layout import StateLayout
-from .rates import new_rate_noise_state, shrink_rates
+from .rates import new_rate_noise_state, shrink_for
 from .start import fit_start_window, initial_state
 from .stepper import (
     CTR_ATT,
@@ -534,13 +534,7 @@ class Engine:
         m = z.shape[0]
         if att is not None:
             out.att[o0: o0 + m] = att
-        if self.config.lag_on and self.config.lag_rate_shrink_sigmas > 0:
-            shrunk = np.empty((m, 3))
-            shrink_rates(np.ascontiguousarray(rates, dtype=float),
-                         np.ascontiguousarray(dt, dtype=float), st.rate_noise,
-                         float(self.config.lag_rate_shrink_sigmas),
-                         float(self.config.lag_rate_noise_tau_s), shrunk)
-            rates = shrunk
+        rates = shrink_for(self.config, rates, dt, st.rate_noise)  # lag-term rates (.rates)
         k = 0
         while k < m:
             e = m

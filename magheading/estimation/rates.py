@@ -38,7 +38,8 @@ if TYPE_CHECKING:
     from .config import FilterConfig
     from .inputs import FilterInputs
 
-__all__ = ["RATE_NOISE_COLS", "new_rate_noise_state", "shrink_rates", "shrunk_inputs"]
+__all__ = ["RATE_NOISE_COLS", "new_rate_noise_state", "shrink_for", "shrink_rates",
+           "shrunk_inputs"]
 
 #: Columns of the per-axis state: last rate (rad/s), mean |Δr| (rad/s), samples seen.
 RATE_NOISE_COLS = 3
@@ -100,6 +101,22 @@ def shrink_rates(rates: np.ndarray, dt: np.ndarray, state: np.ndarray, n_sigma: 
                 out[k, a + 1] = 0.0
 
 
+def shrink_for(config: FilterConfig, rates: np.ndarray, dt: np.ndarray,
+               state: np.ndarray) -> np.ndarray:
+    """The rates the engine's lag term uses under ``config`` (``state`` updated in place).
+
+    The rates unchanged when the configuration has no lag state or no shrinkage; else a new
+    (N, 3) array from :func:`shrink_rates` with ``config``'s σ count and time constant.
+    """
+    if not (config.lag_on and config.lag_rate_shrink_sigmas > 0):
+        return rates
+    out = np.empty((len(rates), 3))
+    shrink_rates(np.ascontiguousarray(rates, dtype=float), np.ascontiguousarray(dt, dtype=float),
+                 state, float(config.lag_rate_shrink_sigmas),
+                 float(config.lag_rate_noise_tau_s), out)
+    return out
+
+
 def shrunk_inputs(inputs: FilterInputs, config: FilterConfig) -> FilterInputs:
     """``inputs`` with the lag term's rates shrunk over the whole log, as the engine does.
 
@@ -108,10 +125,5 @@ def shrunk_inputs(inputs: FilterInputs, config: FilterConfig) -> FilterInputs:
     another order (the smoother's backward re-runs), which then use the rates as given
     (``lag_rate_shrink_sigmas = 0``).
     """
-    if not (config.lag_on and config.lag_rate_shrink_sigmas > 0):
-        return inputs
-    out = np.empty_like(inputs.rates_rad_s)
-    shrink_rates(np.ascontiguousarray(inputs.rates_rad_s, dtype=float),
-                 np.ascontiguousarray(inputs.dt_s, dtype=float), new_rate_noise_state(),
-                 float(config.lag_rate_shrink_sigmas), float(config.lag_rate_noise_tau_s), out)
-    return replace(inputs, rates_rad_s=out)
+    out = shrink_for(config, inputs.rates_rad_s, inputs.dt_s, new_rate_noise_state())
+    return inputs if out is inputs.rates_rad_s else replace(inputs, rates_rad_s=out)
