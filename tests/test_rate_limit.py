@@ -180,13 +180,18 @@ def _rows(record: FlightRecord) -> list[InputRow]:
             for i in range(len(d))]
 
 
+def _run_live(log: Path, rows: list[InputRow], checkpoint_s: float) -> int | None:
+    """Run every row through a live estimator logging to ``log``; its block size."""
+    with LiveEstimator(log, settings=LoopSettings(checkpoint_s=checkpoint_s)) as le:
+        for r in rows:
+            le.process(r)
+        return None if le.stream is None else le.stream.block_rows
+
+
 def test_live_matches_batch_row_by_row_on_a_high_rate_log(tmp_path):
     rows = _rows(_high_rate_record())
     log = tmp_path / "live.csv"
-    with LiveEstimator(log, settings=LoopSettings(checkpoint_s=7.0)) as le:
-        for r in rows:
-            le.process(r)
-        assert le.stream is not None and le.stream.block_rows == 4
+    assert _run_live(log, rows, 7.0) == 4
     live, _ = read_frame(log)
     out = estimate(read_record(log), EstimateOptions())  # the batch run of the logged inputs
     batch = out.frame
@@ -207,9 +212,7 @@ def test_live_matches_batch_row_by_row_on_a_high_rate_log(tmp_path):
 def test_live_resume_inside_a_block_is_exact(tmp_path):
     rows = _rows(_high_rate_record())
     straight = tmp_path / "straight.csv"
-    with LiveEstimator(straight, settings=LoopSettings(checkpoint_s=7.3)) as le:
-        for r in rows:
-            le.process(r)
+    _run_live(straight, rows, 7.3)
     log = tmp_path / "crash.csv"
     le = LiveEstimator(log, settings=LoopSettings(checkpoint_s=7.3))
     stop = 4 * 1600 + 3  # the crash falls inside a block
