@@ -39,6 +39,7 @@ __all__ = [
     "start_filter",
     "drop_window",
     "white_nis",
+    "white_fit",
     "jump_covariance",
     "body_rate",
     "motion_noise_var",
@@ -205,6 +206,19 @@ class SwitchingConfig:
         unidentified.
     declare_still_s : float
         Window of the stillness test, s.
+    revert : bool
+        Return to a known model (switching filter).  The model in force before a declaration
+        (its 12 coefficients with their covariance and its magnetometer noise level, as they
+        were before the change was suspected) is kept; after the declaration every sample is
+        also predicted with it (heading, inclination, field and the other states from the
+        current model).  A second, absorbing structure "back to the kept model" with the prior
+        rate ``hazard_per_s`` accumulates the likelihood ratio of the two (un-inflated with
+        ``misfit_nis`` ``WHITE``, each NIS clipped at the gate); when its probability exceeds
+        ``threshold`` and the kept model does not fail over ``declare_nis_window_s`` (the
+        declaration test, against its own usual NIS) a return is declared: the filter takes
+        the kept model and keeps the one it leaves (a payload attached and released, or
+        released and attached again).  Causal like the rest; the first declaration has no
+        kept model, so this adds no declaration to a record without one.
     """
 
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -240,6 +254,7 @@ class SwitchingConfig:
     declare_verify_after_change: bool = False
     declare_still_deg: float = 5.0
     declare_still_s: float = 2.0
+    revert: bool = True
 
     def __post_init__(self) -> None:
         if not self.hazard_per_s > 0:
@@ -405,6 +420,7 @@ class Channel:
         self.state = state
         self.info: UpdateInfo | None = None
         self.nis_white = math.nan
+        self.logdet_white = math.nan
 
     @property
     def x(self) -> np.ndarray:
@@ -426,6 +442,7 @@ class Channel:
         c = Channel(self.engine, self.state.copy())
         c.info = self.info
         c.nis_white = self.nis_white
+        c.logdet_white = self.logdet_white
         return c
 
     def assign(self, other: Channel, window: bool = True) -> None:
@@ -472,14 +489,15 @@ class Channel:
 
         ``extra_var`` (nT²) is added to every axis of the measurement noise of this sample.
         The NIS without the inflation for correlated innovations is kept in
-        :attr:`nis_white` (see :func:`white_nis`).
+        :attr:`nis_white` and the log-determinant of that innovation covariance (nT², natural
+        log) in :attr:`logdet_white` (see :func:`white_fit`).
         """
         nab = self.state.noise_ab
         white_var = nab[1] / nab[0] * (nab[4] - 1.0)  # the inflation's share of R, nT²
         info = self.engine.advance(self.state, Sample.from_inputs(inputs, k, extra_var,
                                                                   skip_update))
         self.info = info
-        self.nis_white = white_nis(info, white_var)
+        self.nis_white, self.logdet_white = white_fit(info, white_var)
         return info.nis, info.gated, info.loglik
 
     @property
@@ -525,15 +543,25 @@ def white_nis(info: UpdateInfo, inflation_var_nT2: np.ndarray) -> float:
     float
         The un-inflated NIS (NaN without a measurement, or if ``S⁰`` is not positive).
     """
+    return white_fit(info, inflation_var_nT2)[0]
+
+
+def white_fit(info: UpdateInfo, inflation_var_nT2: np.ndarray) -> tuple[float, float]:
+    """The un-inflated NIS of :func:`white_nis` and ``log det S⁰`` (S⁰ in nT², natural log).
+
+    Together they give the update's log-likelihood without the correlated-noise inflation,
+    ``−½(NIS + log det S⁰ + 3 log 2π)`` (the reversion test of the switching filter compares
+    two models with it).  Both are NaN without a measurement or when ``S⁰`` is not positive.
+    """
     if not info.used or info.S is None or info.innovation_nT is None:
-        return math.nan
+        return math.nan, math.nan
     S0 = info.S - np.diag(inflation_var_nT2)
     try:
         L = np.linalg.cholesky(S0)
     except np.linalg.LinAlgError:
-        return math.nan
+        return math.nan, math.nan
     y = np.linalg.solve(L, info.innovation_nT)
-    return float(y @ y)
+    return float(y @ y), float(2.0 * np.sum(np.log(np.diag(L))))
 
 
 def drop_window(state: FilterState) -> None:

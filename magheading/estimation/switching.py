@@ -42,6 +42,11 @@ fitted its data after the carrier had turned ``declare_verified_deg`` (a still s
 coefficients unidentified, and the first rotations make such a model fail without any change);
 while it is still, a jump of the measured field cannot come from coefficient errors and is
 declared as before.
+
+Return to a known model (``SwitchingConfig.revert``): the model in force before a declaration
+is kept, and after it each sample is also predicted with that model; a likelihood ratio of
+the kept model to the current one, accumulated as a second absorbing structure, declares a
+return to the kept model (a payload attached and then removed) and restores it.
 """
 
 from __future__ import annotations
@@ -49,6 +54,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -75,7 +81,7 @@ from .changes import (
 from .detectors import run_cusum, run_glr, run_known_time
 from .disturbance import DisturbanceMonitor
 from .inputs import FilterInputs, SiteOverride, prepare_inputs
-from .layout import HEADING, PERMANENT
+from .layout import HEADING, INDUCED, PERMANENT
 from .output import estimate_frame
 
 __all__ = [
@@ -173,14 +179,19 @@ def run_switching(
                           cfg.rearm_gated_share, cfg.declare_baseline_s)
                if cfg.declare_nis_window_s > 0 else None)
     white = cfg.misfit_nis is MisfitNis.WHITE
+    rev = _Reversion(cfg, white) if cfg.revert else None
     turned = _turned_since(inputs, cfg.declare_still_s)
     rotation = _rotation_integral(inputs)
     verify_rad = math.radians(cfg.declare_verified_deg)
-    verified = cfg.declare_verified_deg <= 0  # the model fitted after the carrier turned
-    rot_ref = rotation[sf.start]  # rotation at the start / the last declaration
-    t_turned = np.inf  # when the carrier had turned verify_rad since then
+    still_rad = math.radians(cfg.declare_still_deg)
+    # the model fitted after the carrier turned, since the start (and, with
+    # declare_verify_after_change, since the last declaration) / since the last declaration
+    ident = _Identification(t, rotation, verify_rad, cfg.rearm_s, sf.start)
+    ident_now = _Identification(t, rotation, verify_rad, cfg.rearm_s, sf.start)
     for k in range(sf.start, N):
         if k in known:
+            if rev is not None:
+                rev.keep(ch0, _baseline(failing))
             ch0.restore(Qj)
             ch1.assign(ch0, window=False)
             log_mu0, log_mu1 = 0.0, -np.inf
@@ -199,12 +210,9 @@ def run_switching(
         if not latched and t[k] - last_det >= cfg.rearm_s:
             fits_now = fit.fits()
             latched = fits_now
-        if not verified:
-            if not np.isfinite(t_turned) and rotation[k] - rot_ref >= verify_rad:
-                t_turned = t[k]
-            if t[k] - t_turned >= cfg.rearm_s and t[k] - last_det >= cfg.rearm_s:
-                # the whole arming window lies after the turn: the fit tests the coefficients
-                verified = fit.fits() if fits_now is None else fits_now
+        fits_now = ident.update(k, last_det, fit, fits_now)
+        if rev is not None and rev.kept is not None:
+            ident_now.update(k, last_det, fit, fits_now)
         if not latched and pending is None and np.isfinite(log_mu1):
             # not armed yet: no change probability accumulates
             ch1.assign(ch0, window=False)
@@ -231,6 +239,8 @@ def run_switching(
         skip = monitor.check(k, ch0.x) if monitor is not None else False
         in_window = ch0.state.in_start_window
         due = cfg.filter.next_window_fit_s(ch0.state.elapsed_s) if in_window else np.inf
+        if rev is not None and pending is None:
+            rev.predict(ch0, inputs, k, skip, xvar[k])  # before ch0 moves on to sample k
         if pending is None:
             nis0, g0, l0 = ch0.step(inputs, k, skip, extra_var=xvar[k])
         else:
@@ -273,7 +283,7 @@ def run_switching(
                 and ((failing is not None
                       and not failing.fails(cfg.declare_nis_ratio,
                                             both=cfg.declare_nis_rule is NisRule.BOTH))
-                     or not (verified or turned[k] < math.radians(cfg.declare_still_deg)))):
+                     or not (ident.done or turned[k] < still_rad))):
             # the nominal model still fits its data, or it was never identified and the
             # carrier turns (its misfit is no news): no change of the own field
             ch1.assign(ch0, window=False)
@@ -305,6 +315,30 @@ def run_switching(
             out.disturbed[k] = True
         elif mu1 > cfg.threshold and armed:
             declare = True
+        mu_r = rev.update(ch0, t[k]) if rev is not None and pending is None else 0.0
+        back = (rev is not None and pending is None and mu_r > cfg.threshold
+                and t[k] - last_det >= cfg.rearm_s
+                and (ident_now.done or turned[k] < still_rad)
+                and not rev.window.fails(cfg.declare_nis_ratio,
+                                         both=cfg.declare_nis_rule is NisRule.BOTH))
+        if back:
+            # the kept model explains the data again: return to it (keep the one left)
+            assert rev is not None and rev.probe is not None
+            declare = False
+            detections.append((k, mu_r))
+            onsets.append(k)
+            buf = []
+            last_det = t[k]
+            ch0_in_window = ch0.state.in_start_window
+            base_left = _baseline(failing)
+            left = rev.recent if rev.recent is not None else _KeptModel.of(ch0, base_left)
+            if failing is not None:
+                failing.baseline = rev.kept_baseline
+            ch0.assign(rev.probe)
+            ch0.reanchor()
+            if ch0_in_window:
+                ch0.restart_window(ch0.x, ch0.P)
+            rev.keep_model(left)
         if declare:
             # collapse on the changed structure and re-arm
             detections.append((k, mu1))
@@ -312,18 +346,21 @@ def run_switching(
             pending = None
             buf = []
             last_det = t[k]
+            if rev is not None:
+                rev.keep(ch0, _baseline(failing))
             ch0_in_window = ch0.state.in_start_window
             ch0.assign(ch1)
             ch0.reanchor()
             if ch0_in_window:
                 # the window's later refits must not mix samples from before the change
                 ch0.restart_window(ch0.x, ch0.P)
+        if declare or back:
             ch1.assign(ch0, window=False)
             log_mu0, log_mu1 = 0.0, -np.inf
             latched = False
             if cfg.declare_verify_after_change:
-                verified = cfg.declare_verified_deg <= 0
-                rot_ref, t_turned = rotation[k], np.inf
+                ident.reset(k)
+            ident_now.reset(k)
             fit.clear()
             converged = not math.isfinite(cfg.rearm_sigma_fraction)
             if monitor is not None:
@@ -336,11 +373,211 @@ def run_switching(
             xm, Pm = mix_pair(ch0.x, ch0.P, 1.0 - mu1, ch1.x, ch1.P, mu1)
             out.store(k, xm, Pm, ch0)
             out.structure[k] = int(mu1 > 0.5)
+        if rev is not None and pending is None and not (declare or back):
+            rev.note(ch0, _baseline(failing), unsuspected=mu1_prev < 0.5 and mu1 < 0.5)
         if progress is not None and k % 5000 == 0:
             progress(k / N)
     if progress is not None:
         progress(1.0)
     return out.finish(inputs, lay, detections, cfg.settle_s, ChangeMethod.SWITCHING, onsets)
+
+
+#: The 12 carrier-field coefficients (induced a…k, then permanent P, Q, R) in the state.
+_COEFF = slice(INDUCED.start, PERMANENT.stop)
+
+
+@dataclass
+class _KeptModel:
+    """A carrier-field model kept for the reversion test.
+
+    Attributes
+    ----------
+    x, x_lin : ndarray (12,)
+        The coefficients and their linearization anchor (induced dimensionless, permanent nT).
+    P : ndarray (12, 12)
+        Their covariance.
+    noise_ab : ndarray (5, 3)
+        The adaptive magnetometer-noise state that went with them (engine ``noise_ab``).
+    baseline : float
+        The usual un-inflated NIS of the model (NaN: not known).
+    """
+
+    x: np.ndarray
+    x_lin: np.ndarray
+    P: np.ndarray
+    noise_ab: np.ndarray
+    baseline: float
+
+    @classmethod
+    def of(cls, ch: Channel, baseline: float) -> _KeptModel:
+        st = ch.state
+        return cls(st.x[_COEFF].copy(), st.x_lin[_COEFF].copy(), st.P[_COEFF, _COEFF].copy(),
+                   st.noise_ab.copy(), float(baseline))
+
+
+def _with_model(ch: Channel, model: _KeptModel) -> Channel:
+    """A copy of ``ch`` (without its start window) carrying ``model``'s carrier field.
+
+    The coefficients, their anchor and covariance and the noise state are the kept model's;
+    heading, inclination, field and the optional states with their covariance are ``ch``'s,
+    uncorrelated with the kept coefficients.
+    """
+    st = ch.state
+    window = st.window
+    st.window = None  # the window buffer is not copied (the copy drops it anyway)
+    try:
+        probe = ch.copy()
+    finally:
+        st.window = window
+    drop_window(probe.state)
+    ps = probe.state
+    ps.x[_COEFF] = model.x
+    ps.x_lin[_COEFF] = model.x_lin
+    ps.P[_COEFF, :] = 0.0
+    ps.P[:, _COEFF] = 0.0
+    ps.P[_COEFF, _COEFF] = model.P
+    ps.noise_ab[:] = model.noise_ab
+    return probe
+
+
+class _Identification:
+    """Has the nominal model fitted its data after the carrier turned?
+
+    Set once the arming test (``fit``) passes over a window of ``window_s`` that starts after
+    the carrier has turned by ``verify_rad`` (the integrated body rate ``rotation``, rad)
+    since the reference sample (the start, or the last :meth:`reset`); and no earlier than
+    ``window_s`` after the last declaration.  ``verify_rad <= 0``: always set.
+    """
+
+    def __init__(self, t: np.ndarray, rotation: np.ndarray, verify_rad: float,
+                 window_s: float, start: int) -> None:
+        self.t, self.rotation = t, rotation
+        self.verify_rad, self.window_s = float(verify_rad), float(window_s)
+        self.reset(start)
+
+    def reset(self, k: int) -> None:
+        """Start again from sample ``k``."""
+        self.done = self.verify_rad <= 0
+        self.rot_ref = float(self.rotation[k])
+        self.t_turned = math.inf  # when the carrier had turned verify_rad since then
+
+    def update(self, k: int, last_det: float, fit: _FitWindow,
+               fits_now: bool | None) -> bool | None:
+        """Advance to sample ``k``; returns the arming test's result if it was evaluated
+        (``fits_now`` when given: the test of this sample already made)."""
+        if self.done:
+            return fits_now
+        t = self.t[k]
+        if not math.isfinite(self.t_turned) and self.rotation[k] - self.rot_ref >= self.verify_rad:
+            self.t_turned = float(t)
+        if t - self.t_turned >= self.window_s and t - last_det >= self.window_s:
+            # the whole arming window lies after the turn: the fit tests the coefficients
+            if fits_now is None:
+                fits_now = fit.fits()
+            self.done = fits_now
+        return fits_now
+
+
+def _baseline(failing: _FitWindow | None) -> float:
+    return failing.baseline if failing is not None else math.nan
+
+
+class _Reversion:
+    """The return-to-a-known-model test of the switching filter (``SwitchingConfig.revert``).
+
+    After a declaration the model in force before it is kept (:meth:`keep`).  Every sample is
+    then also processed by a probe channel: the current nominal channel before the sample with
+    the kept carrier field (:func:`_with_model`), stepped over the sample.  The log-likelihood
+    ratio of the probe to the nominal channel (each NIS clipped at the gate; un-inflated when
+    ``white``) is summed over the trailing ``window_s``; with the prior probability
+    ``1 − exp(−λ window_s)`` of a return within the window it gives the posterior probability
+    of "back to the kept model over the window" that :meth:`update` returns.  The probe's NIS
+    also fill a declaration-test window (``window``) judged against the kept model's usual NIS.
+    """
+
+    def __init__(self, cfg: SwitchingConfig, white: bool) -> None:
+        self.white = white
+        self.gate = float(cfg.filter.gate) if np.isfinite(cfg.filter.gate) else math.inf
+        self.kept: _KeptModel | None = None
+        self.recent: _KeptModel | None = None  # the nominal model while no change is suspected
+        self.probe: Channel | None = None
+        self.window_s = cfg.declare_nis_window_s if cfg.declare_nis_window_s > 0 else cfg.rearm_s
+        prior = -math.expm1(-cfg.hazard_per_s * self.window_s)
+        self.log_prior_odds = math.log(prior) - math.log1p(-prior)
+        self.window = _FitWindow(self.window_s, cfg.filter.gate, cfg.rearm_nis_alpha,
+                                 cfg.rearm_gated_share)
+        self.ratios: deque[tuple[float, float]] = deque()  # (t, log-likelihood ratio)
+        self.sum_ratio = 0.0
+        self.prob = 0.0  # probability of the return after the last sample
+
+    @property
+    def kept_baseline(self) -> float:
+        return self.kept.baseline if self.kept is not None else math.nan
+
+    def keep(self, ch0: Channel, baseline: float) -> None:
+        """At a declaration: keep the model in force before the change was suspected (the
+        nominal channel's latest unsuspected model, or its model now)."""
+        self.keep_model(self.recent if self.recent is not None
+                        else _KeptModel.of(ch0, baseline))
+
+    def keep_model(self, model: _KeptModel) -> None:
+        """Keep ``model`` and start the test afresh."""
+        self.kept = model
+        self.recent = None
+        self.probe = None
+        self.prob = 0.0
+        self.ratios.clear()
+        self.sum_ratio = 0.0
+        self.window.clear()
+        self.window.baseline = model.baseline
+
+    def note(self, ch0: Channel, baseline: float, unsuspected: bool) -> None:
+        """After a sample: remember the nominal model while neither a change nor a return to
+        the kept model is suspected."""
+        if unsuspected and self.prob < 0.5:
+            self.recent = _KeptModel.of(ch0, baseline)
+
+    def predict(self, ch0: Channel, inputs: FilterInputs, k: int, skip: bool,
+                extra_var: float) -> None:
+        """Step the probe over sample ``k`` (call before the nominal channel's step)."""
+        if self.kept is None:
+            self.probe = None
+            return
+        self.probe = _with_model(ch0, self.kept)
+        self.probe.step(inputs, k, skip, extra_var=extra_var)
+
+    def _loglik(self, ch: Channel) -> tuple[float, float]:
+        """(clipped NIS, log-likelihood up to a constant) of the channel's last update."""
+        info = ch.info
+        if info is None or not info.used:
+            return math.nan, math.nan
+        if self.white:
+            nis, logdet = ch.nis_white, ch.logdet_white
+        else:
+            assert info.S_chol is not None
+            nis, logdet = info.nis, float(2.0 * np.sum(np.log(np.diag(info.S_chol))))
+        if not (math.isfinite(nis) and math.isfinite(logdet)):
+            return math.nan, math.nan
+        v = min(nis, self.gate)
+        return v, -0.5 * (v + logdet)
+
+    def update(self, ch0: Channel, t: float) -> float:
+        """Probability of the return after the sample at time ``t`` (call after the nominal
+        channel's step; 0 without a kept model)."""
+        if self.probe is None:
+            return 0.0
+        v_r, l_r = self._loglik(self.probe)
+        _, l_c = self._loglik(ch0)
+        gated = bool(self.probe.info is not None and self.probe.info.gated)
+        self.window.add(t, v_r, gated)
+        if math.isfinite(l_r) and math.isfinite(l_c):
+            self.ratios.append((t, l_r - l_c))
+            self.sum_ratio += l_r - l_c
+        while self.ratios and self.ratios[0][0] <= t - self.window_s:
+            self.sum_ratio -= self.ratios.popleft()[1]
+        z = self.sum_ratio + self.log_prior_odds
+        self.prob = 1.0 / (1.0 + math.exp(-z)) if z > -700 else 0.0
+        return self.prob
 
 
 class _FitWindow:
