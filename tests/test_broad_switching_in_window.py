@@ -12,11 +12,16 @@ Measured 2026-12-20 (28.6 Hz, in-window test on; declarations in trial time, s):
   detach (~98.3 s) is not declared.  With the test off (the default) all eight declare nothing.
   At the full 285.7 Hz: 07 nothing, 36 nothing (the attach is missed there too).
 
-The detach is missed because after the attach the nominal model is identified only loosely (the
-adaptive noise of the x axis grows to 1.7–2.7 µT with a correlation inflation of 100–300), so the
-detach raises the un-inflated NIS to only ~2.5 times its usual level and the likelihood ratio
-barely moves; that acceptance stays an expected failure (non-strict: it depends on the
-post-attach identification, which the engine's noise adaptation drives).
+Before the return to a known model, the detach was missed: after the attach the nominal model
+is identified only loosely (the adaptive noise of the x axis grows to 1.7–2.7 µT with a
+correlation inflation of 100–300), so the detach raises the un-inflated NIS to only ~2.5 times
+its usual level.  With ``SwitchingConfig.revert`` (default on) the model before the attach is
+kept and each sample is also predicted with it: from ~99.7 s it fits again (NIS ~2 against the
+current model's 15–25), and the 2-s likelihood ratio of the two declares the return at
+100.28 s (measured 2026-12-21, 28.6 Hz, in-window test on; the window's LR had stayed below
+−160 while the magnet was on).  01, 03, 05, 07, 10, 15, 30: still nothing; 36: 37.0 and
+100.28 s; with the in-window test off all eight declare nothing; at the full rate 36 declares
+nothing (the attach is missed there, so no model is kept).
 """
 
 from __future__ import annotations
@@ -70,9 +75,7 @@ def test_attached_magnet_declared_within_3_s_and_nothing_else(shared_data):
     assert near.all(), times  # no declaration away from the attach and the detach
 
 
-@pytest.mark.xfail(reason="issue 11 acceptance not met: the detach of trial 36 is not "
-                   "declared (the model after the attach is identified only loosely; see the "
-                   "module docstring)", strict=False)
 def test_attached_magnet_detach_declared_within_3_s(shared_data):
+    """The detach is a return to the model before the attach (``SwitchingConfig.revert``)."""
     times = np.array(_declared(shared_data, "36"))
     assert np.any(np.abs(times - T_DETACH_S) <= TOLERANCE_S), times

@@ -208,17 +208,28 @@ class SwitchingConfig:
         Window of the stillness test, s.
     revert : bool
         Return to a known model (switching filter).  The model in force before a declaration
-        (its 12 coefficients with their covariance and its magnetometer noise level, as they
-        were before the change was suspected) is kept; after the declaration every sample is
-        also predicted with it (heading, inclination, field and the other states from the
-        current model).  A second, absorbing structure "back to the kept model" with the prior
-        rate ``hazard_per_s`` accumulates the likelihood ratio of the two (un-inflated with
-        ``misfit_nis`` ``WHITE``, each NIS clipped at the gate); when its probability exceeds
-        ``threshold`` and the kept model does not fail over ``declare_nis_window_s`` (the
-        declaration test, against its own usual NIS) a return is declared: the filter takes
-        the kept model and keeps the one it leaves (a payload attached and released, or
-        released and attached again).  Causal like the rest; the first declaration has no
-        kept model, so this adds no declaration to a record without one.
+        (its 12 coefficients with their covariance and its magnetometer noise state, as they
+        were before the change was suspected, and its usual NIS) is kept; after the
+        declaration every sample is also predicted with it (heading, inclination, field and
+        the optional states from the current model).  A return is declared, the filter taking
+        the kept model and keeping the one it leaves (a payload attached and removed, or
+        released and attached again), when either
+
+        * the log-likelihood ratio of the kept model to the current one over the trailing
+          ``declare_nis_window_s`` (un-inflated with ``misfit_nis`` ``WHITE``, each NIS
+          clipped at the gate), with the prior ``1 − exp(−hazard_per_s · window)`` of a
+          return in the window, gives a probability above ``threshold``; the kept model does
+          not fail that window (the declaration test against its own usual NIS); ``rearm_s``
+          has passed since the last declaration; and the current model has fitted after a
+          turn of ``declare_verified_deg`` since then (or the carrier is still: the first
+          turns after a still declaration make its model fail without any change); or
+        * a change is declared and, over the samples since it was suspected (change
+          probability ≥ 0.5), the kept model is more likely than the changed channel and does
+          not fail: the change is the return.
+
+        Causal like the rest (the kept model is tested on samples up to the current one; rows
+        already produced are not changed).  Without a declaration there is no kept model, so
+        a record without one gets none from this test.
     """
 
     filter: FilterConfig = field(default_factory=FilterConfig)

@@ -44,9 +44,11 @@ while it is still, a jump of the measured field cannot come from coefficient err
 declared as before.
 
 Return to a known model (``SwitchingConfig.revert``): the model in force before a declaration
-is kept, and after it each sample is also predicted with that model; a likelihood ratio of
-the kept model to the current one, accumulated as a second absorbing structure, declares a
-return to the kept model (a payload attached and then removed) and restores it.
+is kept, and after it each sample is also predicted with that model (a probe channel: the
+current channel with the kept carrier field).  The likelihood ratio of the kept model to the
+current one over a short trailing window — or, at a declared change, to the changed channel
+since the change was suspected — declares a return to the kept model (a payload attached and
+then removed) and restores it.
 """
 
 from __future__ import annotations
@@ -192,6 +194,7 @@ def run_switching(
         if k in known:
             if rev is not None:
                 rev.keep(ch0, _baseline(failing))
+                ident_now.reset(k)
             ch0.restore(Qj)
             ch1.assign(ch0, window=False)
             log_mu0, log_mu1 = 0.0, -np.inf
@@ -315,17 +318,21 @@ def run_switching(
             out.disturbed[k] = True
         elif mu1 > cfg.threshold and armed:
             declare = True
-        mu_r = rev.update(ch0, t[k]) if rev is not None and pending is None else 0.0
-        back = (rev is not None and pending is None and mu_r > cfg.threshold
-                and t[k] - last_det >= cfg.rearm_s
-                and (ident_now.done or turned[k] < still_rad)
-                and not rev.window.fails(cfg.declare_nis_ratio,
-                                         both=cfg.declare_nis_rule is NisRule.BOTH))
+        back = False
+        if rev is not None and pending is None:
+            mu_r = rev.update(ch0, t[k])
+            rev.against_new(ch1, mu1 >= 0.5, t[k])
+            both = cfg.declare_nis_rule is NisRule.BOTH
+            back = ((mu_r > cfg.threshold and t[k] - last_det >= cfg.rearm_s
+                     and (ident_now.done or turned[k] < still_rad)
+                     and not rev.window.fails(cfg.declare_nis_ratio, both=both))
+                    or (declare and rev.explains_change(cfg.declare_nis_ratio, both)))
         if back:
             # the kept model explains the data again: return to it (keep the one left)
             assert rev is not None and rev.probe is not None
+            mu_back = mu1 if declare else mu_r
             declare = False
-            detections.append((k, mu_r))
+            detections.append((k, mu_back))
             onsets.append(k)
             buf = []
             last_det = t[k]
@@ -508,6 +515,10 @@ class _Reversion:
                                  cfg.rearm_gated_share)
         self.ratios: deque[tuple[float, float]] = deque()  # (t, log-likelihood ratio)
         self.sum_ratio = 0.0
+        # since a change is suspected: the probe against the changed channel
+        self.suspect = _FitWindow(math.inf, cfg.filter.gate, cfg.rearm_nis_alpha,
+                                  cfg.rearm_gated_share)
+        self.vs_new = 0.0  # log-likelihood ratio of the probe to the changed channel
         self.prob = 0.0  # probability of the return after the last sample
 
     @property
@@ -530,6 +541,9 @@ class _Reversion:
         self.sum_ratio = 0.0
         self.window.clear()
         self.window.baseline = model.baseline
+        self.suspect.clear()
+        self.suspect.baseline = model.baseline
+        self.vs_new = 0.0
 
     def note(self, ch0: Channel, baseline: float, unsuspected: bool) -> None:
         """After a sample: remember the nominal model while neither a change nor a return to
@@ -578,6 +592,27 @@ class _Reversion:
         z = self.sum_ratio + self.log_prior_odds
         self.prob = 1.0 / (1.0 + math.exp(-z)) if z > -700 else 0.0
         return self.prob
+
+    def against_new(self, ch1: Channel, suspected: bool, t: float) -> None:
+        """While a change is suspected (the change probability at least 0.5), accumulate the
+        probe against the changed channel ``ch1`` (call after both stepped over the sample);
+        otherwise start afresh."""
+        if self.probe is None or not suspected:
+            self.suspect.clear()
+            self.vs_new = 0.0
+            return
+        v_r, l_r = self._loglik(self.probe)
+        _, l_1 = self._loglik(ch1)
+        self.suspect.add(t, v_r, bool(self.probe.info is not None and self.probe.info.gated))
+        if math.isfinite(l_r) and math.isfinite(l_1):
+            self.vs_new += l_r - l_1
+
+    def explains_change(self, ratio: float, both: bool) -> bool:
+        """At a declared change: do the samples since it was suspected favour the kept model
+        over the changed channel (log-likelihood ratio above 0), the kept model not failing on
+        them (:meth:`_FitWindow.fails` against its usual NIS)?  Then the change is a return."""
+        return (self.probe is not None and self.suspect.n_taken > 0 and self.vs_new > 0.0
+                and not self.suspect.fails(ratio, both=both))
 
 
 class _FitWindow:
