@@ -67,7 +67,19 @@ class FilterConfig:
     estimated delay.  The pitch and roll rates of that term are shrunk towards zero by their
     noise measured in the data (``lag_rate_shrink_sigmas`` σ, noise averaged over
     ``lag_rate_noise_tau_s``; 0 turns it off, see :mod:`.rates`): noisy attitude differences
-    otherwise pull the state towards zero (errors in variables).  Heading-rate input errors
+    otherwise pull the state towards zero (errors in variables).  The term takes the pitch and
+    roll rates of the interval before the sample's own (``lag_rate_delay_samples = 1``, the
+    default): that keeps this sample's attitude error out of the regressor but puts the term one
+    sample late, hundreds of nT at a 10 Hz roll-in; 0 takes the sample's own.
+    ``lag_response_share`` (default 0: off) splits the state into a sensor time constant (that
+    share) and a delay, and passes the term's pitch and roll rates through the time constant's
+    first-order response, which the first-order expansion lacks at a roll-in (:mod:`.rates`).
+    The pair (0, 0.75) is the physically exact one; measured 2026-12-20 on 12 Monte Carlo runs
+    of ``seed-paper`` it lowered the pooled heading RMSE from 0.22° to 0.19° and the NEES from
+    7.2 to 5.2.  It stays off because on the BROAD trials at full rate it lowered the share
+    inside 2σ of trials 01 and 03 below half (46 % and 27 %) — but those two trials also swing
+    from 88 / 55 % to 51 / 17 % when only the order of shift and shrinkage changes, so they do
+    not yet separate the two (their start-window fit is unstable).  Heading-rate input errors
     that grow with the angle turned (scale factor, axis misalignment of a MEMS gyro) enter as
     a random walk of ``heading_turn_rw_deg_rtdeg`` degrees per √degree turned, on top of
     ``heading_rw_deg_rts`` per √s.
@@ -137,6 +149,8 @@ class FilterConfig:
     lag_sigma0_s: float = 0.05
     lag_rate_shrink_sigmas: float = 3.0
     lag_rate_noise_tau_s: float = 30.0
+    lag_response_share: float = 0.0
+    lag_rate_delay_samples: int = 1
     start_window_s: float = 120.0
     window_refits: int = 7
     init_samples: int = 1
@@ -188,6 +202,12 @@ class FilterConfig:
                              "and correlation_max_inflation >= 1")
         if not self.delay_max_s > 0:
             raise ValueError("FilterConfig.delay_max_s must be > 0")
+        if self.lag_rate_delay_samples not in (0, 1):
+            raise ValueError(f"FilterConfig.lag_rate_delay_samples must be 0 or 1, got "
+                             f"{self.lag_rate_delay_samples!r}")
+        if not 0.0 <= self.lag_response_share <= 1.0:
+            raise ValueError(f"FilterConfig.lag_response_share must be in [0, 1], got "
+                             f"{self.lag_response_share}")
         if not (self.lag_rate_shrink_sigmas >= 0 and self.lag_rate_noise_tau_s > 0):
             raise ValueError("FilterConfig: lag_rate_shrink_sigmas >= 0 and "
                              "lag_rate_noise_tau_s > 0")

@@ -36,7 +36,7 @@ from .config import FilterConfig, FilterKind
 from .inputs import FilterInputs
 from .kalman import MODE_ANCHORED, MODE_COVARIANCE, MODE_EKF, WS_H_NU, make_workspace
 from .layout import StateLayout
-from .rates import new_rate_noise_state, shrink_for
+from .rates import new_lag_response_state, new_rate_noise_state, shrink_for
 from .start import fit_start_window, initial_state
 from .stepper import (
     CTR_ATT,
@@ -198,6 +198,10 @@ class FilterState:
         The last refit's state at the window's first sample (start point of the next fit).
     rate_noise : ndarray (2, 3)
         Noise estimate of the pitch and roll rates of the lag term (:mod:`.rates`).
+    lag_response : ndarray (2, 2)
+        The lag term's pitch and roll rates as the sensor's first-order response has followed
+        them (row 0), and those of the last interval (row 1), rad/s
+        (:func:`~.rates.new_lag_response_state`).
     """
 
     x: np.ndarray
@@ -217,6 +221,7 @@ class FilterState:
     window_rows: int = 0
     window_guess: np.ndarray | None = None
     rate_noise: np.ndarray = field(default_factory=new_rate_noise_state)
+    lag_response: np.ndarray = field(default_factory=new_lag_response_state)
 
     @property
     def n_steps(self) -> int:
@@ -265,7 +270,7 @@ class FilterState:
             None if self.prior_P is None else self.prior_P.copy(), self.att_sums.copy(),
             self.noise_ab.copy(), int(self.window_rows),
             None if self.window_guess is None else self.window_guess.copy(),
-            self.rate_noise.copy())
+            self.rate_noise.copy(), self.lag_response.copy())
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (floats written with full precision by ``json``)."""
@@ -278,6 +283,7 @@ class FilterState:
             "prior_P": _to_list(self.prior_P), "att_sums": _to_list(self.att_sums),
             "window_guess": _to_list(self.window_guess),
             "noise_ab": _to_list(self.noise_ab), "rate_noise": _to_list(self.rate_noise),
+            "lag_response": _to_list(self.lag_response),
         }
 
     @classmethod
@@ -297,6 +303,7 @@ class FilterState:
             sums = arr("att_sums")
             nab = arr("noise_ab")
             rn = arr("rate_noise")  # absent from states saved before the rate shrinkage
+            lr = arr("lag_response")  # absent from states saved before the lag response
             return cls(x, P, x_lin, int(d["mode"]), np.asarray(d["counters"], np.int64),
                        np.zeros((1, 2)) if buf is None else buf.reshape(-1, 2),
                        np.zeros(2) if ref is None else ref, bool(d["att_sized"]),
@@ -304,7 +311,8 @@ class FilterState:
                        np.zeros((2, 1, 2)) if sums is None else sums.reshape(2, -1, 2),
                        _noise_state(nab),
                        0 if window is None else int(window.shape[0]), arr("window_guess"),
-                       new_rate_noise_state() if rn is None else rn.reshape(2, -1))
+                       new_rate_noise_state() if rn is None else rn.reshape(2, -1),
+                       new_lag_response_state() if lr is None else lr.reshape(2, 2))
         except (KeyError, AssertionError, ValueError, TypeError) as exc:
             raise ValueError(f"not a saved filter state: {exc!r}") from exc
 
@@ -534,7 +542,8 @@ class Engine:
         m = z.shape[0]
         if att is not None:
             out.att[o0: o0 + m] = att
-        rates = shrink_for(self.config, rates, dt, st.rate_noise)  # lag-term rates (.rates)
+        rates = shrink_for(self.config, rates, dt, st.rate_noise,
+                           st.lag_response[1])  # lag-term rates (.rates)
         k = 0
         while k < m:
             e = m
@@ -563,8 +572,9 @@ class Engine:
             # the paper's EKF never uses the attitude input of the Jacobian: not computed
             compute = att is None and (self.config.kind is FilterKind.ANCHORED
                                        or st.mode != MODE_EKF)
-            self._kernel(st, z[k:e], pitch[k:e], roll[k:e], rates[k:e], dt[k:e], inc[k:e],
-                         extra_var[k:e], skip[k:e], out, o0 + k, o0 + e, compute)
+            used = self._kernel(st, z[k:e], pitch[k:e], roll[k:e], rates[k:e], dt[k:e],
+                                inc[k:e], extra_var[k:e], skip[k:e], out, o0 + k, o0 + e,
+                                compute)
             if st.window is not None:
                 out.warmup[o0 + k: o0 + e] = True
                 rows = np.empty((e - k, _W_COLS))
@@ -572,7 +582,7 @@ class Engine:
                 rows[:, _W_PITCH] = pitch[k:e]
                 rows[:, _W_ROLL] = roll[k:e]
                 rows[:, _W_ATT] = out.att[o0 + k: o0 + e]
-                rows[:, _W_RATES] = rates[k:e]
+                rows[:, _W_RATES] = used  # the lag term's rates the steps used
                 rows[:, _W_DT] = dt[k:e]
                 rows[:, _W_INC] = inc[k:e]
                 if st.window_rows == 0:
@@ -592,13 +602,17 @@ class Engine:
 
     def _kernel(self, st: FilterState, z: np.ndarray, pitch: np.ndarray, roll: np.ndarray,
                 rates: np.ndarray, dt: np.ndarray, inc: np.ndarray, extra_var: np.ndarray,
-                skip: np.ndarray, out: RunOutput, a: int, b: int, compute_att: bool) -> None:
+                skip: np.ndarray, out: RunOutput, a: int, b: int,
+                compute_att: bool) -> np.ndarray:
+        """Run the compiled steps over rows ``a:b``; returns the rates they used (N, 3)."""
+        used = np.empty((max(b - a, 0), 3))
         if b <= a:
-            return
+            return used
         lay = self.layout
         cfg = self.config
         run_steps(st.x, st.P, st.x_lin, st.counters, st.att_buf, st.att_sums, st.att_ref,
-                  self.att_params, st.noise_ab, self.noise_params,
+                  self.att_params, st.noise_ab, self.noise_params, st.lag_response[0],
+                  float(cfg.lag_response_share),
                   np.ascontiguousarray(z, dtype=float), np.ascontiguousarray(pitch, dtype=float),
                   np.ascontiguousarray(roll, dtype=float),
                   np.ascontiguousarray(rates, dtype=float), np.ascontiguousarray(dt, dtype=float),
@@ -606,7 +620,8 @@ class Engine:
                   self.q_rate, self.mag_var, self.att_var, lay.bias_index, lay.lag_index,
                   self.gate, int(st.mode), int(cfg.max_consecutive_gated),
                   float(cfg.gated_recovery_s), self._ws, self._wj, out.x[a:b], out.sigma[a:b],
-                  out.nis[a:b], out.gated[a:b], out.loglik[a:b], out.noise[a:b])
+                  out.nis[a:b], out.gated[a:b], out.loglik[a:b], out.noise[a:b], used)
+        return used
 
     def _anchor(self, st: FilterState, final: bool = True) -> None:
         """Fit the start window so far and continue anchored at the fit (the state after the

@@ -67,7 +67,8 @@ class FilterInputs:
         Magnetometer in body axes (axis map applied).
     pitch_rad, roll_rad : ndarray (N,)
     rates_rad_s : ndarray (N, 3)
-        Heading-rate input (interval mean); pitch and roll rates of the interval before (the lag term).
+        Heading-rate input, pitch and roll rates (the lag term): means over the interval ending
+        at the sample, rad/s.
     increments : ndarray (N, 3)
         Known model increments over each interval: heading (−ΔD), inclination, field.
     prior : FieldPrior
@@ -156,13 +157,6 @@ def _interval_rate(angle: np.ndarray, dt: np.ndarray) -> np.ndarray:
     return out
 
 
-def _previous_interval(rate: np.ndarray) -> np.ndarray:
-    """The rate of the interval before each sample's own (row 0 and row 1: zero)."""
-    out = np.zeros_like(rate)
-    out[1:] = rate[:-1]
-    return out
-
-
 def prepare_inputs(
     record: FlightRecord,
     *,
@@ -208,11 +202,12 @@ def prepare_inputs(
         notes.append("heading rate from increments of ins_yaw_deg")
     else:  # validate_frame guarantees one of them
         raise RecordError("record has neither yaw_rate_dps nor ins_yaw_deg")
-    # pitch and roll rates (used only by the lag/delay term) from the previous interval: the
-    # current interval's difference shares this sample's attitude error with the measurement
-    # residual, which biased the lag estimate by a good part of dt/2 (errors in variables)
-    pitch_rate = _previous_interval(_interval_rate(pitch, dt))
-    roll_rate = _previous_interval(_interval_rate(roll, dt))
+    # pitch and roll rates (used only by the lag/delay term) of the interval ending at each
+    # sample, aligned with the heading rate; the engine takes those of the interval before
+    # when FilterConfig.lag_rate_delay_samples = 1 (the rule until 2026-12-20: one sample late,
+    # hundreds of nT at every roll-in at 10 Hz)
+    pitch_rate = _interval_rate(pitch, dt)
+    roll_rate = _interval_rate(roll, dt)
     bad_att = ~(np.isfinite(pitch) & np.isfinite(roll))
     if bad_att.any():
         notes.append(f"{int(bad_att.sum())} samples without attitude: measurement skipped")

@@ -13,8 +13,8 @@ through the engine on **blocks** of ``m`` consecutive rows (:func:`block_factor`
   ``tail = c_{m−1} − μ`` after the epoch, and the interval from one epoch to the next is ``tail_{b−1} + μ_b`` (time, heading
   rate × time, known increments alike; the heading-rate input of the block is that turned
   angle divided by that time);
-* the pitch- and roll-rate inputs of the lag term are those of the interval before the
-  block's own, between the mean attitudes of the blocks (the rule of ``prepare_inputs``).
+* the pitch- and roll-rate inputs of the lag term are those of the block's own interval,
+  between the mean attitudes of the blocks (the rule of ``prepare_inputs``).
 
 The first block starts at row 0 with no interval before it (``dt = 0``, as the first row).
 
@@ -219,8 +219,8 @@ def block_samples(mag_nT: np.ndarray, pitch_rad: np.ndarray, roll_rad: np.ndarra
         rates[:, 0] = np.where(dt > 0, step[:, D_TURN] / np.where(dt > 0, dt, 1.0), 0.0)
     pitch_b = block_mean(pitch_rad, m, valid)
     roll_b = wrap_angle(r0[:, 0] + block_mean(wrap_angle(roll - r0).reshape(nb * m), m, valid))
-    # lag-term rates: those of the interval before the block's own, between block means (as
-    # prepare_inputs does between rows: this interval's rate shares the block's attitude error)
+    # lag-term rates: those of the block's own interval, between block means (as
+    # prepare_inputs does between rows)
     ok = valid[: nb * m].reshape(nb, m).any(axis=1)
     prev = np.asarray(att_before, float).reshape(5)
     att = np.column_stack([pitch_b, roll_b, np.zeros((nb, 2)), ok.astype(float)])
@@ -230,7 +230,7 @@ def block_samples(mag_nT: np.ndarray, pitch_rad: np.ndarray, roll_rad: np.ndarra
     with np.errstate(invalid="ignore", divide="ignore"):
         att[:, 2] = np.where(both, wrap_angle(pitch_b - pp) / np.where(dt > 0, dt, 1.0), 0.0)
         att[:, 3] = np.where(both, wrap_angle(roll_b - rp) / np.where(dt > 0, dt, 1.0), 0.0)
-    rates[:, 1:] = np.vstack([prev[2:4].reshape(1, 2), att[:-1, 2:4]])
+    rates[:, 1:] = att[:, 2:4]
     if first and nb:
         rates[0, 1:] = 0.0
     rates[~np.isfinite(rates)] = 0.0

@@ -507,7 +507,8 @@ def smooth(
     # the lag term's rates shrunk once over the whole log (causal: what the forward filter
     # does sample by sample); the passes and their checkpointed re-runs then take them as given
     inputs = shrunk_inputs(inputs, config)
-    config = replace(config, lag_rate_shrink_sigmas=0.0)
+    config = replace(config, lag_rate_shrink_sigmas=0.0, lag_rate_delay_samples=0,
+                     lag_response_share=0.0)
     if opt.linearization is Linearization.FIXED:
         lin = prior_path(inputs, x0, config.layout.bias_index)
         res = _one_pass(inputs, config, x0, P0, lin, *args, opt.keep_covariance, work)

@@ -182,13 +182,13 @@ def fit_start_window(
     ctr = np.zeros(N_COUNTERS, dtype=np.int64)
     ws, wj = make_workspace(n)
     run_steps(x, P, x_lin, ctr, np.zeros((1, 2)), np.zeros((2, 1, 2)), np.zeros(2), np.zeros(3),
-              np.ones((5, 3)), turn_par,
+              np.ones((5, 3)), turn_par, np.zeros(2), 0.0,
               np.ascontiguousarray(z), np.ascontiguousarray(pitch), np.ascontiguousarray(roll),
               np.ascontiguousarray(rates), np.ascontiguousarray(dt),
               np.ascontiguousarray(inc_fit), np.zeros(N), np.zeros(N, dtype=np.bool_), False,
               np.ascontiguousarray(att_jac), config.q_rate, mag_var,
               config.att_var, lay.bias_index, lay.lag_index, config.gate, MODE_COVARIANCE,
               1 << 30, 0.0, ws, wj, np.empty((N, n)), np.empty((N, n)), np.empty(N),
-              np.zeros(N, dtype=np.bool_), np.empty(N), np.empty((N, 3)))
+              np.zeros(N, dtype=np.bool_), np.empty(N), np.empty((N, 3)), np.empty((N, 3)))
     x_end = fit.state_at(len(idx) - 1, cum[idx], tk[idx], lay.bias_index)
     return x_end, P, fit.theta.copy()

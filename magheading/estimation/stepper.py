@@ -25,6 +25,7 @@ from ._jit import jit, jit_parallel, prange
 from .attitude import attitude_step
 from .kalman import MODE_ANCHORED, MODE_EKF, ekf_step_ws, make_workspace
 from .models import jit_kernel
+from .rates import lag_response_step
 
 __all__ = [
     "CTR_GATED_RUN",
@@ -59,6 +60,8 @@ def run_steps(
     att_params: np.ndarray,
     noise_ab: np.ndarray,
     noise_par: np.ndarray,
+    lag_resp: np.ndarray,
+    response_share: float,
     z: np.ndarray,
     pitch: np.ndarray,
     roll: np.ndarray,
@@ -86,6 +89,7 @@ def run_steps(
     out_gated: np.ndarray,
     out_loglik: np.ndarray,
     out_noise: np.ndarray,
+    out_rates: np.ndarray,
 ) -> None:
     """Advance a filter over N samples in place (see the module docstring for the policy).
 
@@ -109,6 +113,12 @@ def run_steps(
         ``mag_var`` is used and ``noise_ab`` is left alone), then
         ``[corr_on, T_c, max_inflation, T_w]`` of :func:`correlation_inflation`, then the
         heading random walk per angle turned, rad²/rad.
+    lag_resp : ndarray (2,)
+        Pitch and roll rates as the sensor's response has followed them, rad/s (updated;
+        :func:`~.rates.lag_response_step`).
+    response_share : float
+        Share of the lag state that is the sensor's time constant: the lag term's pitch and roll
+        rates pass through its first-order response (``lag_idx >= 0`` only; 0: as given).
     z : ndarray (N, 3)
         Magnetometer, nT (NaN: prediction only).
     pitch, roll, dt : ndarray (N,)
@@ -137,6 +147,8 @@ def run_steps(
     out_noise : ndarray (N, 3)
         Per-sample outputs (after the update); ``out_noise``: the magnetometer noise σ per axis
         used in the update, nT.
+    out_rates : ndarray (N, 3)
+        The rates each step used (after the response), rad/s.
     """
     N = z.shape[0]
     n = x.shape[0]
@@ -144,9 +156,14 @@ def run_steps(
     extra_R = np.zeros((3, 3))
     q_eff = q_rate.copy()
     for k in range(N):
+        rk = out_rates[k]
+        for i in range(3):
+            rk[i] = rates[k, i]
+        if lag_idx >= 0 and response_share > 0.0:
+            lag_response_step(lag_resp, rk, dt[k], x[lag_idx], response_share)
         nis, gated, ll = policy_step(
             x, P, x_lin, ctr, att_buf, att_sums, att_ref, att_params, noise_ab, noise_par,
-            z[k], pitch[k], roll[k], rates[k], dt[k], increments[k], extra_var[k], skip[k],
+            z[k], pitch[k], roll[k], rk, dt[k], increments[k], extra_var[k], skip[k],
             compute_att, att[k], q_rate, mag_var, att_var, bias_idx, lag_idx, gate, mode,
             max_gated, recovery_s, ws, wj, nan_z, extra_R, out_noise[k], q_eff)
         out_nis[k] = nis

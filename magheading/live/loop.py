@@ -274,7 +274,6 @@ class StreamInputs:
         self.anomaly = anomaly
         self.date: date | None = None
         self._prev: tuple[float, float, float, float, float, float] | None = None  # t p r D I T
-        self._prev_rates: tuple[float, float] = (0.0, 0.0)  # pitch, roll rates of the last interval
         self._cache: dict[tuple[float, float, float], tuple[float, float, float]] = {}
         self.field_calls = 0
 
@@ -317,12 +316,10 @@ class StreamInputs:
             yaw_rate = float(np.radians(row.yaw_rate_dps))
             pr = float(wrap_angle(pitch - p0)) / dt if dt > 0 else 0.0
             rr = float(wrap_angle(roll - r0)) / dt if dt > 0 else 0.0
-            # the lag term takes the pitch/roll rates of the interval before (as
-            # prepare_inputs does): this interval's shares this sample's attitude error
+            # the lag term's pitch/roll rates: this interval's (as prepare_inputs does)
             rates = np.array([yaw_rate if math.isfinite(yaw_rate) else 0.0,
-                              self._prev_rates[0], self._prev_rates[1]])
-            self._prev_rates = (pr if math.isfinite(pr) else 0.0,
-                                rr if math.isfinite(rr) else 0.0)
+                              pr if math.isfinite(pr) else 0.0,
+                              rr if math.isfinite(rr) else 0.0])
             inc = np.array([-float(wrap_angle(prior[0] - d0)), prior[1] - i0, prior[2] - f0])
         self._prev = (t, pitch, roll, *prior)
         if not (math.isfinite(pitch) and math.isfinite(roll)):
@@ -341,15 +338,12 @@ class StreamInputs:
 
     def to_dict(self) -> dict[str, Any]:
         return {"date": None if self.date is None else self.date.isoformat(),
-                "prev": None if self._prev is None else list(self._prev),
-                "prev_rates": list(self._prev_rates)}
+                "prev": None if self._prev is None else list(self._prev)}
 
     def restore(self, d: dict[str, Any]) -> None:
         self.date = None if d.get("date") is None else date.fromisoformat(d["date"])
         prev = d.get("prev")
         self._prev = None if prev is None else tuple(float(v) for v in prev)  # type: ignore[assignment]
-        pr = d.get("prev_rates") or (0.0, 0.0)
-        self._prev_rates = (float(pr[0]), float(pr[1]))
 
 
 # ----------------------------------------------------------------------------- outputs
