@@ -30,6 +30,30 @@ def test_scoring_removes_one_constant_offset_and_skips_steep_rows():
         score_frame(frame, ref, np.full(n, 80.0), np.zeros(n))
 
 
+def test_settled_offset_is_fitted_after_the_start_window():
+    """Converging rows with large errors (and σ) shift the plain offset; the settled offset is
+    fitted on the rows after the start window only, and scores the same rows."""
+    n = 400
+    ref = np.linspace(-170.0, 170.0, n)
+    rng = np.random.default_rng(3)
+    err = 0.3 * rng.standard_normal(n)
+    sig = np.full(n, 0.3)
+    warm = np.zeros(n, bool)
+    warm[:130] = True
+    err[:130] += 4.0  # the start window: 4° off, with a σ that covers it
+    sig[:130] = 3.0
+    frame = pd.DataFrame({"heading_mag_deg": (ref + 10.0 + err) % 360.0,
+                          "heading_mag_sigma_deg": sig, "warmup": warm})
+    sc = score_frame(frame, ref, np.zeros(n), np.zeros(n))
+    assert sc["offset_deg"] > 11.0  # pulled by a third of the rows
+    assert sc["inside_2sigma"] < 0.5  # the settled rows now sit 1.3° (4σ) off
+    assert sc["inside_2sigma_settled_offset"] > 0.9
+    assert sc["rows"] == n
+    # without a warmup column both are the same
+    plain = score_frame(frame.drop(columns="warmup"), ref, np.zeros(n), np.zeros(n))
+    assert plain["inside_2sigma_settled_offset"] == plain["inside_2sigma"]
+
+
 @pytest.mark.shared_data
 def test_default_estimator_on_an_undisturbed_trial(shared_data):
     from magheading.analysis.realdata import run_trial

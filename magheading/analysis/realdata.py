@@ -67,6 +67,7 @@ class TrialScore:
     restarts: int
     wall_s: float
     update_rate_hz: float | None = None  # measurement updates (FilterConfig.max_update_rate_hz)
+    inside_2sigma_settled_offset: float | None = None  # offset fitted after the start window
 
     @property
     def realtime_factor(self) -> float:
@@ -78,7 +79,9 @@ def score_frame(frame: Any, ref_heading_deg: np.ndarray, pitch_deg: np.ndarray,
     """Heading error statistics of an estimate table against a reference with one offset.
 
     Returns ``rms_deg``, ``std_deg``, ``inside_2sigma``, ``median_sigma_deg``, ``offset_deg``
-    and ``rows`` over the rows with finite values and ``|pitch|, |roll| < 45°``.
+    and ``rows`` over the rows with finite values and ``|pitch|, |roll| < 45°``, and
+    ``inside_2sigma_settled_offset``: the same rows with the offset fitted on those of them
+    after the start window (the frame's ``warmup`` column; all rows without it).
     """
     h = frame["heading_mag_deg"].to_numpy(float)
     s = frame["heading_mag_sigma_deg"].to_numpy(float)
@@ -89,8 +92,16 @@ def score_frame(frame: Any, ref_heading_deg: np.ndarray, pitch_deg: np.ndarray,
         raise ValueError("no row with a finite estimate and reference below 45° of tilt")
     off = float(np.angle(np.mean(np.exp(1j * d[ok]))))
     e = np.degrees(np.angle(np.exp(1j * (d[ok] - off))))
+    # the same rows scored with the offset fitted on the rows after the start window only
+    # (the converging rows, σ of degrees, otherwise weigh a third of the plain mean)
+    warm = (frame["warmup"].to_numpy(bool) if "warmup" in frame
+            else np.zeros(len(d), bool))
+    late = ok & ~warm
+    off_late = float(np.angle(np.mean(np.exp(1j * d[late])))) if late.any() else off
+    e_late = np.degrees(np.angle(np.exp(1j * (d[ok] - off_late))))
     return {"rms_deg": float(np.sqrt(np.mean(e**2))), "std_deg": float(np.std(e)),
             "inside_2sigma": float(np.mean(np.abs(e) <= 2.0 * s[ok])),
+            "inside_2sigma_settled_offset": float(np.mean(np.abs(e_late) <= 2.0 * s[ok])),
             "median_sigma_deg": float(np.median(s[ok])), "offset_deg": math.degrees(off),
             "rows": int(ok.sum())}
 
@@ -121,7 +132,8 @@ def run_trial(path: str | Path, downsample_hz: float | None = None,
         gated_share=float(res.summary["gated_share"]), delay_s=res.summary.get("delay_s"),
         health_verdict=str(res.summary.get("health_verdict")),
         restarts=len(res.report.restarts), wall_s=wall,
-        update_rate_hz=res.summary.get("update_rate_hz"))
+        update_rate_hz=res.summary.get("update_rate_hz"),
+        inside_2sigma_settled_offset=sc["inside_2sigma_settled_offset"])
 
 
 def run_suite(data_dir: str | Path, downsample_hz: float | None = None,
@@ -158,10 +170,17 @@ def suite_markdown(runs: dict[str, list[TrialScore]], command: str) -> str:
         "magnetometer noise) with the laboratory site only; gyro heading increments as input;",
         "the optical yaw only for scoring, with one constant offset per trial; rows with",
         "|pitch| and |roll| < 45°.  BROAD: Laidig et al., Data 6(7), 2021 (CC BY 4.0).",
+        "The offset is the circular mean of the error over the scored rows; \"settled offset\"",
+        "scores the same rows with the offset fitted on the rows after the start window only",
+        "(the converging rows otherwise make up a third of that mean and set it).",
     ]
     for title, scores in runs.items():
         lines += _table(title, scores)
     return "\n".join(lines) + "\n"
+
+
+def _percent(share: float | None) -> float | None:
+    return None if share is None else 100.0 * share
 
 
 def _table(title: str, scores: list[TrialScore]) -> list[str]:
@@ -170,14 +189,16 @@ def _table(title: str, scores: list[TrialScore]) -> list[str]:
         f"## {title}",
         "",
         "| trial | rate Hz | updates Hz | duration s | heading RMS ° | error std ° | inside 2σ "
-        "| median σ ° | mean NIS | gated | delay ms | health | restarts | real-time × |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| inside 2σ, settled offset | median σ ° | mean NIS | gated | delay ms | health "
+        "| restarts | real-time × |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in scores:
         lines.append(
             f"| {s.trial} | {s.rate_hz:.1f} | {_fmt(s.update_rate_hz or s.rate_hz, '.1f')} | "
             f"{s.duration_s:.0f} | {s.heading_rms_deg:.2f} | "
             f"{s.heading_std_deg:.2f} | {100 * s.inside_2sigma:.0f} % | "
+            f"{_fmt(_percent(s.inside_2sigma_settled_offset), '.0f')} % | "
             f"{s.median_sigma_deg:.2f} | {_fmt(s.mean_nis, '.2f')} | "
             f"{100 * s.gated_share:.0f} % | "
             f"{_fmt(None if s.delay_s is None else 1e3 * s.delay_s, '.1f')} | "
