@@ -782,6 +782,47 @@ def montecarlo_command(
             typer.echo(f"WARNING: {chk['warning']}", err=True)
 
 
+@app.command("budget")
+def budget_command(
+    ctx: typer.Context,
+    scenario: str = typer.Argument(..., help="Bundled scenario name or TOML path."),
+    runs: int = typer.Option(6, "--runs", help="Monte Carlo runs over the truth."),
+    terms: str = typer.Option(None, "--terms", help="Comma-separated terms to remove one at a "
+                              "time (default all): switched-loads, manoeuvre-currents, eddy, "
+                              "lag-delay, temperature, flicker, ins."),
+    minutes: float = typer.Option(None, "--minutes", help="Keep only the first minutes."),
+    seed: int = typer.Option(None, "--seed", help="Master seed (default: the scenario's)."),
+    after_s: float = typer.Option(300.0, "--after-s", help="Start of the scored part, s."),
+    output: str = typer.Option(None, "-o", "--output", help="Also write the table here (.md)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help=QUIET_HELP),
+) -> None:
+    """Error budget: the anchored filter's heading RMSE with each realism term of the simulator
+    removed in turn (same seeds), pooled over Monte Carlo runs over the truth."""
+    from magheading.analysis.budget import Term, budget_markdown, error_budget
+    from magheading.scenario import ScenarioError
+
+    try:
+        chosen = (tuple(Term) if not terms else
+                  tuple(Term(t.strip()) for t in terms.split(",") if t.strip()))
+    except ValueError:
+        _fail(f"--terms: unknown term in {terms!r} (have {', '.join(t.value for t in Term)})")
+        return
+    try:
+        bar = progress_line(ctx, "budget", quiet, unit="filter runs").counting(scenario)
+        rows = error_budget(scenario, runs, chosen, seed=seed, minutes=minutes,
+                            after_s=after_s, progress=bar)
+        bar.close()
+    except (ScenarioError, ValueError, KeyError, OSError) as exc:
+        _fail(str(exc))
+        return
+    text = budget_markdown(rows, command_line(ctx))
+    typer.echo(text, nl=False)
+    if output:
+        from pathlib import Path
+
+        Path(output).write_text(text)
+
+
 @app.command("report")
 def report_command(
     results: str = typer.Argument(..., help="Campaign results (.nc) from `montecarlo`."),
