@@ -24,6 +24,9 @@ Sections (``--only`` picks some; all by default):
 ``bench``
     ``python benchmarks/bench_ekf.py`` (the first part of ``make bench``): one EKF step
     against filterpy's.
+``budget``
+    ``magheading budget seed-paper --runs 6`` (:mod:`magheading.analysis.budget`): the anchored
+    filter's heading RMSE with each realism term of the simulator removed in turn.
 ``realdata``
     ``make realdata`` (the BROAD suite, :mod:`magheading.analysis.realdata`) when the module and
     ``../shared/data`` are there.
@@ -49,7 +52,7 @@ __all__ = ["SECTIONS", "block", "blocks", "update_readme", "main"]
 
 #: Section names in the order they appear in docs/results.md.
 SECTIONS: tuple[str, ...] = ("demo", "true-heading", "textbook", "seeds", "campaign", "bench",
-                             "realdata")
+                             "budget", "realdata")
 
 _ROOT = Path(__file__).resolve().parents[1]
 _BLOCK = re.compile(r"<!-- numbers:([a-z-]+) -->\n(.*?)<!-- /numbers:\1 -->", re.S)
@@ -284,6 +287,18 @@ def main(argv: list[str] | None = None) -> int:
             b = _bench()
             new["bench"] = _bench_table(b, "python benchmarks/bench_ekf.py")
             data["bench"] = b
+        if "budget" in only:
+            from .analysis.budget import budget_markdown, error_budget
+
+            log("error budget of seed-paper: 6 runs x 8 versions")
+            bmin = [] if args.minutes is None else [f"--minutes {args.minutes:g}"]
+            brows = error_budget("seed-paper", 6, minutes=args.minutes)
+            new["budget"] = budget_markdown(
+                brows, " ".join(["magheading budget seed-paper --runs 6", *bmin])).rstrip("\n")
+            data["budget"] = [{"removed": r.label, "rmse_deg": r.rmse_deg,
+                               "mean_sigma_deg": r.mean_sigma_deg, "mean_nees": r.mean_nees,
+                               "inside_2sigma": r.inside_2sigma, "share_deg": r.share_deg}
+                              for r in brows]
         if "realdata" in only:
             log("real-data suite")
             rd = _realdata(Path(tmp))
