@@ -11,10 +11,12 @@ from typing import Any, NoReturn
 import typer
 
 from .cli_support import (
+    FILTER_OPTION_HELP,
     PLOT_HELP,
     QUIET_HELP,
     check_plot_dir,
     command_line,
+    filter_config_from_options,
     interruptible,
     is_quiet,
     progress_line,
@@ -725,6 +727,7 @@ def montecarlo_command(
     store_every_s: float = typer.Option(1.0, "--store-every-s", help="Stored time spacing, s."),
     pcrb: bool = typer.Option(False, "--pcrb", help="Also store the PCRB along every run's truth."),
     truth: str = typer.Option("redraw", "--truth", help="redraw (default: coefficients, initial heading, map, INS errors, trajectory jitter per run) | noise-only (one truth, new noise)."),
+    filter_option: list[str] = typer.Option(None, "--filter-option", help=FILTER_OPTION_HELP),
     quiet: bool = typer.Option(False, "--quiet", "-q", help=QUIET_HELP),
 ) -> None:
     """Monte Carlo campaign: seeded runs of a scenario through a filter, saved as netCDF.
@@ -754,7 +757,8 @@ def montecarlo_command(
     engine = Engine.DASK if (workers is not None or scheduler is not None) else Engine.LOCAL
     try:
         spec = CampaignSpec(scenario, runs=runs, seed=seed, filter=filter_kind.lower(),
-                            minutes=minutes, store_every_s=store_every_s, truth=truth.lower())
+                            minutes=minutes, store_every_s=store_every_s, truth=truth.lower(),
+                            config=filter_config_from_options(filter_option))
         bar = progress_line(ctx, "montecarlo", quiet, unit="runs").counting(
             f"{scenario} ({engine.value})")
         with interruptible(bar, saved):
@@ -794,6 +798,7 @@ def budget_command(
     seed: int = typer.Option(None, "--seed", help="Master seed (default: the scenario's)."),
     after_s: float = typer.Option(300.0, "--after-s", help="Start of the scored part, s."),
     output: str = typer.Option(None, "-o", "--output", help="Also write the table here (.md)."),
+    filter_option: list[str] = typer.Option(None, "--filter-option", help=FILTER_OPTION_HELP),
     quiet: bool = typer.Option(False, "--quiet", "-q", help=QUIET_HELP),
 ) -> None:
     """Error budget: the anchored filter's heading RMSE with each realism term of the simulator
@@ -810,7 +815,8 @@ def budget_command(
     try:
         bar = progress_line(ctx, "budget", quiet, unit="filter runs").counting(scenario)
         rows = error_budget(scenario, runs, chosen, seed=seed, minutes=minutes,
-                            after_s=after_s, progress=bar)
+                            config=filter_config_from_options(filter_option), after_s=after_s,
+                            progress=bar)
         bar.close()
     except (ScenarioError, ValueError, KeyError, OSError) as exc:
         _fail(str(exc))

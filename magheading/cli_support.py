@@ -59,6 +59,47 @@ def is_quiet(ctx: typer.Context | None, local: bool = False) -> bool:
     return False
 
 
+FILTER_OPTION_HELP = ("KEY=VALUE: set a FilterConfig field for every run (repeatable; VALUE "
+                      "as JSON, e.g. lag_response_share=0.75 or adaptive_noise=false).")
+
+
+def filter_config_from_options(pairs: list[str] | tuple[str, ...] | None) -> Any:
+    """``FilterConfig()`` with ``KEY=VALUE`` overrides (``--filter-option``); None without any.
+
+    Raises
+    ------
+    ValueError
+        A pair without ``=``, an unknown field (or ``kind``: the command's ``--filter`` sets it),
+        or a value the configuration refuses.
+    """
+    if not pairs:
+        return None
+    import dataclasses
+    import json
+
+    from .estimation.config import FilterConfig
+
+    fields = {f.name for f in dataclasses.fields(FilterConfig)} - {"kind"}
+    kw: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--filter-option {pair!r}: expected KEY=VALUE")
+        if key not in fields:
+            raise ValueError(f"--filter-option: {key!r} is not a FilterConfig field (have "
+                             f"{', '.join(sorted(fields))})")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw.strip()
+        kw[key] = tuple(value) if isinstance(value, list) else value
+    try:
+        return FilterConfig(**kw)
+    except TypeError as exc:
+        raise ValueError(f"--filter-option: {exc}") from None
+
+
 def progress_line(ctx: typer.Context | None, label: str, quiet: bool = False,
                   unit: str = "") -> ProgressLine:
     """The progress line of a command on stderr (silent with ``--quiet``)."""

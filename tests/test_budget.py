@@ -61,3 +61,34 @@ def test_budget_cli_names_unknown_terms():
     res = CliRunner().invoke(app, ["budget", "seed-paper", "--terms", "eddy,wind"])
     assert res.exit_code != 0
     assert "wind" in res.output and "switched-loads" in res.output
+
+
+def test_filter_options_set_the_config_and_name_bad_ones():
+    from magheading.cli_support import filter_config_from_options
+
+    assert filter_config_from_options(None) is None
+    cfg = filter_config_from_options(["lag_response_share=0.75", "lag_rate_delay_samples=0",
+                                      "adaptive_noise=false"])
+    assert cfg.lag_response_share == 0.75 and cfg.lag_rate_delay_samples == 0
+    assert cfg.adaptive_noise is False
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        filter_config_from_options(["lag_response_share"])
+    with pytest.raises(ValueError, match="'no_such_field' is not a FilterConfig field"):
+        filter_config_from_options(["no_such_field=1"])
+    with pytest.raises(ValueError, match="kind"):
+        filter_config_from_options(["kind=ekf"])
+    with pytest.raises(ValueError, match="lag_response_share"):
+        filter_config_from_options(["lag_response_share=2"])
+
+
+def test_budget_cli_passes_filter_options(tmp_path):
+    args = ["budget", "seed-paper", "--runs", "1", "--minutes", "6", "--terms", "lag-delay",
+            "--quiet"]
+    plain = CliRunner().invoke(app, args)
+    exact = CliRunner().invoke(app, [*args, "--filter-option", "lag_response_share=0.75",
+                                     "--filter-option", "lag_rate_delay_samples=0"])
+    assert plain.exit_code == 0 and exact.exit_code == 0, exact.output
+    assert "--filter-option lag_response_share=0.75" in exact.output  # the command in the table
+    assert plain.output.splitlines()[4] != exact.output.splitlines()[4]  # another filter
+    bad = CliRunner().invoke(app, [*args, "--filter-option", "nope=1"])
+    assert bad.exit_code != 0 and "nope" in bad.output
