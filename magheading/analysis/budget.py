@@ -139,9 +139,9 @@ def error_budget(
     list of BudgetRow
         The full scenario first, then one row per term.
     """
-    from magheading.analysis.montecarlo import run_seed
+    from magheading.analysis.montecarlo import run_seed, varied_scenario
     from magheading.estimation.ekf import FilterConfig
-    from magheading.scenario import load_scenario, stream, vary_scenario
+    from magheading.scenario import load_scenario
     from magheading.trajectory import plan_duration_s
 
     if int(runs) < 1:
@@ -164,7 +164,7 @@ def error_budget(
     done, total = 0, int(runs) * len(versions)
     for i in range(int(runs)):
         s = run_seed(master, i)
-        varied = vary_scenario(base, stream(s, "trajectory"))
+        varied = varied_scenario(base, s)
         for v in versions:
             scn = varied if v is None else without_term(varied, v)
             e, sg = _run(scn, s, total_min, cfg, after_s)

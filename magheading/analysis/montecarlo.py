@@ -102,6 +102,7 @@ __all__ = [
     "Engine",
     "CampaignSpec",
     "run_seed",
+    "varied_scenario",
     "run_one",
     "campaign_simulator",
     "run_campaign",
@@ -346,6 +347,14 @@ def _cached_prior(spec: CampaignSpec, record: Any) -> Any:
 _SCENARIOS: dict[str, Any] = {}
 
 
+def varied_scenario(scenario: Any, seed: int, variation: Any = None) -> Any:
+    """The truth of the run with simulation seed ``seed``: ``scenario`` varied by
+    :func:`~magheading.scenario.vary_scenario` with the seed's ``trajectory`` stream."""
+    from magheading.scenario import stream, vary_scenario
+
+    return vary_scenario(scenario, stream(seed, "trajectory"), variation)
+
+
 def simulate_run(spec: CampaignSpec, seed: int) -> tuple[Any, Any]:
     """Record and truth of one run with simulation seed ``seed`` (module docstring, Truth).
 
@@ -354,7 +363,7 @@ def simulate_run(spec: CampaignSpec, seed: int) -> tuple[Any, Any]:
     ``trajectory`` stream, simulated (new map included) with the seed, cut to the scenario's
     duration (or ``minutes``).
     """
-    from magheading.scenario import Simulator, load_scenario, stream, vary_scenario
+    from magheading.scenario import Simulator, load_scenario
     from magheading.trajectory import plan_duration_s
 
     if spec.truth == "noise-only":
@@ -363,7 +372,7 @@ def simulate_run(spec: CampaignSpec, seed: int) -> tuple[Any, Any]:
     scn = _SCENARIOS.get(key)
     if scn is None:
         scn = _SCENARIOS[key] = load_scenario(spec.scenario)
-    varied = vary_scenario(scn, stream(seed, "trajectory"), spec.truth_variation())
+    varied = varied_scenario(scn, seed, spec.truth_variation())
     minutes = plan_duration_s(scn.plan) / 60.0
     if spec.minutes is not None:
         minutes = min(minutes, float(spec.minutes))

@@ -38,8 +38,10 @@ and a bus delay at tens of ms, so ≥ 70 % of the sum; it stays off by default, 
 :class:`~.config.FilterConfig`).  The exact recursion needs the rates of the sample's own
 interval (``lag_rate_delay_samples = 0``); with those of the interval before it is one sample
 late.  Measured on a simulated 10 Hz flight with only a 0.1 s sensor lag
-(perfect attitude, no map): the residual of the true state in the S-turns fell from 27–38 nT
-rms to 11–14 nT (white noise 10 nT) and the cruise heading bias from −0.12° to −0.03°.  The
+(perfect attitude, no map): the residual of the true state in the S-turns, per axis, is 35–49 nT
+rms with the rates of the interval before, 27–38 nT with the sample's own, and 10–14 nT
+through the response (white noise 10 nT); the filter's cruise heading bias on that flight went
+from −0.20° (interval before, no response) to −0.08° (own interval, share 0.75).  The
 heading rate is not passed through it: it changes smoothly with the bank angle (the
 second-order term is a few nT), and it is also the process input.
 """
