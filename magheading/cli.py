@@ -422,6 +422,7 @@ def estimate_command(
     fix_field: bool = typer.Option(False, "--fix-field", help="Hold T at the field model."),
     fix_inclination: bool = typer.Option(False, "--fix-inclination", help="Hold I at the field model."),
     yaw_rate_bias: bool = typer.Option(False, "--yaw-rate-bias", help="Estimate the heading-rate bias (INS heading correction); filters only."),
+    yaw_rate_scale: bool = typer.Option(False, "--yaw-rate-scale", help="Estimate the heading-rate scale-factor error (heading input off by a share of the angle turned, e.g. a gyro's); filters only."),
     lag: bool = typer.Option(None, "--lag/--no-lag", help="Lag/delay state (magnetometer delay plus sensor lag to first order; reported as delay_s): default on for the anchored filter, off for ekf; filters only."),
     mag_noise_nT: float = typer.Option(10.0, "--mag-noise-nT", help="Magnetometer noise, nT: the prior of its online estimate (anchored) or the fixed value (ekf)."),
     delay_s: float = typer.Option(None, "--delay-s", help="Magnetometer delay behind the attitude, s (applied to every row; default none)."),
@@ -444,7 +445,7 @@ def estimate_command(
                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                   delay_s=delay_s, calibration=calibration,
                   fixed_calibration=fixed_calibration, ctx=ctx, plot=plot, quiet=quiet,
-                  max_update_rate_hz=max_update_rate_hz)
+                  max_update_rate_hz=max_update_rate_hz, yaw_rate_scale=yaw_rate_scale)
 
 
 def _estimate_interrupted(ctx: Any, output: str, checkpoint: str | None, resumable: bool) -> str:
@@ -467,7 +468,8 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
                   field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                   delay_s=None, calibration=None, fixed_calibration=False, ctx=None,
-                  plot=None, quiet=False, max_update_rate_hz=30.0) -> None:
+                  plot=None, quiet=False, max_update_rate_hz=30.0,
+                  yaw_rate_scale=False) -> None:
     """The body of ``estimate`` (and of its alias ``estimate-switching``)."""
     bar = progress_line(ctx, "estimate", quiet, unit="rows")
     with interruptible(bar, lambda: _estimate_interrupted(
@@ -477,14 +479,14 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
                        field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                        yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                        delay_s, calibration, fixed_calibration, bar, plot,
-                       is_quiet(ctx, quiet), max_update_rate_hz)
+                       is_quiet(ctx, quiet), max_update_rate_hz, yaw_rate_scale)
 
 
 def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  # type: ignore[no-untyped-def]
                    field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                    yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                    delay_s, calibration, fixed_calibration, bar, plot, quiet,
-                   max_update_rate_hz=30.0) -> None:
+                   max_update_rate_hz=30.0, yaw_rate_scale=False) -> None:
     import json
     from dataclasses import replace
     from pathlib import Path
@@ -523,7 +525,8 @@ def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  
 
             anomaly = read_grid(anomaly_map)
         cfg = replace(FilterConfig(), fix_field=fix_field, fix_inclination=fix_inclination,
-                      yaw_rate_bias=yaw_rate_bias, lag=lag, mag_noise_nT=mag_noise_nT,
+                      yaw_rate_bias=yaw_rate_bias, yaw_rate_scale=yaw_rate_scale, lag=lag,
+                      mag_noise_nT=mag_noise_nT,
                       attitude_noise_deg=attitude_noise_deg, mag_delay_s=delay_s,
                       max_update_rate_hz=_update_rate_limit(max_update_rate_hz))
         if fixed_calibration and not calibration:

@@ -1257,7 +1257,9 @@ def generator_metadata(scn: Scenario, fluxgate: Any, carrier: CarrierModel,
         terms.append(f"heading rate: ARW {ins.gyro_arw_deg_rth:g} °/√h, bias instability "
                      f"(Gauss–Markov) {ins.gyro_bias_gm_sigma_dph:g} °/h τ "
                      f"{ins.gyro_bias_gm_tau_s:g} s, turn-on bias σ {ins.gyro_turn_on_sigma_dph:g}"
-                     f" °/h, constant {ins.gyro_bias_dps:g} °/s")
+                     f" °/h, constant {ins.gyro_bias_dps:g} °/s"
+                     + (f", scale factor {100 * ins.gyro_scale_factor:g} %"
+                        if ins.gyro_scale_factor else ""))
     if ins.attitude_gm_sigma_deg or ins.attitude_schuler_sigma_deg or \
             ins.attitude_turn_on_sigma_deg:
         terms.append(f"attitude errors: white {ins.attitude_noise_deg:g}°, Gauss–Markov "

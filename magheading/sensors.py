@@ -52,7 +52,8 @@ on row ``k`` is ``b_c + b_k + w_k`` with a constant (turn-on) bias ``b_c``
 ``b_k`` (bias instability: ``gyro_bias_gm_sigma_dph``, ``gyro_bias_gm_tau_s``, exact on the
 sample times) and white noise ``w_k`` of variance ``ARW²/Δt_k + gyro_noise_dps²`` (angle random
 walk ``gyro_arw_deg_rth`` in deg/√h, so the integrated heading random-walks with intensity
-ARW² whatever the sample rate).  The INS heading ``ins_yaw`` is the true heading plus the
+ARW² whatever the sample rate), plus a scale-factor error ``s·ψ̇_k`` (``gyro_scale_factor``,
+unit 1, default 0: the integrated heading is off by that share of the angle turned).  The INS heading ``ins_yaw`` is the true heading plus the
 integral of that same rate error (so the two outputs agree, as in a free-azimuth INS), plus a
 constant bias, a deterministic drift (deg/hour from the first sample) and white output noise.
 
@@ -801,6 +802,9 @@ class AttitudeReferenceModel:
         standard deviation (deg/h) and correlation time (s).
     gyro_turn_on_sigma_dph : float
         Standard deviation of a constant heading-rate bias drawn once per run, deg/h.
+    gyro_scale_factor : float
+        Scale-factor error of the heading rate, unit 1 (0.002 = 0.2 %: the output is
+        ``(1 + s)`` times the true rate plus the other errors); default 0 (no such error).
     ins_yaw_integrates_rate_errors : bool
         The INS heading carries the integral of the heading-rate errors (default ``True``:
         both outputs come from the same gyro, as in a free-azimuth INS).
@@ -823,12 +827,16 @@ class AttitudeReferenceModel:
     gyro_bias_gm_tau_s: float = 600.0
     gyro_turn_on_sigma_dph: float = 0.0
     ins_yaw_integrates_rate_errors: bool = True
+    gyro_scale_factor: float = 0.0
 
     def __post_init__(self) -> None:
         o = "AttitudeReferenceModel"
         for name in ("pitch_bias_deg", "roll_bias_deg", "yaw_bias_deg", "yaw_drift_dph",
-                     "gyro_bias_dps"):
+                     "gyro_bias_dps", "gyro_scale_factor"):
             _number(o, name, getattr(self, name))
+        if not abs(self.gyro_scale_factor) < 0.5:
+            raise SensorError(f"{o}.gyro_scale_factor: expected a share (0.002 = 0.2 %), got "
+                              f"{self.gyro_scale_factor!r}")
         for name in ("attitude_noise_deg", "attitude_gm_sigma_deg", "yaw_noise_deg",
                      "gyro_noise_dps", "attitude_schuler_sigma_deg",
                      "attitude_turn_on_sigma_deg", "gyro_arw_deg_rth", "gyro_bias_gm_sigma_dph",
@@ -858,7 +866,8 @@ class AttitudeReferenceModel:
     def heading_rate_is_perfect(self) -> bool:
         """True when the heading-rate output carries no error at all."""
         return not (self.gyro_bias_dps or self.gyro_noise_dps or self.gyro_arw_deg_rth
-                    or self.gyro_bias_gm_sigma_dph or self.gyro_turn_on_sigma_dph)
+                    or self.gyro_bias_gm_sigma_dph or self.gyro_turn_on_sigma_dph
+                    or self.gyro_scale_factor)
 
     def measure(
         self,
@@ -924,6 +933,8 @@ class AttitudeReferenceModel:
         if self.yaw_noise_deg > 0.0:  # drawn before the rate noise (stream order kept)
             yaw_err = yaw_err + math.radians(self.yaw_noise_deg) * rng.standard_normal(n)
         rate_err = self.rate_error(t, slow) + math.radians(self.gyro_bias_dps)
+        if self.gyro_scale_factor:  # no draw: the random streams are unchanged
+            rate_err = rate_err + self.gyro_scale_factor * arrays["yaw_rate_rad_s"]
         if self.gyro_noise_dps > 0.0:
             rate_err = rate_err + math.radians(self.gyro_noise_dps) * rng.standard_normal(n)
         if self.ins_yaw_integrates_rate_errors:

@@ -342,7 +342,8 @@ def bound_model(record: FlightRecord, inputs: FilterInputs,
     prior[12:15] = cfg.permanent_sigma0_nT
     gen = record.meta.get("generator") if isinstance(record.meta, dict) else None
     if not isinstance(gen, dict):
-        plain = FilterConfig(**{**cfg.__dict__, "yaw_rate_bias": False, "lag": False})
+        plain = FilterConfig(**{**cfg.__dict__, "yaw_rate_bias": False,
+                                "yaw_rate_scale": False, "lag": False})
         return BoundModel(
             source="filter", prior_sigma=prior, core_rw=plain.q_rate[:N_CORE],
             attitude_white=math.radians(cfg.attitude_noise_deg), mag_white=cfg.mag_noise_nT,
@@ -473,6 +474,7 @@ def pcrb(
     P = np.zeros((n, n))
     if bm.source == "filter":
         _, P0 = initial_state(inputs, FilterConfig(**{**cfg.__dict__, "yaw_rate_bias": False,
+                                                          "yaw_rate_scale": False,
                                                           "lag": False}))
         P[:N_CORE, :N_CORE] = P0[:N_CORE, :N_CORE]
     else:

@@ -12,7 +12,7 @@ Output columns (one row per input sample, same order): ``time_s``, ``heading_mag
 ``inclination_deg``, ``inclination_sigma_deg``, ``field_nT``, ``field_sigma_nT``, ``a`` … ``k``,
 ``P_nT``, ``Q_nT``, ``R_nT``, each coefficient with a ``_sigma`` column, ``nis``, ``gated``,
 ``warmup`` (inside the start window), and with the optional states ``yaw_rate_bias_dps``,
-``lag_s`` (+ sigmas) and ``ins_heading_corrected_deg`` (the INS heading corrected by the filter).
+``yaw_rate_scale``, ``lag_s`` (+ sigmas) and ``ins_heading_corrected_deg`` (the INS heading corrected by the filter).
 """
 
 from __future__ import annotations
@@ -123,6 +123,8 @@ class EstimateOptions:
                 bad.append("--lag (fluxgate lag state) needs a filter")
             if self.config.yaw_rate_bias:
                 bad.append("--yaw-rate-bias (heading-rate bias state) needs a filter")
+            if self.config.yaw_rate_scale:
+                bad.append("--yaw-rate-scale (heading-rate scale-factor state) needs a filter")
             if self.config.mag_delay_s is not None:
                 bad.append("--delay-s (magnetometer delay) needs a filter")
         if self.switching is not None and not (kind.follows_changes or self.event_times_s):
@@ -221,7 +223,7 @@ def fit_whole_flight(
     from .batch import cumulative_offsets, fit_window
     from .start import initial_state
 
-    cfg = replace(config, yaw_rate_bias=False, lag=False)
+    cfg = replace(config, yaw_rate_bias=False, yaw_rate_scale=False, lag=False)
     x0, P0 = initial_state(inputs, cfg)
     n = len(inputs)
     step = max(1, n // max_samples)

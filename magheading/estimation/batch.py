@@ -1,7 +1,8 @@
 """Batch maximum-a-posteriori fit of the static Poisson problem over a window (Gauss–Newton).
 
 Over a short window the coefficients are constant and the heading is ``ψ₀`` plus the integrated
-rate input, so the 15 (or 16 with the rate bias) parameters at the window start can be fitted by
+rate input (times ``1 + s`` with the scale-factor state), so the 15 (or more with the optional
+rate-bias and scale-factor states) parameters at the window start can be fitted by
 regularized Gauss–Newton with all residuals linearized at the *same* point.  That makes the
 posterior information honest in the weakly observable directions (the EKF linearized at moving
 estimates is not), and it is the start of the default :class:`~.ekf.FilterKind.ANCHORED`
@@ -19,7 +20,7 @@ from ._jit import jit
 from .layout import FIELD, HEADING, INCLINATION
 from .models import measurement_model
 
-__all__ = ["BatchFit", "fit_window", "cumulative_offsets"]
+__all__ = ["BatchFit", "fit_window", "cumulative_offsets", "turned_angle"]
 
 
 @jit
@@ -38,11 +39,15 @@ def whitened_residuals(
     lag_idx: int,
     res: np.ndarray,
     jac: np.ndarray,
+    turned: np.ndarray,
+    scale_idx: int,
 ) -> None:
     """Whitened residuals ``L⁻¹(z − h)`` (3N,) and their Jacobian ``−L⁻¹H`` (3N, n), in place.
 
     ``cum`` (N, 3): known heading/inclination/field offsets from the window start; ``tk`` (N,):
-    time since the window start (for the rate-bias column); the residual uses the attitude
+    time since the window start (for the rate-bias column); ``turned`` (N,): the heading-rate
+    input's integral since the window start (for the scale-factor column, ``scale_idx``; unused
+    when −1); the residual uses the attitude
     ``pitch``, ``roll``, the Jacobian and ``R = L Lᵀ`` the smoothed ``att_jac`` (N, 2).  Rows of
     samples with a NaN measurement are zero.
     """
@@ -66,6 +71,8 @@ def whitened_residuals(
         xk[HEADING] += cum[k, 0]
         if bias_idx >= 0:
             xk[HEADING] -= theta[bias_idx] * tk[k]
+        if scale_idx >= 0:
+            xk[HEADING] += theta[scale_idx] * turned[k]
         xk[INCLINATION] += cum[k, 1]
         xk[FIELD] += cum[k, 2]
         measurement_model(xk, att_jac[k, 0], att_jac[k, 1], rates[k, 0], rates[k, 1],
@@ -75,6 +82,9 @@ def whitened_residuals(
         if bias_idx >= 0:
             for i in range(3):
                 H[i, bias_idx] -= tk[k] * H[i, HEADING]
+        if scale_idx >= 0:
+            for i in range(3):
+                H[i, scale_idx] += turned[k] * H[i, HEADING]
         R = np.zeros((3, 3))
         for i in range(3):
             R[i, i] += mag_var
@@ -100,7 +110,8 @@ def cumulative_offsets(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Known offsets of heading, inclination and field from sample ``start`` onwards.
 
-    Returns ``(cum (N−start, 3), tk (N−start,))``; ``cum[0] = 0``.
+    Returns ``(cum (N−start, 3), tk (N−start,))``; ``cum[0] = 0``.  (The heading-rate input's
+    part of ``cum[:, 0]`` alone is :func:`turned_angle`.)
     """
     step = increments[start:].copy()
     step[:, 0] += rates[start:, 0] * dt[start:]
@@ -108,6 +119,15 @@ def cumulative_offsets(
     cum = np.cumsum(step, axis=0)
     tk = np.cumsum(np.r_[0.0, dt[start + 1 :]])
     return cum, tk
+
+
+def turned_angle(rates: np.ndarray, dt: np.ndarray, start: int) -> np.ndarray:
+    """The heading-rate input integrated from sample ``start`` on, rad (N−start,), 0 at
+    ``start``: what the scale-factor state multiplies (NaN rates count as no turn)."""
+    step = np.nan_to_num(np.asarray(rates, float)[start:, 0] * np.asarray(dt, float)[start:])
+    if step.size:
+        step[0] = 0.0
+    return np.cumsum(step)
 
 
 @dataclass(frozen=True)
@@ -142,11 +162,15 @@ class BatchFit:
     iterations: int
     offsets: np.ndarray
 
-    def state_at(self, k: int, cum: np.ndarray, tk: np.ndarray, bias_idx: int = -1) -> np.ndarray:
-        """The fitted state at window sample ``k``."""
+    def state_at(self, k: int, cum: np.ndarray, tk: np.ndarray, bias_idx: int = -1,
+                 scale_idx: int = -1, turned: np.ndarray | None = None) -> np.ndarray:
+        """The fitted state at window sample ``k`` (``turned``: :func:`turned_angle` at the
+        fitted samples, needed with ``scale_idx``)."""
         x = self.theta.copy()
         x[HEADING] = wrap_angle(x[HEADING] + cum[k, 0] + self.offsets[k, 0]
-                                - (x[bias_idx] * tk[k] if bias_idx >= 0 else 0.0))
+                                - (x[bias_idx] * tk[k] if bias_idx >= 0 else 0.0)
+                                + (x[scale_idx] * turned[k]
+                                   if scale_idx >= 0 and turned is not None else 0.0))
         x[INCLINATION] += cum[k, 1] + self.offsets[k, 1]
         x[FIELD] += cum[k, 2] + self.offsets[k, 2]
         return x
@@ -184,6 +208,8 @@ def fit_window(
     walk_rates: np.ndarray | None = None,
     accept_cost_factor: float = 1.5,
     guess: np.ndarray | None = None,
+    scale_idx: int = -1,
+    turned: np.ndarray | None = None,
 ) -> BatchFit:
     """Regularized nonlinear least-squares MAP fit (scipy's Levenberg–Marquardt), multi-start.
 
@@ -210,6 +236,11 @@ def fit_window(
         A first start point at the window start (a previous fit of the same window's first
         part); the heading starts of ``heading_offsets_rad`` follow only if its data cost is not
         acceptable.
+    scale_idx : int
+        Position of the heading-rate scale-factor state (−1: none).
+    turned : ndarray (N,) | None
+        The heading-rate input integrated from the window start (:func:`turned_angle`),
+        needed with ``scale_idx``.
     """
     from scipy.optimize import least_squares
 
@@ -239,6 +270,10 @@ def fit_window(
         dk = np.diff(knot_t)
         D = np.eye(K) - np.eye(K, k=-1)  # successive differences, knot 0 = 0
     cum_eff = cum.copy()
+    if scale_idx >= 0 and turned is None:
+        raise ValueError("fit_window: the scale-factor state needs the turned angle")
+    turned_a = (np.zeros(N) if turned is None
+                else np.ascontiguousarray(np.asarray(turned, float)))
 
     def offsets_of(v: np.ndarray) -> np.ndarray:
         off = np.zeros((N, 3))
@@ -266,7 +301,7 @@ def fit_window(
     def evaluate(v: np.ndarray) -> None:
         cum_eff[:] = cum + offsets_of(v)
         whitened_residuals(full(v), z, pitch, roll, att_jac, rates, cum_eff, tk, mag_var,
-                           att_var, bias_idx, lag_idx, res, jac)
+                           att_var, bias_idx, lag_idx, res, jac, turned_a, scale_idx)
 
     def fun(v: np.ndarray) -> np.ndarray:
         evaluate(v)

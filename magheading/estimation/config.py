@@ -82,7 +82,13 @@ class FilterConfig:
     not yet separate the two (their start-window fit is unstable).  Heading-rate input errors
     that grow with the angle turned (scale factor, axis misalignment of a MEMS gyro) enter as
     a random walk of ``heading_turn_rw_deg_rtdeg`` degrees per √degree turned, on top of
-    ``heading_rw_deg_rts`` per √s.
+    ``heading_rw_deg_rts`` per √s.  A constant scale-factor error of that input (a gyro's heading
+    integrated by ``1 + s`` times the angle turned) is better modelled as a state:
+    ``yaw_rate_scale`` (off by default) adds it, ``ψ_{k+1} = ψ_k + (1 + s)·Δψ_input``, with prior
+    σ ``yaw_rate_scale_sigma0`` (unit 1: 0.005 = 0.5 %) and a random walk of
+    ``yaw_rate_scale_rw_rts`` per √s (the scale of a MEMS gyro drifts slowly with temperature).
+    The lag term of the measurement model keeps the input rate without the scale: the
+    neglected term ``τ·s·ψ̇`` is 2.5·10⁻⁴ rad of heading at τ = 0.05 s, s = 0.5 %, 1 rad/s.
 
     Magnetometer delay against the attitude (``mag_delay_s``, s; :mod:`.timing`): a number
     applies it from the first row.  ``None`` with ``estimate_delay=True`` (experimental, off
@@ -144,6 +150,9 @@ class FilterConfig:
     yaw_rate_bias: bool = False
     yaw_rate_bias_sigma0_dps: float = 0.05
     yaw_rate_bias_rw_dps_rts: float = 1e-5
+    yaw_rate_scale: bool = False
+    yaw_rate_scale_sigma0: float = 0.005
+    yaw_rate_scale_rw_rts: float = 1e-5
     lag: bool | None = None
     lag_prior_s: float = 0.0
     lag_sigma0_s: float = 0.05
@@ -174,7 +183,8 @@ class FilterConfig:
 
     def __post_init__(self) -> None:
         for name in ("heading_sigma0_deg", "inclination_sigma0_deg", "field_sigma0_nT",
-                     "induced_sigma0", "permanent_sigma0_nT", "mag_noise_nT"):
+                     "induced_sigma0", "permanent_sigma0_nT", "mag_noise_nT",
+                     "yaw_rate_scale_sigma0"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"FilterConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.coefficient_covariance is not None:
@@ -224,6 +234,9 @@ class FilterConfig:
             raise ValueError("FilterConfig.gated_recovery_s must be >= 0")
         if self.max_update_rate_hz is not None and not self.max_update_rate_hz >= 0:
             raise ValueError("FilterConfig.max_update_rate_hz must be >= 0 Hz (None or 0: off)")
+        if not (self.yaw_rate_scale_sigma0 < 0.5 and self.yaw_rate_scale_rw_rts >= 0):
+            raise ValueError("FilterConfig: yaw_rate_scale_sigma0 < 0.5 (unit 1: 0.005 = 0.5 %) "
+                             "and yaw_rate_scale_rw_rts >= 0")
         if self.jacobian_attitude_window_s < 0:
             raise ValueError("FilterConfig.jacobian_attitude_window_s must be >= 0")
 
@@ -267,7 +280,8 @@ class FilterConfig:
 
     @property
     def layout(self) -> StateLayout:
-        return StateLayout(yaw_rate_bias=self.yaw_rate_bias, lag=self.lag_on)
+        return StateLayout(yaw_rate_bias=self.yaw_rate_bias, lag=self.lag_on,
+                           yaw_rate_scale=self.yaw_rate_scale)
 
     @property
     def lag_on(self) -> bool:
@@ -293,6 +307,8 @@ class FilterConfig:
         q[PERMANENT] = 0.0 if self.fix_coefficients else self.permanent_rw_nT_rts**2
         if self.yaw_rate_bias:
             q[lay.bias_index] = np.radians(self.yaw_rate_bias_rw_dps_rts) ** 2
+        if self.yaw_rate_scale:
+            q[lay.scale_index] = self.yaw_rate_scale_rw_rts**2
         return q
 
     @property

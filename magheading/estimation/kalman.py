@@ -473,11 +473,13 @@ def ekf_step(
     lag_idx: int,
     gate: float,
     mode: int,
+    scale_idx: int = -1,
 ) -> tuple[float, bool, float]:
     """One predict + update (see :func:`ekf_step_ws`); allocates its own workspace."""
     ws, wj = make_workspace(x.shape[0])
     return ekf_step_ws(x, P, x_lin, z, pitch, roll, att_jac, rates, dt, increments, q_rate,
-                       mag_var, att_var, extra_R, bias_idx, lag_idx, gate, mode, ws, wj)
+                       mag_var, att_var, extra_R, bias_idx, lag_idx, gate, mode, scale_idx,
+                       ws, wj)
 
 
 #: Column offsets of the update record in the workspaces of :func:`ekf_step_ws` for an
@@ -513,6 +515,7 @@ def ekf_step_ws(
     lag_idx: int,
     gate: float,
     mode: int,
+    scale_idx: int,
     ws: np.ndarray,
     wj: np.ndarray,
 ) -> tuple[float, bool, float]:
@@ -553,6 +556,8 @@ def ekf_step_ws(
         NIS gate.
     mode : int
         ``MODE_EKF``, ``MODE_ANCHORED`` or ``MODE_COVARIANCE``.
+    scale_idx : int
+        Position of the heading-rate scale-factor state (−1 when absent).
     ws, wj : ndarray
         Workspaces from :func:`make_workspace`; afterwards they hold the update record
         (:data:`WS_H_NU`), valid when a measurement was used.
@@ -565,7 +570,7 @@ def ekf_step_ws(
     n = x.shape[0]
     if dt > 0.0:
         predict_state(x, P, q_rate, dt, rates[0], increments[0], increments[1], increments[2],
-                      bias_idx)
+                      bias_idx, scale_idx)
         if mode == MODE_ANCHORED:
             x_lin[1] += increments[1]
             x_lin[2] += increments[2]

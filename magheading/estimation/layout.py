@@ -2,7 +2,9 @@
 
 The paper's state is ``[ψ_m, I, T, a, b, c, d, e, f, g, h, k, P, Q, R]`` (15 states).  Optional
 blocks extend it: ``yaw_rate_bias`` (bias of the heading-rate input, rad/s — with it the filter
-outputs a corrected INS heading) and ``lag`` (fluxgate first-order time constant, s).
+outputs a corrected INS heading), ``yaw_rate_scale`` (scale-factor error of the heading-rate
+input, unit 1: the heading moves by ``(1 + s)`` times the input's increment) and ``lag``
+(fluxgate first-order time constant, s).
 
 Code never indexes the state with bare numbers: it uses :class:`StateLayout` slices or the
 module constants below (the fixed positions of the 15 core states).
@@ -60,12 +62,15 @@ class StateLayout:
     ----------
     yaw_rate_bias : bool
         Add a heading-rate-input bias state (rad/s).
+    yaw_rate_scale : bool
+        Add a heading-rate-input scale-factor state (unit 1).
     lag : bool
         Add a fluxgate time-constant state (s).
     """
 
     yaw_rate_bias: bool = False
     lag: bool = False
+    yaw_rate_scale: bool = False
 
     @property
     def blocks(self) -> tuple[Block, ...]:
@@ -79,6 +84,9 @@ class StateLayout:
         pos = N_CORE
         if self.yaw_rate_bias:
             out.append(Block("yaw_rate_bias", pos, ("yaw_rate_bias",), ("rad/s",)))
+            pos += 1
+        if self.yaw_rate_scale:
+            out.append(Block("yaw_rate_scale", pos, ("yaw_rate_scale",), ("1",)))
             pos += 1
         if self.lag:
             out.append(Block("lag", pos, ("lag",), ("s",)))
@@ -113,6 +121,11 @@ class StateLayout:
     def bias_index(self) -> int:
         """Index of the yaw-rate bias state, or -1 when absent (for the compiled kernels)."""
         return self.index("yaw_rate_bias") if self.yaw_rate_bias else -1
+
+    @property
+    def scale_index(self) -> int:
+        """Index of the yaw-rate scale-factor state, or -1 when absent."""
+        return self.index("yaw_rate_scale") if self.yaw_rate_scale else -1
 
     @property
     def lag_index(self) -> int:

@@ -9,10 +9,11 @@ present the sensor sees the field delayed by a first-order lag, approximated to 
 ``M = C − τ Ċ`` with ``Ċ`` built from the heading, pitch and roll rates.
 
 Process model: the heading is propagated with the heading-rate input
-``ψ_m(k) = ψ_m(k−1) + (ω_k − b_ω)·Δt_k + Δψ_k`` (``Δψ_k`` = minus the known change of the
-declination along the track), ``I`` and ``T`` follow the known model increments ``ΔI_k, ΔT_k``
-plus a random walk, the coefficients are random walks.  So ``Φ`` is the identity except for the
-``−Δt`` coupling of heading to the rate bias.
+``ψ_m(k) = ψ_m(k−1) + ((1 + s_ω)·ω_k − b_ω)·Δt_k + Δψ_k`` (``Δψ_k`` = minus the known change of
+the declination along the track; ``b_ω`` and ``s_ω`` the optional rate-bias and scale-factor
+states), ``I`` and ``T`` follow the known model increments ``ΔI_k, ΔT_k`` plus a random walk,
+the coefficients are random walks.  So ``Φ`` is the identity except for the ``−Δt`` coupling of
+heading to the rate bias and the ``ω_k·Δt_k`` coupling of heading to the scale factor.
 
 All functions here are scalar numpy code compiled by numba when available (see ``_jit`` and
 :func:`jit_kernel`); they write into caller-provided arrays to avoid allocation in the inner
@@ -239,14 +240,24 @@ def predict_state(
     d_inclination: float,
     d_field: float,
     bias_idx: int,
+    scale_idx: int,
 ) -> None:
     """Propagate state and covariance over one interval, in place.
 
     ``q_rate`` (n,) are random-walk intensities (state unit² per second); ``P += diag(q)·Δt`` after
-    the transition ``Φ`` (identity, plus ``Φ[ψ, b] = −Δt`` with the bias state).
+    the transition ``Φ`` (identity, plus ``Φ[ψ, b] = −Δt`` with the bias state and
+    ``Φ[ψ, s] = ω·Δt``, the input's heading increment, with the scale-factor state).
     """
     n = x.shape[0]
-    x[HEADING] += heading_rate * dt + d_heading
+    turn = heading_rate * dt
+    if scale_idx >= 0 and np.isfinite(turn):
+        # Φ P Φᵀ with Φ = I + ω Δt e_ψ e_sᵀ (row then column ψ; before the mean moves)
+        for j in range(n):
+            P[HEADING, j] += turn * P[scale_idx, j]
+        for i in range(n):
+            P[i, HEADING] += turn * P[i, scale_idx]
+        x[HEADING] += x[scale_idx] * turn
+    x[HEADING] += turn + d_heading
     x[INCLINATION] += d_inclination
     x[FIELD] += d_field
     if bias_idx >= 0:

@@ -7,7 +7,7 @@ uncertainty) ``declination_sigma_deg`` and ``heading_sigma_deg`` (σ of the true
 the anomaly map), ``inclination_deg``, ``inclination_sigma_deg``,
 ``field_nT``, ``field_sigma_nT``, ``a`` … ``k``, ``P_nT``, ``Q_nT``, ``R_nT``, each coefficient
 with a ``_sigma`` column, ``nis``, ``gated``, ``warmup`` (inside the start window), and with the
-optional states ``yaw_rate_bias_dps``, ``lag_s`` (+ sigmas) and ``ins_heading_corrected_deg``
+optional states ``yaw_rate_bias_dps``, ``yaw_rate_scale`` (unit 1), ``lag_s`` (+ sigmas) and ``ins_heading_corrected_deg``
 (the INS heading corrected by the filter).
 """
 
@@ -77,6 +77,10 @@ def estimate_frame(
         b = layout.bias_index
         cols["yaw_rate_bias_dps"] = np.degrees(x[:, b])
         cols["yaw_rate_bias_dps_sigma"] = np.degrees(sigma[:, b])
+    if layout.yaw_rate_scale:
+        j = layout.scale_index
+        cols["yaw_rate_scale"] = x[:, j]
+        cols["yaw_rate_scale_sigma"] = sigma[:, j]
     if layout.lag:
         j = layout.lag_index
         cols["lag_s"] = x[:, j]

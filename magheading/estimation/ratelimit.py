@@ -283,11 +283,17 @@ def propagate_rows(x: np.ndarray, sigma: np.ndarray, offsets: np.ndarray,
     psi = xo[:, HEADING] + off[:, D_TURN] + off[:, 3]
     if lay.yaw_rate_bias:
         psi = psi - xo[:, lay.bias_index] * dt
+    if lay.yaw_rate_scale:
+        psi = psi + xo[:, lay.scale_index] * off[:, D_TURN]
     xo[:, HEADING] = wrap_angle(psi)
     xo[:, INCLINATION] += off[:, 4]
     xo[:, FIELD] += off[:, 5]
     var = np.asarray(sigma, float) ** 2 + np.maximum(dt, 0.0)[:, None] * config.q_rate[None, :]
     var[:, HEADING] += config.heading_turn_q * off[:, D_ABS_TURN]
+    if lay.yaw_rate_scale:
+        # the scale's σ times the angle turned since the epoch (its correlation with the
+        # heading is not carried in σ; over one block both are a small share of the variance)
+        var[:, HEADING] += (np.asarray(sigma, float)[:, lay.scale_index] * off[:, D_TURN]) ** 2
     return xo, np.sqrt(var)
 
 

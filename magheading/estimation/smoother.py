@@ -43,7 +43,7 @@ import numpy as np
 from ..frames import wrap_angle
 from ..progress import WorkCounter
 from .attitude import jacobian_attitude
-from .batch import cumulative_offsets
+from .batch import cumulative_offsets, turned_angle
 from .config import FilterConfig, FilterKind
 from .ekf import FilterResult, run_filter
 from .engine import Engine, Mode, Sample
@@ -135,10 +135,15 @@ class SmootherResult:
     notes: tuple[str, ...] = field(default_factory=tuple)
 
 
-def _transition(n: int, dt: float, bias_idx: int) -> np.ndarray:
+def _transition(n: int, dt: float, bias_idx: int, turn: float = 0.0,
+                scale_idx: int = -1) -> np.ndarray:
+    """Φ of :func:`~.models.predict_state` over an interval ``dt`` with the input's heading
+    increment ``turn`` (rad)."""
     phi = np.eye(n)
     if bias_idx >= 0:
         phi[HEADING, bias_idx] = -dt
+    if scale_idx >= 0 and np.isfinite(turn):
+        phi[HEADING, scale_idx] = turn
     return phi
 
 
@@ -151,6 +156,8 @@ def rts_backward_step(
     P_s_next: np.ndarray,
     dt_next: float,
     bias_idx: int = -1,
+    turn_next: float = 0.0,
+    scale_idx: int = -1,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One RTS backward step from sample ``k+1`` to ``k``.
 
@@ -166,6 +173,10 @@ def rts_backward_step(
         Interval from ``k`` to ``k+1``, s.
     bias_idx : int
         Heading-rate-bias state index or −1.
+    turn_next : float
+        The heading-rate input's increment from ``k`` to ``k+1``, rad (with ``scale_idx``).
+    scale_idx : int
+        Heading-rate scale-factor state index or −1.
 
     Returns
     -------
@@ -173,7 +184,7 @@ def rts_backward_step(
         Smoothed mean (heading wrapped) and covariance at ``k``.
     """
     n = x_f.size
-    phi = _transition(n, dt_next, bias_idx)
+    phi = _transition(n, dt_next, bias_idx, turn_next, scale_idx)
     # C = P_f Φᵀ P_p⁻¹  ⇔  P_p Cᵀ = Φ P_f  (P_p symmetric)
     cross = phi @ P_f
     try:
@@ -238,7 +249,8 @@ class _Forward:
         if dt > 0:
             inc = inp.increments[k]
             predict_state(x, P, self.q, dt, float(inp.rates_rad_s[k, 0]), float(inc[0]),
-                          float(inc[1]), float(inc[2]), self.lay.bias_index)
+                          float(inc[1]), float(inc[2]), self.lay.bias_index,
+                          self.lay.scale_index)
 
     def _engine_update(self, x: np.ndarray, P: np.ndarray, x_lin: np.ndarray, k: int,
                        z: np.ndarray) -> tuple[float, bool]:
@@ -321,9 +333,11 @@ class _Forward:
 
 def _backward(seg: _Segment, x_s_end: np.ndarray, P_s_end: np.ndarray, dt: np.ndarray,
               bias_idx: int, out_x: np.ndarray, out_s: np.ndarray,
-              out_P: np.ndarray | None, work: WorkCounter | None = None
+              out_P: np.ndarray | None, work: WorkCounter | None = None,
+              turn: np.ndarray | None = None, scale_idx: int = -1
               ) -> tuple[np.ndarray, np.ndarray]:
-    """Smooth a segment whose last sample's smoothed values are given; fill outputs."""
+    """Smooth a segment whose last sample's smoothed values are given; fill outputs
+    (``turn`` (N,): the input's heading increments, with the scale-factor state ``scale_idx``)."""
     m = seg.x_f.shape[0]
     x_s, P_s = x_s_end, P_s_end
     last = seg.start + m - 1
@@ -334,7 +348,8 @@ def _backward(seg: _Segment, x_s_end: np.ndarray, P_s_end: np.ndarray, dt: np.nd
     for j in range(m - 2, -1, -1):
         k = seg.start + j
         x_s, P_s = rts_backward_step(seg.x_f[j], seg.P_f[j], seg.x_p[j + 1], seg.P_p[j + 1],
-                                     x_s, P_s, float(dt[k + 1]), bias_idx)
+                                     x_s, P_s, float(dt[k + 1]), bias_idx,
+                                     0.0 if turn is None else float(turn[k + 1]), scale_idx)
         out_x[k] = x_s
         out_s[k] = np.sqrt(np.maximum(np.diag(P_s), 0.0))
         if out_P is not None:
@@ -361,13 +376,15 @@ def _one_pass(
     out_P = np.empty((N, n, n)) if keep_cov else None
     dt = inputs.dt_s
     bias = lay.bias_index
+    scale = lay.scale_index
+    turn = inputs.rates_rad_s[:, 0] * dt
     # sample 0: prior (x0, P0) is the state "predicted" at 0 (dt[0] = 0 skips the prediction)
     if checkpoint_every <= 0 or checkpoint_every >= N:
         seg = fw.segment(x0, P0, 0, N, first_is_filtered=False)
         xf_all[:] = seg.x_f
         sf_all[:] = np.sqrt(np.maximum(np.diagonal(seg.P_f, axis1=1, axis2=2), 0.0))
         _, P_first = _backward(seg, seg.x_f[-1], seg.P_f[-1], dt, bias, out_x, out_s,
-                               out_P, work)
+                               out_P, work, turn, scale)
         P_last = seg.P_f[-1].copy()
     else:
         m = checkpoint_every
@@ -398,7 +415,8 @@ def _one_pass(
                 continue
             fw.gated_run = int(ck_run[i])  # same gating decisions as the first run
             seg = fw.segment(ck_x[i], ck_P[i], s, e + 1, first_is_filtered=True)
-            x_s, P_s = _backward(seg, x_s, P_s, dt, bias, out_x, out_s, out_P, work)
+            x_s, P_s = _backward(seg, x_s, P_s, dt, bias, out_x, out_s, out_P, work, turn,
+                                 scale)
         fw.nis, fw.gated = saved
         if N == 1:
             out_x[0], out_s[0] = x_s, np.sqrt(np.maximum(np.diag(P_s), 0.0))
@@ -407,17 +425,21 @@ def _one_pass(
                           P_last, out_P)
 
 
-def prior_path(inputs: FilterInputs, x0: np.ndarray, bias_idx: int = -1) -> np.ndarray:
+def prior_path(inputs: FilterInputs, x0: np.ndarray, bias_idx: int = -1,
+               scale_idx: int = -1) -> np.ndarray:
     """The prior mean carried along the log by the known inputs only, (N, n).
 
-    Heading + integrated rate (minus the prior rate bias) + known declination change;
-    inclination and field follow the model increments; everything else constant.
+    Heading + integrated rate (times one plus the prior scale factor, minus the prior rate
+    bias) + known declination change; inclination and field follow the model increments;
+    everything else constant.
     """
     cum, tk = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
     path = np.tile(np.asarray(x0, float), (len(inputs), 1))
     path[:, HEADING] += cum[:, 0]
     if bias_idx >= 0:
         path[:, HEADING] -= x0[bias_idx] * tk
+    if scale_idx >= 0:
+        path[:, HEADING] += x0[scale_idx] * turned_angle(inputs.rates_rad_s, inputs.dt_s, 0)
     path[:, HEADING] = wrap_angle(path[:, HEADING])
     path[:, INCLINATION] += cum[:, 1]
     path[:, FIELD] += cum[:, 2]
@@ -440,12 +462,15 @@ def initial_path(inputs: FilterInputs, config: FilterConfig,
     else:
         k0 = int(settled[0])
     cum, tk = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
+    turned = turned_angle(inputs.rates_rad_s, inputs.dt_s, 0)
     lay = config.layout
     for k in range(k0):
         path[k] = fr.x[k0]
         path[k, HEADING] = fr.x[k0, HEADING] - (cum[k0, 0] - cum[k, 0])
         if lay.yaw_rate_bias:
             path[k, HEADING] += fr.x[k0, lay.bias_index] * (tk[k0] - tk[k])
+        if lay.yaw_rate_scale:
+            path[k, HEADING] -= fr.x[k0, lay.scale_index] * (turned[k0] - turned[k])
         path[k, INCLINATION] -= cum[k0, 1] - cum[k, 1]
         path[k, FIELD] -= cum[k0, 2] - cum[k, 2]
     path[:, HEADING] = wrap_angle(path[:, HEADING])
@@ -510,7 +535,7 @@ def smooth(
     config = replace(config, lag_rate_shrink_sigmas=0.0, lag_rate_delay_samples=0,
                      lag_response_share=0.0)
     if opt.linearization is Linearization.FIXED:
-        lin = prior_path(inputs, x0, config.layout.bias_index)
+        lin = prior_path(inputs, x0, config.layout.bias_index, config.layout.scale_index)
         res = _one_pass(inputs, config, x0, P0, lin, *args, opt.keep_covariance, work)
         work.finish()
         notes.append("fixed linearization on the prior path (linear-Gaussian smoother)")

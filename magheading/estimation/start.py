@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..frames import tilt_compensated_heading
-from .batch import cumulative_offsets, fit_window
+from .batch import cumulative_offsets, fit_window, turned_angle
 from .config import FilterConfig
 from .inputs import FilterInputs
 from .kalman import MODE_COVARIANCE, make_workspace
@@ -87,6 +87,8 @@ def initial_state(inputs: FilterInputs, config: FilterConfig) -> tuple[np.ndarra
     var[PERMANENT] = config.permanent_sigma0_nT**2
     if config.yaw_rate_bias:
         var[lay.bias_index] = np.radians(config.yaw_rate_bias_sigma0_dps) ** 2
+    if config.yaw_rate_scale:
+        var[lay.scale_index] = config.yaw_rate_scale_sigma0**2
     if config.lag_on:
         x[lay.lag_index] = config.lag_prior_s
         var[lay.lag_index] = config.lag_sigma0_s**2
@@ -150,6 +152,7 @@ def fit_start_window(
     """
     lay = config.layout
     cum, tk = cumulative_offsets(rates, dt, inc, 0)
+    turned = turned_angle(rates, dt, 0)  # what the scale-factor state multiplies
     q = config.q_rate
     turn_q = config.heading_turn_q
     w_abs = np.abs(np.nan_to_num(rates[:, 0]))
@@ -168,7 +171,8 @@ def fit_start_window(
                      np.ascontiguousarray(tk[idx]), mag_var * step,
                      config.att_var * step, lay.bias_index, lay.lag_index,
                      knot_spacing_s=config.window_knot_spacing_s, walk_rates=walk,
-                     guess=guess)
+                     guess=guess, scale_idx=lay.scale_index,
+                     turned=np.ascontiguousarray(turned[idx]))
     # the walk offsets are piecewise linear in time: interpolate them to every sample
     offsets = np.column_stack([np.interp(tk, tk[idx], fit.offsets[:, c]) for c in range(3)])
     # covariance along the fitted path: known increments plus the fitted offsets
@@ -188,7 +192,8 @@ def fit_start_window(
               np.ascontiguousarray(inc_fit), np.zeros(N), np.zeros(N, dtype=np.bool_), False,
               np.ascontiguousarray(att_jac), config.q_rate, mag_var,
               config.att_var, lay.bias_index, lay.lag_index, config.gate, MODE_COVARIANCE,
-              1 << 30, 0.0, ws, wj, np.empty((N, n)), np.empty((N, n)), np.empty(N),
+              lay.scale_index, 1 << 30, 0.0, ws, wj, np.empty((N, n)), np.empty((N, n)), np.empty(N),
               np.zeros(N, dtype=np.bool_), np.empty(N), np.empty((N, 3)), np.empty((N, 3)))
-    x_end = fit.state_at(len(idx) - 1, cum[idx], tk[idx], lay.bias_index)
+    x_end = fit.state_at(len(idx) - 1, cum[idx], tk[idx], lay.bias_index, lay.scale_index,
+                         turned[idx])
     return x_end, P, fit.theta.copy()

@@ -355,6 +355,8 @@ def estimate_columns(layout: StateLayout) -> tuple[str, ...]:
             "gated", "warmup"]
     if layout.yaw_rate_bias:
         cols += ["yaw_rate_bias_dps", "yaw_rate_bias_dps_sigma"]
+    if layout.yaw_rate_scale:
+        cols += ["yaw_rate_scale", "yaw_rate_scale_sigma"]
     if layout.lag:
         cols += ["lag_s", "lag_s_sigma"]
     return (*cols, "health_ok", "health", "nis_window", "gated_share_window")
@@ -612,6 +614,9 @@ class LiveEstimator:
         if self.layout.yaw_rate_bias:
             b = self.layout.bias_index
             vals += [math.degrees(x[b]), math.degrees(s[b])]
+        if self.layout.yaw_rate_scale:
+            j = self.layout.scale_index
+            vals += [x[j], s[j]]
         if self.layout.lag:
             j = self.layout.lag_index
             vals += [x[j], s[j]]
