@@ -805,6 +805,8 @@ class AttitudeReferenceModel:
     gyro_scale_factor : float
         Scale-factor error of the heading rate, unit 1 (0.002 = 0.2 %: the output is
         ``(1 + s)`` times the true rate plus the other errors); default 0 (no such error).
+        The filter's ``yaw_rate_scale`` state, a correction of the input, estimates
+        ``1/(1 + s) − 1``.
     ins_yaw_integrates_rate_errors : bool
         The INS heading carries the integral of the heading-rate errors (default ``True``:
         both outputs come from the same gyro, as in a free-azimuth INS).

@@ -87,6 +87,8 @@ class FilterConfig:
     ``yaw_rate_scale`` (off by default) adds it, ``ψ_{k+1} = ψ_k + (1 + s)·Δψ_input``, with prior
     σ ``yaw_rate_scale_sigma0`` (unit 1: 0.005 = 0.5 %) and a random walk of
     ``yaw_rate_scale_rw_rts`` per √s (the scale of a MEMS gyro drifts slowly with temperature).
+    ``s`` is the correction of the input: a gyro whose rate reads ``1 + s_g`` times the true
+    one gives ``s = 1/(1 + s_g) − 1 ≈ −s_g``.
     The lag term of the measurement model keeps the input rate without the scale: the
     neglected term ``τ·s·ψ̇`` is 2.5·10⁻⁴ rad of heading at τ = 0.05 s, s = 0.5 %, 1 rad/s.
 
