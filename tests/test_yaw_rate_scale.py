@@ -275,3 +275,37 @@ def test_simulator_scale_factor_defaults_to_zero_and_scales_the_rate():
                                0.02 * (psi - psi[0]), atol=1e-12)
     with pytest.raises(SensorError):
         AttitudeReferenceModel(gyro_scale_factor=2.0)
+
+
+# ----------------------------------------------------------------------------- live loop
+def test_live_loop_logs_the_scale_and_resumes_exactly(scaled_flight, tmp_path):
+    from magheading.live.loop import LiveEstimator, LoopSettings
+    from magheading.live.source import InputRow
+    from magheading.record import read_frame
+
+    _, rec, _, cfg, _, _ = scaled_flight
+    d = rec.data.iloc[:1200].reset_index(drop=True)
+    cols = ["mag_x_nT", "mag_y_nT", "mag_z_nT", "pitch_deg", "roll_deg", "yaw_rate_dps",
+            "ins_yaw_deg", "lat_deg", "lon_deg", "alt_m"]
+    arr = d[cols].to_numpy(float, copy=True)
+    arr[:, 7:] = arr[0, 7:]  # one position: one field-model call
+    t = d["time_s"].to_numpy(float) + 5.0
+    rows = [InputRow(float(t[i]), *map(float, arr[i]), str(d["time_utc"].iloc[i]))
+            for i in range(len(d))]
+    j = cfg.layout.scale_index
+    straight = tmp_path / "straight.csv"
+    with LiveEstimator(straight, cfg, LoopSettings(checkpoint_s=7.0)) as le:
+        ref = np.array([le.process(r).x.copy() for r in rows])
+    log = tmp_path / "split.csv"
+    with LiveEstimator(log, cfg, LoopSettings(checkpoint_s=7.0)) as le:
+        for r in rows[:1000]:
+            le.process(r)
+    with LiveEstimator(log, cfg, LoopSettings(checkpoint_s=7.0)) as le:
+        assert le.rows == 1000
+        out = np.array([le.process(r).x.copy() for r in rows[1000:]])
+    assert np.array_equal(ref[1000:], out)
+    fr, _ = read_frame(straight)
+    assert {"yaw_rate_scale", "yaw_rate_scale_sigma"} <= set(fr.columns)
+    np.testing.assert_allclose(fr["yaw_rate_scale"].to_numpy(), ref[:, j], rtol=1e-6,
+                               atol=1e-9)
+    assert abs(ref[-1, j]) > 0  # the state moved from its zero prior
