@@ -309,3 +309,45 @@ def test_live_loop_logs_the_scale_and_resumes_exactly(scaled_flight, tmp_path):
     np.testing.assert_allclose(fr["yaw_rate_scale"].to_numpy(), ref[:, j], rtol=1e-6,
                                atol=1e-9)
     assert abs(ref[-1, j]) > 0  # the state moved from its zero prior
+
+
+# ----------------------------------------------------------------------------- real data
+def test_realdata_suite_takes_filter_options(tmp_path, capsys):
+    from magheading.analysis.realdata import main
+
+    with pytest.raises(SystemExit):
+        main(["--data", str(tmp_path / "none"), "--filter-option", "no_such_field=1"])
+    assert main(["--data", str(tmp_path / "none"), "--filter-option",
+                 "yaw_rate_scale=true"]) == 0
+    assert "nothing to do" in capsys.readouterr().out
+
+
+@pytest.mark.shared_data
+def test_broad_trial_03_scale_agrees_with_the_optical_reference(shared_data):
+    """BROAD trial 03 (IMU C): the optical yaw minus the integrated gyro heading grows with
+    the signed angle turned (a scale factor of the gyro's heading).  The state's estimate at
+    the end agrees with that slope, fitted here on the reference, to within 3σ."""
+    from magheading.analysis.broad_changes import BROAD_SITE
+    from magheading.io import read_log
+    from magheading.pipeline import estimate_robust
+
+    path = sorted((shared_data / "broad").glob("03_undisturbed_*"))
+    if not path:
+        pytest.skip("BROAD trial 03 not in ../shared/data")
+    rec = read_log(path[0], downsample_hz=28.6)
+    dt = np.r_[0.0, np.diff(rec.time_s)]
+    turn = np.nan_to_num(np.radians(rec.column("yaw_rate_dps")) * dt)
+    turned = np.cumsum(turn)
+    ref = np.radians(rec.column("ref_heading_deg"))
+    ok = (np.isfinite(ref) & (np.abs(rec.column("pitch_deg")) < 45.0)
+          & (np.abs(rec.column("roll_deg")) < 45.0))
+    gap = np.unwrap(np.angle(np.exp(1j * (ref[ok] - turned[ok]))))
+    # gap = c + s · (signed angle turned) + a · (absolute angle turned)
+    A = np.column_stack([np.ones(ok.sum()), turned[ok], np.cumsum(np.abs(turn))[ok]])
+    s_ref = float(np.linalg.lstsq(A, gap, rcond=None)[0][1])
+    res = estimate_robust(rec, EstimateOptions(site=BROAD_SITE,
+                                               config=FilterConfig(yaw_rate_scale=True)))
+    s_hat = float(res.frame["yaw_rate_scale"].iloc[-1])
+    sigma = float(res.frame["yaw_rate_scale_sigma"].iloc[-1])
+    assert sigma < 0.6 * FilterConfig().yaw_rate_scale_sigma0  # the trial informs the state
+    assert abs(s_hat - s_ref) < 3.0 * sigma, (s_hat, s_ref, sigma)

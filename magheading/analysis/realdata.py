@@ -22,7 +22,8 @@ RMS and standard deviation of the error, share of errors inside 2σ, mean NIS
 of the taken updates, share of usable measurements gated, estimated magnetometer delay (when
 the estimator reports one), health verdict, wall time and the real-time factor.
 ``python -m magheading.analysis.realdata`` (``make realdata``) writes ``docs/realdata.md`` and a
-JSON beside it.
+JSON beside it; ``--filter-option KEY=VALUE`` (repeatable, as for ``magheading montecarlo``)
+scores a non-default tuning, e.g. ``yaw_rate_scale=true``, with the tables saying so.
 """
 
 from __future__ import annotations
@@ -138,15 +139,17 @@ def run_trial(path: str | Path, downsample_hz: float | None = None,
 
 def run_suite(data_dir: str | Path, downsample_hz: float | None = None,
               trials: tuple[str, ...] = UNDISTURBED,
-              progress: Callable[[str], None] | None = None) -> list[TrialScore]:
-    """Score every trial of ``trials`` found in ``data_dir`` (missing ones are skipped)."""
+              progress: Callable[[str], None] | None = None,
+              options: Any = None) -> list[TrialScore]:
+    """Score every trial of ``trials`` found in ``data_dir`` (missing ones are skipped);
+    ``options``: :class:`~magheading.estimation.api.EstimateOptions` (default: the suite's)."""
     d = Path(data_dir)
     out = []
     for tr in trials:
         files = sorted(d.glob(f"{tr}_undisturbed_*"))
         if not files:
             continue
-        score = run_trial(files[0], downsample_hz)
+        score = run_trial(files[0], downsample_hz, options)
         out.append(score)
         if progress is not None:
             progress(f"{tr}: heading RMS {score.heading_rms_deg:.2f}°, "
@@ -218,16 +221,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="docs/realdata.md", help="Markdown output (JSON beside)")
     ap.add_argument("--rate-hz", type=float, nargs="*", default=[0.0, 28.6],
                     help="Input rates: 0 = the full 285.7 Hz, else block-averaged to this rate")
+    ap.add_argument("--filter-option", action="append", default=[], metavar="KEY=VALUE",
+                    help="Set a FilterConfig field for every trial (repeatable; VALUE as JSON, "
+                         "e.g. yaw_rate_scale=true)")
     args = ap.parse_args(argv)
+    options = None
+    if args.filter_option:
+        from ..cli_support import filter_config_from_options
+        from ..estimation.api import EstimateOptions
+        from .broad_changes import BROAD_SITE
+
+        try:
+            cfg = filter_config_from_options(args.filter_option)
+        except ValueError as exc:
+            ap.error(str(exc))
+        options = EstimateOptions(site=BROAD_SITE, config=cfg)
     if not Path(args.data).is_dir():
         print(f"no BROAD data at {args.data}: nothing to do")
         return 0
     cmd = "make realdata"
+    if args.filter_option:
+        cmd = ("python -m magheading.analysis.realdata "
+               + " ".join(f"--filter-option {p}" for p in args.filter_option))
     runs: dict[str, list[TrialScore]] = {}
     for rate in args.rate_hz:
         title = "full rate (285.7 Hz)" if not rate else f"block-averaged to {rate:g} Hz"
         print(title)
-        runs[title] = run_suite(args.data, rate or None, progress=print)
+        runs[title] = run_suite(args.data, rate or None, progress=print, options=options)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(suite_markdown(runs, cmd), encoding="utf-8")
