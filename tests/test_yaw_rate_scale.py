@@ -351,3 +351,81 @@ def test_broad_trial_03_scale_agrees_with_the_optical_reference(shared_data):
     sigma = float(res.frame["yaw_rate_scale_sigma"].iloc[-1])
     assert sigma < 0.6 * FilterConfig().yaw_rate_scale_sigma0  # the trial informs the state
     assert abs(s_hat - s_ref) < 3.0 * sigma, (s_hat, s_ref, sigma)
+
+
+# ----------------------------------------------------------------------------- smoother
+def _dense_smoother(inputs, cfg, x0, P0, path):
+    """Smoothed means and covariances of the model linearized on ``path`` by one dense
+    information solve (the scale enters the transition: Φ[ψ, s] = ω·Δt, linear in x)."""
+    from magheading.estimation.models import measurement_model
+
+    lay = cfg.layout
+    n, N = lay.size, len(inputs)
+    q = cfg.q_rate
+    big = np.zeros((N * n, N * n))
+    rhs = np.zeros(N * n)
+    W0 = np.linalg.inv(P0)
+    big[:n, :n] += W0
+    rhs[:n] += W0 @ x0
+    h, H, J = np.zeros(3), np.zeros((3, n)), np.zeros((3, 2))
+    for k in range(N):
+        if k > 0:
+            dt = inputs.dt_s[k]
+            turn = inputs.rates_rad_s[k, 0] * dt
+            phi = np.eye(n)
+            phi[0, lay.scale_index] = turn
+            u = np.zeros(n)
+            u[0] = turn + inputs.increments[k, 0]
+            u[1:3] = inputs.increments[k, 1:3]
+            Qi = np.diag(1.0 / np.where(q > 0, q * dt, 1e-30))
+            G = np.hstack([-phi, np.eye(n)])
+            sl = slice((k - 1) * n, (k + 1) * n)
+            big[sl, sl] += G.T @ Qi @ G
+            rhs[sl] += G.T @ Qi @ u
+        xb = path[k]
+        measurement_model(xb, inputs.pitch_rad[k], inputs.roll_rad[k], *inputs.rates_rad_s[k],
+                          lay.bias_index, lay.lag_index, h, H, J)
+        R = cfg.mag_noise_nT**2 * np.eye(3) + (J * cfg.att_var) @ J.T
+        Ri = np.linalg.inv(R)
+        sk = slice(k * n, (k + 1) * n)
+        big[sk, sk] += H.T @ Ri @ H
+        rhs[sk] += H.T @ Ri @ (inputs.mag_nT[k] - h + H @ xb)
+    d = np.tile(np.sqrt(np.diag(P0)), N)
+    cov = d[:, None] * np.linalg.inv(d[:, None] * big * d[None, :]) * d[None, :]
+    mean = cov @ rhs
+    return mean.reshape(N, n), np.array([cov[k * n:(k + 1) * n, k * n:(k + 1) * n]
+                                         for k in range(N)])
+
+
+def test_smoother_with_the_scale_state_equals_the_dense_solution(scaled_flight):
+    """Linear-Gaussian case (fixed linearization): the RTS smoother with the scale state gives
+    the dense MAP means and covariances, through a turn (so Φ[ψ, s] ≠ 0)."""
+    from magheading.estimation.smoother import Linearization, SmootherOptions, prior_path, smooth
+    from magheading.estimation.start import initial_state
+
+    _, _, inp, _, _, _ = scaled_flight
+    turning = int(np.argmax(np.abs(inp.rates_rad_s[:, 0]) > np.radians(3.0)))
+    rows = slice(turning, turning + 40)
+    sub = replace(inp, **{f: getattr(inp, f)[rows] for f in
+                          ("time_s", "dt_s", "mag_nT", "pitch_rad", "roll_rad", "rates_rad_s",
+                           "increments")})
+    sub = replace(sub, dt_s=np.r_[0.0, sub.dt_s[1:]])
+    assert np.all(np.abs(sub.rates_rad_s[1:, 0]) > 0.01)
+    cfg = FilterConfig(gate_probability=1.0, jacobian_attitude_window_s=0.0, yaw_rate_scale=True,
+                       steady_tilt_deg=0.0, adaptive_noise=False, heading_rw_deg_rts=0.5,
+                       induced_rw_rts=1e-3, permanent_rw_nT_rts=5.0, lag=False,
+                       heading_turn_rw_deg_rtdeg=0.0, yaw_rate_scale_rw_rts=1e-3)
+    x0, P0 = initial_state(sub, cfg)
+    res = smooth(sub, cfg, SmootherOptions(linearization=Linearization.FIXED,
+                                           keep_covariance=True), x0=x0, P0=P0)
+    path = prior_path(sub, x0, cfg.layout.bias_index, cfg.layout.scale_index)
+    mean, covs = _dense_smoother(sub, cfg, x0, P0, path)
+    assert res.P is not None
+    for k in (0, 20, 39):
+        sc = np.sqrt(np.outer(np.diag(covs[k]), np.diag(covs[k])))
+        np.testing.assert_allclose(res.P[k] / sc, covs[k] / sc, atol=1e-6)
+    err = res.x - mean
+    err[:, 0] = np.angle(np.exp(1j * err[:, 0]))
+    assert np.max(np.abs(err / res.sigma)) < 1e-5
+    j = cfg.layout.scale_index
+    assert np.any(np.abs(res.P[0][0, j]) > 1e-3 * np.sqrt(res.P[0][0, 0] * res.P[0][j, j]))
