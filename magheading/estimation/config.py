@@ -89,6 +89,14 @@ class FilterConfig:
     ``yaw_rate_scale_rw_rts`` per √s (the scale of a MEMS gyro drifts slowly with temperature).
     ``s`` is the correction of the input: a gyro whose rate reads ``1 + s_g`` times the true
     one gives ``s = 1/(1 + s_g) − 1 ≈ −s_g``.
+    Measured 2026-12-20, off by default: on the BROAD trials 01/03/05/07/10/15 it moves the
+    share inside 2σ from 88/55/78/85/98/69 % to 93/56/83/85/98/69 % at full rate and from
+    96/78/79/89/85/85 % to 96/75/83/88/86/85 % at 28.6 Hz.  On trial 03 (IMU C) it finds the
+    scale the optical reference shows (+0.43 ± 0.20 % against +0.70 %); on trial 01 it goes
+    to −1.0 ± 0.3 %, where the reference shows no signed scale (−0.04 %) but a gap growing
+    with the absolute angle turned (+0.2 % of it, in both directions), which a signed scale
+    factor cannot represent.  On ``seed-paper`` (6 runs; the simulator has no scale error
+    there) the pooled heading RMSE goes from 0.211° to 0.216°, the NEES from 7.3 to 7.5.
     The lag term of the measurement model keeps the input rate without the scale: the
     neglected term ``τ·s·ψ̇`` is 2.5·10⁻⁴ rad of heading at τ = 0.05 s, s = 0.5 %, 1 rad/s.
 
