@@ -111,6 +111,16 @@ class FilterConfig:
     innovations give (its mean square over ``correlation_average_s``); the ratio, at most
     ``correlation_max_inflation``, multiplies that axis's noise variance.
 
+    Steps of the permanent field (``load_steps``; ``None``: on for the anchored filter, off
+    for the paper's EKF): a switched electrical load is a step of the carrier field, which
+    the slow random walk of ``permanent_rw_nT_rts`` would otherwise leave to the heading.  In
+    steady flight (every rate input below ``load_step_steady_rate_dps``) a windowed GLR over
+    the last ``load_step_window_s`` tests a step of ``(P, Q, R)`` (prior σ
+    ``load_step_sigma_nT``); above ``load_step_threshold``, with ``load_step_min_s`` of
+    samples after the step and steady flight from ``load_step_pre_s`` before it, the state is
+    corrected (:mod:`.loadstep`).  Not tested in the start window and ``load_step_arm_s``
+    after it.
+
     Update-rate limit (``max_update_rate_hz``, Hz; None or 0: off): a log sampled faster runs
     its measurement updates on causal block means of ``ceil(rate / limit)`` rows (magnetometer,
     pitch and roll averaged, heading and known increments summed) and every row gets the
@@ -166,6 +176,14 @@ class FilterConfig:
     correlation_time_s: float = 10.0
     correlation_average_s: float = 60.0
     correlation_max_inflation: float = 1000.0
+    load_steps: bool | None = None
+    load_step_threshold: float = 50.0
+    load_step_window_s: float = 4.0
+    load_step_min_s: float = 1.0
+    load_step_pre_s: float = 2.0
+    load_step_steady_rate_dps: float = 1.0
+    load_step_arm_s: float = 120.0
+    load_step_sigma_nT: float = 100.0
     window_knot_spacing_s: float = 5.0
     window_fit_max_samples: int = 2000
     steady_tilt_deg: float = 2.0
@@ -196,6 +214,15 @@ class FilterConfig:
                 and self.noise_innovation_cap > 1):
             raise ValueError("FilterConfig: noise_time_constant_s > 0, noise_prior_strength > 0"
                              " and noise_innovation_cap > 1")
+        if not (self.load_step_threshold > 0 and self.load_step_window_s > 0
+                and self.load_step_min_s >= 0 and self.load_step_pre_s >= 0
+                and self.load_step_steady_rate_dps > 0 and self.load_step_arm_s >= 0
+                and self.load_step_sigma_nT > 0
+                and self.load_step_min_s < self.load_step_window_s):
+            raise ValueError("FilterConfig: load_step_threshold, load_step_window_s, "
+                             "load_step_steady_rate_dps and load_step_sigma_nT > 0; "
+                             "load_step_min_s, load_step_pre_s, load_step_arm_s >= 0; "
+                             "load_step_min_s < load_step_window_s")
         if not (self.correlation_time_s > 0 and self.correlation_average_s > 0
                 and self.correlation_max_inflation >= 1):
             raise ValueError("FilterConfig: correlation_time_s > 0, correlation_average_s > 0 "
@@ -259,6 +286,26 @@ class FilterConfig:
                          1.0 if self.correlated_noise else 0.0, self.correlation_time_s,
                          self.correlation_max_inflation, self.correlation_average_s,
                          self.heading_turn_q])
+
+    @property
+    def load_steps_on(self) -> bool:
+        """Whether steps of the permanent field are tested (see ``load_steps``)."""
+        if self.load_steps is None:
+            return self.kind is FilterKind.ANCHORED
+        return bool(self.load_steps)
+
+    @property
+    def load_step_params(self) -> np.ndarray:
+        """``[on, threshold, 1/σ², min_s, steady rate rad/s, pre_s, arm_s]`` of
+        :func:`~.loadstep.load_step_update`."""
+        return np.array([1.0 if self.load_steps_on else 0.0, self.load_step_threshold,
+                         1.0 / self.load_step_sigma_nT**2, self.load_step_min_s,
+                         np.radians(self.load_step_steady_rate_dps), self.load_step_pre_s,
+                         self.load_step_arm_s])
+
+    def load_step_rows(self, dt_s: float) -> int:
+        """Candidates of the step test at sampling interval ``dt_s`` (its window)."""
+        return max(2, int(np.ceil(self.load_step_window_s / dt_s))) if dt_s > 0 else 1
 
     @property
     def heading_turn_q(self) -> float:

@@ -36,6 +36,7 @@ from .config import FilterConfig, FilterKind
 from .inputs import FilterInputs
 from .kalman import MODE_ANCHORED, MODE_COVARIANCE, MODE_EKF, WS_H_NU, make_workspace
 from .layout import StateLayout
+from .loadstep import LS_STEPS, load_step_columns, new_load_step_state
 from .rates import new_lag_response_state, new_rate_noise_state, shrink_for
 from .start import fit_start_window, initial_state
 from .stepper import (
@@ -202,6 +203,9 @@ class FilterState:
         The lag term's pitch and roll rates as the sensor's first-order response has followed
         them (row 0), and those of the last interval (row 1), rad/s
         (:func:`~.rates.new_lag_response_state`).
+    load_buf, load_meta : ndarray (L, 3n + 15), (9,)
+        The test for steps of the permanent field (:mod:`.loadstep`): its candidates (``L = 1``
+        until the first positive interval sizes the window) and its counters.
     """
 
     x: np.ndarray
@@ -222,6 +226,18 @@ class FilterState:
     window_guess: np.ndarray | None = None
     rate_noise: np.ndarray = field(default_factory=new_rate_noise_state)
     lag_response: np.ndarray = field(default_factory=new_lag_response_state)
+    load_buf: np.ndarray | None = None
+    load_meta: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.load_buf is None or self.load_meta is None:
+            self.load_buf, self.load_meta = new_load_step_state(self.x.shape[0])
+
+    @property
+    def n_load_steps(self) -> int:
+        """Steps of the permanent field declared (:mod:`.loadstep`)."""
+        assert self.load_meta is not None
+        return int(self.load_meta[LS_STEPS])
 
     @property
     def n_steps(self) -> int:
@@ -270,7 +286,9 @@ class FilterState:
             None if self.prior_P is None else self.prior_P.copy(), self.att_sums.copy(),
             self.noise_ab.copy(), int(self.window_rows),
             None if self.window_guess is None else self.window_guess.copy(),
-            self.rate_noise.copy(), self.lag_response.copy())
+            self.rate_noise.copy(), self.lag_response.copy(),
+            None if self.load_buf is None else self.load_buf.copy(),
+            None if self.load_meta is None else self.load_meta.copy())
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (floats written with full precision by ``json``)."""
@@ -284,6 +302,7 @@ class FilterState:
             "window_guess": _to_list(self.window_guess),
             "noise_ab": _to_list(self.noise_ab), "rate_noise": _to_list(self.rate_noise),
             "lag_response": _to_list(self.lag_response),
+            "load_buf": _to_list(self.load_buf), "load_meta": _to_list(self.load_meta),
         }
 
     @classmethod
@@ -304,6 +323,7 @@ class FilterState:
             nab = arr("noise_ab")
             rn = arr("rate_noise")  # absent from states saved before the rate shrinkage
             lr = arr("lag_response")  # absent from states saved before the lag response
+            lb, lm = arr("load_buf"), arr("load_meta")  # absent before the step test
             return cls(x, P, x_lin, int(d["mode"]), np.asarray(d["counters"], np.int64),
                        np.zeros((1, 2)) if buf is None else buf.reshape(-1, 2),
                        np.zeros(2) if ref is None else ref, bool(d["att_sized"]),
@@ -312,7 +332,9 @@ class FilterState:
                        _noise_state(nab),
                        0 if window is None else int(window.shape[0]), arr("window_guess"),
                        new_rate_noise_state() if rn is None else rn.reshape(2, -1),
-                       new_lag_response_state() if lr is None else lr.reshape(2, 2))
+                       new_lag_response_state() if lr is None else lr.reshape(2, 2),
+                       None if lb is None else lb.reshape(-1, load_step_columns(x.shape[0])),
+                       None if lm is None else lm)
         except (KeyError, AssertionError, ValueError, TypeError) as exc:
             raise ValueError(f"not a saved filter state: {exc!r}") from exc
 
@@ -325,7 +347,9 @@ class RunOutput:
     (NaN without a measurement); ``gated`` (N,) bool (rejected or no measurement);
     ``warmup`` (N,) bool (inside the anchored filter's start window); ``att`` (N, 5): the
     attitude input of the Jacobian used (zeros for the paper's EKF, which does not use it);
-    ``noise`` (N, 3): the magnetometer noise σ per axis used at each update, nT.
+    ``noise`` (N, 3): the magnetometer noise σ per axis used at each update, nT;
+    ``load_step`` (N,) bool: a step of the permanent field was declared at the sample
+    (:mod:`.loadstep`).
     """
 
     x: np.ndarray
@@ -336,12 +360,13 @@ class RunOutput:
     warmup: np.ndarray
     att: np.ndarray
     noise: np.ndarray
+    load_step: np.ndarray
 
     @classmethod
     def empty(cls, N: int, n: int) -> RunOutput:
         return cls(np.empty((N, n)), np.empty((N, n)), np.full(N, np.nan),
                    np.zeros(N, dtype=np.bool_), np.full(N, np.nan), np.zeros(N, bool),
-                   np.zeros((N, 5)), np.zeros((N, 3)))
+                   np.zeros((N, 5)), np.zeros((N, 3)), np.zeros(N, dtype=np.bool_))
 
 
 class Engine:
@@ -364,6 +389,8 @@ class Engine:
         self.gate = float(cfg.gate)
         self.att_params = attitude_params(cfg)
         self.noise_params = cfg.noise_params
+        self.load_params = cfg.load_step_params
+        self._load_off = np.zeros_like(self.load_params)
         self._ws, self._wj = make_workspace(self.layout.size)
 
     # ------------------------------------------------------------------ states
@@ -544,6 +571,11 @@ class Engine:
             out.att[o0: o0 + m] = att
         rates = shrink_for(self.config, rates, dt, st.rate_noise,
                            st.lag_response[1])  # lag-term rates (.rates)
+        if st.load_buf is None or st.load_buf.shape[0] == 1:
+            pos = np.flatnonzero(dt > 0)
+            if pos.size:  # the step test's window in samples, from the first interval
+                st.load_buf, st.load_meta = new_load_step_state(
+                    self.layout.size, self.config.load_step_rows(float(dt[pos[0]])))
         k = 0
         while k < m:
             e = m
@@ -610,6 +642,9 @@ class Engine:
             return used
         lay = self.layout
         cfg = self.config
+        # the step test runs on the anchored filter after its start window only
+        ls_par = (self.load_params if st.window is None and st.mode == MODE_ANCHORED
+                  else self._load_off)
         run_steps(st.x, st.P, st.x_lin, st.counters, st.att_buf, st.att_sums, st.att_ref,
                   self.att_params, st.noise_ab, self.noise_params, st.lag_response[0],
                   float(cfg.lag_response_share),
@@ -620,7 +655,8 @@ class Engine:
                   self.q_rate, self.mag_var, self.att_var, lay.bias_index, lay.lag_index,
                   self.gate, int(st.mode), int(cfg.max_consecutive_gated),
                   float(cfg.gated_recovery_s), self._ws, self._wj, out.x[a:b], out.sigma[a:b],
-                  out.nis[a:b], out.gated[a:b], out.loglik[a:b], out.noise[a:b], used)
+                  out.nis[a:b], out.gated[a:b], out.loglik[a:b], out.noise[a:b], used,
+                  st.load_buf, st.load_meta, ls_par, out.load_step[a:b])
         return used
 
     def _anchor(self, st: FilterState, final: bool = True) -> None:

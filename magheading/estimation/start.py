@@ -17,6 +17,7 @@ from .config import FilterConfig
 from .inputs import FilterInputs
 from .kalman import MODE_COVARIANCE, make_workspace
 from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT
+from .loadstep import N_LS_PAR, new_load_step_state
 from .stepper import N_COUNTERS, run_steps
 
 __all__ = ["initial_state", "heading_from_measurements", "start_window_end",
@@ -189,6 +190,7 @@ def fit_start_window(
               np.ascontiguousarray(att_jac), config.q_rate, mag_var,
               config.att_var, lay.bias_index, lay.lag_index, config.gate, MODE_COVARIANCE,
               1 << 30, 0.0, ws, wj, np.empty((N, n)), np.empty((N, n)), np.empty(N),
-              np.zeros(N, dtype=np.bool_), np.empty(N), np.empty((N, 3)), np.empty((N, 3)))
+              np.zeros(N, dtype=np.bool_), np.empty(N), np.empty((N, 3)), np.empty((N, 3)),
+              *new_load_step_state(n), np.zeros(N_LS_PAR), np.zeros(N, dtype=np.bool_))
     x_end = fit.state_at(len(idx) - 1, cum[idx], tk[idx], lay.bias_index)
     return x_end, P, fit.theta.copy()

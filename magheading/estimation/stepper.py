@@ -24,6 +24,7 @@ import numpy as np
 from ._jit import jit, jit_parallel, prange
 from .attitude import attitude_step
 from .kalman import MODE_ANCHORED, MODE_EKF, ekf_step_ws, make_workspace
+from .loadstep import load_step_update
 from .models import jit_kernel
 from .rates import lag_response_step
 
@@ -90,6 +91,10 @@ def run_steps(
     out_loglik: np.ndarray,
     out_noise: np.ndarray,
     out_rates: np.ndarray,
+    ls_buf: np.ndarray,
+    ls_meta: np.ndarray,
+    ls_par: np.ndarray,
+    out_step: np.ndarray,
 ) -> None:
     """Advance a filter over N samples in place (see the module docstring for the policy).
 
@@ -149,12 +154,19 @@ def run_steps(
         used in the update, nT.
     out_rates : ndarray (N, 3)
         The rates each step used (after the response), rad/s.
+    ls_buf, ls_meta, ls_par : ndarray
+        State (updated) and parameters of the test for steps of the permanent field
+        (:func:`~.loadstep.load_step_update`; ``ls_par[0] = 0``: off).
+    out_step : ndarray (N,) bool
+        A step of the permanent field was declared at this sample (its row includes the
+        correction).
     """
     N = z.shape[0]
     n = x.shape[0]
     nan_z = np.full(3, np.nan)
     extra_R = np.zeros((3, 3))
     q_eff = q_rate.copy()
+    ls_scratch = np.zeros((20 + 2 * n, 3))  # load_step_scratch(n)
     for k in range(N):
         rk = out_rates[k]
         for i in range(3):
@@ -169,6 +181,10 @@ def run_steps(
         out_nis[k] = nis
         out_gated[k] = gated
         out_loglik[k] = ll
+        out_step[k] = False
+        if np.isfinite(nis):
+            out_step[k] = load_step_update(x, P, x_lin, ws, wj, gated, rk, dt[k], ls_buf,
+                                           ls_meta, ls_par, ls_scratch)
         for i in range(n):
             out_x[k, i] = x[i]
             out_sigma[k, i] = np.sqrt(max(P[i, i], 0.0))
