@@ -18,6 +18,7 @@ from magheading.estimation.config import FilterConfig, FilterKind
 from magheading.estimation.engine import Engine, FilterState, Sample
 from magheading.estimation.inputs import prepare_inputs
 from magheading.estimation.layout import HEADING, PERMANENT
+from magheading.estimation.loadstep import MAX_CANDIDATES
 from magheading.frames import wrap_angle
 from magheading.scenario import load_scenario, scenario_from_dict, simulate
 
@@ -155,3 +156,13 @@ def test_old_states_load_without_the_test_state(stepped):
     eng = Engine(replace(FilterConfig(), load_steps=True))
     st2, info = eng.step(st, Sample.from_inputs(inp, len(inp) - 1))
     assert np.all(np.isfinite(info.x))
+
+
+def test_a_long_window_fits_the_ring(stepped):
+    # 20 s at 10 Hz is 200 samples: a candidate every second sample in a ring of 100
+    rec, inp, _ = stepped
+    eng = Engine(FilterConfig(load_step_window_s=20.0))
+    st, out = eng.run(eng.initial_state(inp), inp)
+    assert st.load_buf is not None and st.load_buf.shape[0] == MAX_CANDIDATES
+    t = rec.time_s[out.load_step]
+    assert len(t) == 1 and ON_S < t[0] < ON_S + 3.0

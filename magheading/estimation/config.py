@@ -14,6 +14,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
+from .loadstep import MAX_CANDIDATES
 
 __all__ = ["FilterKind", "FilterConfig"]
 
@@ -319,16 +320,19 @@ class FilterConfig:
 
     @property
     def load_step_params(self) -> np.ndarray:
-        """``[on, threshold, 1/σ², min_s, steady rate rad/s, pre_s, arm_s]`` of
+        """``[on, threshold, 1/σ², min_s, steady rate rad/s, pre_s, arm_s, window_s]`` of
         :func:`~.loadstep.load_step_update`."""
         return np.array([1.0 if self.load_steps_on else 0.0, self.load_step_threshold,
                          1.0 / self.load_step_sigma_nT**2, self.load_step_min_s,
                          np.radians(self.load_step_steady_rate_dps), self.load_step_pre_s,
-                         self.load_step_arm_s])
+                         self.load_step_arm_s, self.load_step_window_s])
 
     def load_step_rows(self, dt_s: float) -> int:
-        """Candidates of the step test at sampling interval ``dt_s`` (its window)."""
-        return max(2, int(np.ceil(self.load_step_window_s / dt_s))) if dt_s > 0 else 1
+        """Candidates of the step test at sampling interval ``dt_s``: its window, at most
+        :data:`~.loadstep.MAX_CANDIDATES`."""
+        if not dt_s > 0:
+            return 1
+        return min(max(2, int(np.ceil(self.load_step_window_s / dt_s))), MAX_CANDIDATES)
 
     @property
     def heading_turn_q(self) -> float:

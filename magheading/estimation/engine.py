@@ -36,7 +36,7 @@ from .config import FilterConfig, FilterKind
 from .inputs import FilterInputs
 from .kalman import MODE_ANCHORED, MODE_COVARIANCE, MODE_EKF, WS_H_NU, make_workspace
 from .layout import StateLayout
-from .loadstep import LS_STEPS, load_step_columns, new_load_step_state
+from .loadstep import LS_STEPS, N_LS_META, load_step_columns, new_load_step_state
 from .rates import new_lag_response_state, new_rate_noise_state, shrink_for
 from .start import fit_start_window, initial_state
 from .stepper import (
@@ -162,6 +162,16 @@ def _noise_state(saved: np.ndarray | None) -> np.ndarray:
     return out
 
 
+def _load_step_state(buf: np.ndarray | None, meta: np.ndarray | None,
+                     n: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The step test's saved state, or None (start afresh) when it was saved in another
+    layout (states saved before the test, or by an earlier version of it)."""
+    cols = load_step_columns(n)
+    if buf is None or meta is None or buf.size % cols or meta.size != N_LS_META:
+        return None, None
+    return buf.reshape(-1, cols), meta
+
+
 def _to_list(a: np.ndarray | None) -> Any:
     return None if a is None else np.asarray(a).tolist()
 
@@ -203,7 +213,7 @@ class FilterState:
         The lag term's pitch and roll rates as the sensor's first-order response has followed
         them (row 0), and those of the last interval (row 1), rad/s
         (:func:`~.rates.new_lag_response_state`).
-    load_buf, load_meta : ndarray (L, 3n + 15), (9,)
+    load_buf, load_meta : ndarray (L, 3n + 16), (10,)
         The test for steps of the permanent field (:mod:`.loadstep`): its candidates (``L = 1``
         until the first positive interval sizes the window) and its counters.
     """
@@ -333,8 +343,7 @@ class FilterState:
                        0 if window is None else int(window.shape[0]), arr("window_guess"),
                        new_rate_noise_state() if rn is None else rn.reshape(2, -1),
                        new_lag_response_state() if lr is None else lr.reshape(2, 2),
-                       None if lb is None else lb.reshape(-1, load_step_columns(x.shape[0])),
-                       None if lm is None else lm)
+                       *_load_step_state(lb, lm, x.shape[0]))
         except (KeyError, AssertionError, ValueError, TypeError) as exc:
             raise ValueError(f"not a saved filter state: {exc!r}") from exc
 

@@ -44,7 +44,8 @@ from .models import jit_kernel
 
 __all__ = [
     "LS_COUNT", "LS_HEAD", "LS_STEADY_S", "LS_ARMED_S", "LS_STEPS", "LS_LAST_STAT",
-    "N_LS_META", "N_LS_PAR", "load_step_columns", "load_step_scratch", "new_load_step_state", "load_step_update",
+    "N_LS_META", "N_LS_PAR", "MAX_CANDIDATES", "load_step_columns", "load_step_scratch",
+    "new_load_step_state", "load_step_update",
 ]
 
 #: Positions in the meta array of the detector state.
@@ -55,22 +56,26 @@ LS_ARMED_S = 3  # seconds since the detector was switched on (after the start wi
 LS_STEPS = 4  # steps declared
 LS_LAST_STAT = 5  # statistic of the last declared step
 LS_RATES = 6  # 6:9, the rate inputs averaged over STEADY_TAU_S, rad/s
-N_LS_META = 9
+LS_PHASE = 9  # samples since the last candidate, modulo the stride
+N_LS_META = 10
+#: Most candidates held: above ``MAX_CANDIDATES`` samples per window a candidate starts every
+#: few samples (the cost per sample is linear in the candidates).
+MAX_CANDIDATES = 100
 #: Time constant of the rate average that decides steady flight, s (one noisy attitude
 #: difference must not end a steady stretch; a roll-in at 10 °/s still does within 0.2 s).
 STEADY_TAU_S = 1.0
 #: Largest innovation, in σ of its own covariance, that a sample adds to the test.
 CAP_SIGMA = 8.0
-#: Parameters: [on, threshold, 1/σ_jump², min_s, steady rate rad/s, pre_s, arm_s]
-N_LS_PAR = 7
+#: Parameters: [on, threshold, 1/σ_jump², min_s, steady rate rad/s, pre_s, arm_s, window_s]
+N_LS_PAR = 8
 
 _P0 = PERMANENT.start
 
 
 def load_step_columns(n: int) -> int:
     """Columns of one candidate row of the ring: ``F`` (n×3), ``d`` (3), ``C`` (3×3) and ``d``
-    of the capped innovations (3)."""
-    return 3 * n + 15
+    of the capped innovations (3), and the time since the candidate's first sample, s."""
+    return 3 * n + 16
 
 
 def load_step_scratch(n: int) -> np.ndarray:
@@ -162,25 +167,32 @@ def load_step_update(x: np.ndarray, P: np.ndarray, x_lin: np.ndarray, ws: np.nda
         for i in range(3):
             gam[i] *= f
     L = buf.shape[0]
+    step_dt = dt if dt > 0.0 else 0.0
     count = int(meta[LS_COUNT])
     head = int(meta[LS_HEAD])
-    if count < L:
-        slot = (head + count) % L
-        count += 1
-    else:
-        slot = head
-        head = (head + 1) % L
-    for c in range(buf.shape[1]):
-        buf[slot, c] = 0.0
+    # a new candidate every `stride` samples, so that the window fits the ring at any rate
+    stride = 1
+    if step_dt > 0.0:
+        stride = max(1, int(np.ceil(par[7] / (step_dt * L) - 1e-9)))
+    if int(meta[LS_PHASE]) % stride == 0:
+        if count < L:
+            slot = (head + count) % L
+            count += 1
+        else:
+            slot = head
+            head = (head + 1) % L
+        for c in range(buf.shape[1]):
+            buf[slot, c] = 0.0
+    meta[LS_PHASE] = (int(meta[LS_PHASE]) + 1) % stride
     G = scratch[6:9]
     W = scratch[9:12]
     A = scratch[12:15]
     Ai = scratch[15:18]
     best = -1.0
     best_i = -1
-    step_dt = dt if dt > 0.0 else 0.0
     for q in range(count):
         row = buf[(head + q) % L]
+        row[3 * n + 15] += step_dt
         # G = H (E − F)
         for i in range(3):
             for c in range(3):
@@ -232,7 +244,8 @@ def load_step_update(x: np.ndarray, P: np.ndarray, x_lin: np.ndarray, ws: np.nda
     meta[LS_HEAD] = head
     if best_i < 0 or best <= par[1]:
         return False
-    after_s = (count - best_i) * step_dt
+    row = buf[(head + best_i) % L]
+    after_s = row[3 * n + 15]  # the candidate's samples span this long
     if after_s < par[3] or meta[LS_STEADY_S] < after_s + par[5]:
         return False
     row = buf[(head + best_i) % L]

@@ -532,8 +532,10 @@ def smooth(
     # the lag term's rates shrunk once over the whole log (causal: what the forward filter
     # does sample by sample); the passes and their checkpointed re-runs then take them as given
     inputs = shrunk_inputs(inputs, config)
+    # the passes model no step of the permanent field (their updates step with dt = 0, so the
+    # forward filter's step test would never arm anyway): a switched load is a random walk here
     config = replace(config, lag_rate_shrink_sigmas=0.0, lag_rate_delay_samples=0,
-                     lag_response_share=0.0)
+                     lag_response_share=0.0, load_steps=False)
     if opt.linearization is Linearization.FIXED:
         lin = prior_path(inputs, x0, config.layout.bias_index, config.layout.scale_index)
         res = _one_pass(inputs, config, x0, P0, lin, *args, opt.keep_covariance, work)
