@@ -30,6 +30,8 @@ def test_each_term_removes_exactly_its_part_of_the_scenario():
     assert without_term(scn, Term.FLICKER).fluxgate.flicker_sigma_nT == 0.0
     ideal_ins = without_term(scn, Term.INS).ins
     assert ideal_ins.gyro_arw_deg_rth == 0.0 and ideal_ins.attitude_gm_sigma_deg == 0.0
+    # the white attitude noise stays the scenario's (the ideal preset's own is larger)
+    assert ideal_ins.attitude_noise_deg == scn.ins.attitude_noise_deg
     assert without_term(scn, Term.EDDY).spec.carrier.interference == spec.carrier.interference
 
 

@@ -10,7 +10,8 @@ add up exactly; the table says what removing each one alone gains.
 
 Terms (:class:`Term`): the carrier's switched loads, manoeuvre currents and eddy currents; the
 fluxgate's lag and delay, its temperature drift, its 1/f noise and quantization; the INS
-errors (the ``ideal`` preset: white attitude noise only, a perfect heading rate).
+errors (the ``ideal`` preset — a perfect heading rate, no correlated attitude errors — with the
+scenario's own white attitude noise).
 """
 
 from __future__ import annotations
@@ -60,7 +61,11 @@ def without_term(scenario: Any, term: Term) -> Any:
     elif term is Term.FLICKER:
         flux.update(flicker_sigma_nT=0.0, quantum_nT=0.0)
     elif term is Term.INS:
-        d["ins"] = {**d.get("ins", {}), "preset": "ideal"}
+        # the ideal preset's own white noise (0.05°) is more than a tactical unit's (0.02°):
+        # keep the scenario's white level, so that the term is the correlated attitude errors
+        # and the heading-rate errors, not a swap of white noise
+        d["ins"] = {**d.get("ins", {}), "preset": "ideal",
+                    "attitude_noise_deg": float(scenario.ins.attitude_noise_deg)}
     d["fluxgate"] = flux
     return scenario_from_dict(d, source=scenario.source)
 
