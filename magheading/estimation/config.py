@@ -296,9 +296,7 @@ class FilterConfig:
     @property
     def noise_adaptive(self) -> bool:
         """Whether the magnetometer noise is estimated online (see ``adaptive_noise``)."""
-        if self.adaptive_noise is None:
-            return self.kind is FilterKind.ANCHORED
-        return bool(self.adaptive_noise)
+        return self._anchored_default(self.adaptive_noise)
 
     @property
     def noise_params(self) -> np.ndarray:
@@ -314,9 +312,7 @@ class FilterConfig:
     @property
     def load_steps_on(self) -> bool:
         """Whether steps of the permanent field are tested (see ``load_steps``)."""
-        if self.load_steps is None:
-            return self.kind is FilterKind.ANCHORED
-        return bool(self.load_steps)
+        return self._anchored_default(self.load_steps)
 
     @property
     def load_step_params(self) -> np.ndarray:
@@ -348,9 +344,12 @@ class FilterConfig:
     def lag_on(self) -> bool:
         """Whether the lag/delay state is in the layout (``lag``; None: for the anchored
         filter, not for the paper's 15-state EKF)."""
-        if self.lag is None:
-            return self.kind is FilterKind.ANCHORED
-        return bool(self.lag)
+        return self._anchored_default(self.lag)
+
+    def _anchored_default(self, flag: bool | None) -> bool:
+        """A feature switch whose ``None`` means: on for the anchored filter, off for the
+        paper's EKF."""
+        return self.kind is FilterKind.ANCHORED if flag is None else bool(flag)
 
     @property
     def gate(self) -> float:

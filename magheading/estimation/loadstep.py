@@ -115,6 +115,17 @@ def _inv3(S: np.ndarray, out: np.ndarray) -> bool:
 
 
 @jit_kernel
+def _jump_information(row: np.ndarray, n: int, prior_inv: float, A: np.ndarray,
+                      Ai: np.ndarray) -> bool:
+    """``A = C + Q_j⁻¹`` of a candidate row and its inverse ``Ai``; False when singular."""
+    for c in range(3):
+        for c2 in range(3):
+            A[c, c2] = row[3 * n + 3 + 3 * c + c2]
+        A[c, c] += prior_inv
+    return _inv3(A, Ai)
+
+
+@jit_kernel
 def load_step_update(x: np.ndarray, P: np.ndarray, x_lin: np.ndarray, ws: np.ndarray,
                      wj: np.ndarray, gated: bool, rates: np.ndarray, dt: float,
                      buf: np.ndarray, meta: np.ndarray, par: np.ndarray,
@@ -227,11 +238,7 @@ def load_step_update(x: np.ndarray, P: np.ndarray, x_lin: np.ndarray, ws: np.nda
                     for i in range(3):
                         s += wj[i, n + m] * G[i, c]
                     row[3 * m + c] += s
-        for c in range(3):
-            for c2 in range(3):
-                A[c, c2] = row[3 * n + 3 + 3 * c + c2]
-            A[c, c] += par[2]
-        if not _inv3(A, Ai):
+        if not _jump_information(row, n, par[2], A, Ai):
             continue
         stat = 0.0
         for c in range(3):
@@ -248,12 +255,7 @@ def load_step_update(x: np.ndarray, P: np.ndarray, x_lin: np.ndarray, ws: np.nda
     after_s = row[3 * n + 15]  # the candidate's samples span this long
     if after_s < par[3] or meta[LS_STEADY_S] < after_s + par[5]:
         return False
-    row = buf[(head + best_i) % L]
-    for c in range(3):
-        for c2 in range(3):
-            A[c, c2] = row[3 * n + 3 + 3 * c + c2]
-        A[c, c] += par[2]
-    _inv3(A, Ai)
+    _jump_information(row, n, par[2], A, Ai)
     nu = scratch[19 + 2 * n]
     for c in range(3):
         nu[c] = 0.0
