@@ -64,7 +64,8 @@ def _record(tmp_path, ins: str) -> FlightRecord:
 
 def _legacy_pcrb(record, inputs, cfg):
     """The bound as it was before issue 12 (the filter's own noise model, Joseph form)."""
-    cfg = FilterConfig(**{**cfg.__dict__, "yaw_rate_bias": False, "lag": False})
+    cfg = FilterConfig(**{**cfg.__dict__, "yaw_rate_bias": False, "lag": False,
+                          "attitude_errors": False})
     xt = B.truth_states(record)
     _, P = initial_state(inputs, cfg)
     P = P.copy()

@@ -47,7 +47,7 @@ def brute_compass(A, p, inc, tot, psi):
     out = np.empty(np.size(psi))
     for i, ps in enumerate(np.atleast_1d(psi)):
         x[0] = ps
-        measurement_model(x, 0.0, 0.0, 0.0, 0.0, 0.0, -1, -1, h, H, J)
+        measurement_model(x, 0.0, 0.0, 0.0, 0.0, 0.0, -1, -1, -1, h, H, J)
         out[i] = tilt_compensated_heading(h.copy(), 0.0, 0.0)
     return out
 

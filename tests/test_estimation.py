@@ -32,26 +32,34 @@ def _state(rng: np.random.Generator, layout: StateLayout) -> np.ndarray:
         x[layout.bias_index] = 0.002
     if layout.lag:
         x[layout.lag_index] = 0.3
+    if layout.attitude_error:
+        a = layout.attitude_error_index
+        x[a:a + 2] = rng.normal(0.0, 0.01, 2)
     return x
 
 
-@pytest.mark.parametrize("layout", [StateLayout(), StateLayout(yaw_rate_bias=True, lag=True)])
+@pytest.mark.parametrize("layout", [StateLayout(), StateLayout(yaw_rate_bias=True, lag=True),
+                                    StateLayout(lag=True, attitude_error=True)])
 def test_jacobian_matches_finite_differences(layout: StateLayout) -> None:
     rng = np.random.default_rng(5)
     for _ in range(5):
         x = _state(rng, layout)
+        if layout.attitude_error and layout.lag:
+            # the attitude-error columns are ∂h/∂(pitch, roll) without the lag term's own
+            # attitude dependence (as J_att): exact at τ = 0, see the test below for τ > 0
+            x[layout.lag_index] = 0.0
         args = (rng.uniform(-0.3, 0.3), rng.uniform(-0.6, 0.6), 0.1, -0.05, 0.2)
         n = layout.size
         h, H, J = np.zeros(3), np.zeros((3, n)), np.zeros((3, 2))
-        measurement_model(x, *args, layout.bias_index, layout.lag_index, h, H, J)
+        measurement_model(x, *args, layout.bias_index, layout.lag_index, layout.attitude_error_index, h, H, J)
         for i in range(n):
             step = 1e-6 * max(1.0, abs(x[i]))
             hp, hm = np.zeros(3), np.zeros(3)
             e = np.zeros(n)
             e[i] = step
-            measurement_model(x + e, *args, layout.bias_index, layout.lag_index, hp,
+            measurement_model(x + e, *args, layout.bias_index, layout.lag_index, layout.attitude_error_index, hp,
                               np.zeros((3, n)), np.zeros((3, 2)))
-            measurement_model(x - e, *args, layout.bias_index, layout.lag_index, hm,
+            measurement_model(x - e, *args, layout.bias_index, layout.lag_index, layout.attitude_error_index, hm,
                               np.zeros((3, n)), np.zeros((3, 2)))
             fd = (hp - hm) / (2 * step)
             np.testing.assert_allclose(H[:, i], fd, rtol=1e-5, atol=1e-4 * max(1, np.abs(fd).max()))
@@ -59,11 +67,36 @@ def test_jacobian_matches_finite_differences(layout: StateLayout) -> None:
         for j, (dp, dr) in enumerate(((1e-7, 0.0), (0.0, 1e-7))):
             hp, hm = np.zeros(3), np.zeros(3)
             a = list(args)
-            measurement_model(x, a[0] + dp, a[1] + dr, 0, 0, 0, -1, -1, hp, np.zeros((3, n)), np.zeros((3, 2)))
-            measurement_model(x, a[0] - dp, a[1] - dr, 0, 0, 0, -1, -1, hm, np.zeros((3, n)), np.zeros((3, 2)))
+            measurement_model(x, a[0] + dp, a[1] + dr, 0, 0, 0, -1, -1, -1, hp, np.zeros((3, n)), np.zeros((3, 2)))
+            measurement_model(x, a[0] - dp, a[1] - dr, 0, 0, 0, -1, -1, -1, hm, np.zeros((3, n)), np.zeros((3, 2)))
             J0 = np.zeros((3, 2))
-            measurement_model(x, a[0], a[1], 0, 0, 0, -1, -1, np.zeros(3), np.zeros((3, n)), J0)
+            measurement_model(x, a[0], a[1], 0, 0, 0, -1, -1, -1, np.zeros(3), np.zeros((3, n)), J0)
             np.testing.assert_allclose(J0[:, j], (hp - hm) / 2e-7, rtol=1e-5, atol=1e-3)
+
+
+def test_attitude_error_columns_neglect_only_the_lag_terms() -> None:
+    """With a lag τ the attitude-error columns leave out ``−τ ∂(Ċu)/∂(ϑ, γ)``: off by a share
+    of the order of τ times the rates (here τ = 0.1 s, rates ≤ 0.2 rad/s)."""
+    rng = np.random.default_rng(8)
+    lay = StateLayout(lag=True, attitude_error=True)
+    a, n = lay.attitude_error_index, lay.size
+    for _ in range(5):
+        x = _state(rng, lay)
+        x[lay.lag_index] = 0.1
+        args = (rng.uniform(-0.3, 0.3), rng.uniform(-0.6, 0.6), 0.1, -0.05, 0.2)
+        H = np.zeros((3, n))
+        measurement_model(x, *args, -1, lay.lag_index, a, np.zeros(3), H, np.zeros((3, 2)))
+        for i in (a, a + 1):
+            e = np.zeros(n)
+            e[i] = 1e-7
+            hp, hm = np.zeros(3), np.zeros(3)
+            measurement_model(x + e, *args, -1, lay.lag_index, a, hp, np.zeros((3, n)),
+                              np.zeros((3, 2)))
+            measurement_model(x - e, *args, -1, lay.lag_index, a, hm, np.zeros((3, n)),
+                              np.zeros((3, 2)))
+            fd = (hp - hm) / 2e-7
+            rel = np.linalg.norm(H[:, i] - fd) / np.linalg.norm(fd)
+            assert 1e-6 < rel < 0.1 * 0.2 * 3, rel  # neglected, and small
 
 
 def test_measurement_model_is_the_poisson_equation() -> None:
@@ -71,7 +104,7 @@ def test_measurement_model_is_the_poisson_equation() -> None:
     lay = StateLayout()
     x = _state(rng, lay)
     h = np.zeros(3)
-    measurement_model(x, 0.2, -0.4, 0, 0, 0, -1, -1, h, np.zeros((3, 15)), np.zeros((3, 2)))
+    measurement_model(x, 0.2, -0.4, 0, 0, 0, -1, -1, -1, h, np.zeros((3, 15)), np.zeros((3, 2)))
     A = x[3:12].reshape(3, 3)
     expected = (np.eye(3) + A) @ body_field(x[0], 0.2, -0.4, x[2], x[1]) + x[12:15]
     np.testing.assert_allclose(h, expected, rtol=1e-12)
@@ -179,7 +212,7 @@ def test_compiled_model_equals_numpy_reference() -> None:
         x = _state(rng, lay)
         pitch, roll = rng.uniform(-0.5, 0.5), rng.uniform(-1.0, 1.0)
         h, H, J = np.zeros(3), np.zeros((3, 15)), np.zeros((3, 2))
-        measurement_model(x, pitch, roll, 0.0, 0.0, 0.0, -1, -1, h, H, J)
+        measurement_model(x, pitch, roll, 0.0, 0.0, 0.0, -1, -1, -1, h, H, J)
         hr, Hr, Jr = measurement_reference(x, pitch, roll)
         np.testing.assert_allclose(h, hr, rtol=1e-12, atol=1e-8)
         np.testing.assert_allclose(H, Hr, rtol=1e-10, atol=1e-8)

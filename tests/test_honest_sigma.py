@@ -60,15 +60,18 @@ def test_white_innovations_are_not_inflated():
     """On a flight whose errors are white (ideal sensors, no anomaly map, no field variation
     the model lacks) the inflation stays near 1: σ is not made too large."""
     rec = simulate(idealized("textbook"), seed=5, minutes=8)
-    on = _noise_used(rec, FilterConfig())
-    off = _noise_used(rec, FilterConfig(correlated_noise=False))
+    # the matching model of this world: no attitude-error states (its attitude noise is white)
+    on = _noise_used(rec, FilterConfig(attitude_errors=False))
+    off = _noise_used(rec, FilterConfig(attitude_errors=False, correlated_noise=False))
     late = slice(len(on) // 2, None)
     ratio = np.nanmedian(on[late] / off[late], axis=0)
     # the horizontal axes (which carry the heading) stay at 1; the vertical axis is inflated
     # about 5x on this flight (its innovations are not white even with ideal sensors: an open
     # question reported in issue 11), which costs little heading σ in near-level flight
     assert np.all(ratio[:2] < 1.3), ratio
-    assert np.all(ratio >= 1.0), ratio
+    # never deflated (the factor is >= 1; the two runs' adaptive noise differ by their paths,
+    # measured 5e-5)
+    assert np.all(ratio >= 0.995), ratio
 
 
 def test_refits_make_the_start_window_honest():

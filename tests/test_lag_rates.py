@@ -152,7 +152,7 @@ def _true_state_residual(rec, rates: np.ndarray, tau_s: float) -> np.ndarray:
     for k in range(n):
         x[0], x[1], x[2], x[3:12], x[12:15], x[15] = psi[k], inc[k], tot[k], coef[k], pqr[k], tau_s
         measurement_model(x, inp.pitch_rad[k], inp.roll_rad[k], rates[k, 0], rates[k, 1],
-                          rates[k, 2], -1, 15, h, H, J)
+                          rates[k, 2], -1, 15, -1, h, H, J)
         res[k] = inp.mag_nT[k] - h
     return res
 

@@ -7,13 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dense_reference import dense_smoother
 from scipy.stats import chi2
 
 from magheading.analysis.bounds import truth_states
 from magheading.estimation.ekf import FilterConfig, initial_state
 from magheading.estimation.inputs import prepare_inputs
 from magheading.estimation.layout import HEADING, INDUCED, PERMANENT
-from magheading.estimation.models import measurement_model
 from magheading.estimation.smoother import (
     Linearization,
     SmootherOptions,
@@ -32,53 +32,6 @@ def short_inputs():
     return rec, prepare_inputs(rec)
 
 
-def _batch_information(inputs, cfg, x0, P0, path):
-    """Smoothed means/covariances of the linearized model by one dense information solve."""
-    lay = cfg.layout
-    n = lay.size
-    N = len(inputs)
-    q = cfg.q_rate
-    big = np.zeros((N * n, N * n))
-    rhs = np.zeros(N * n)
-    # prior on x_0
-    W0 = np.linalg.inv(P0)
-    big[:n, :n] += W0
-    rhs[:n] += W0 @ x0
-    h = np.zeros(3)
-    H = np.zeros((3, n))
-    J = np.zeros((3, 2))
-    for k in range(N):
-        sk = slice(k * n, (k + 1) * n)
-        if k > 0:
-            dt = inputs.dt_s[k]
-            phi = np.eye(n)
-            if lay.yaw_rate_bias:
-                phi[HEADING, lay.bias_index] = -dt
-            u = np.zeros(n)
-            u[0] = inputs.rates_rad_s[k, 0] * dt + inputs.increments[k, 0]
-            u[1:3] = inputs.increments[k, 1:3]
-            Qi = np.diag(1.0 / (q * dt))
-            # residual x_k − Φ x_{k−1} − u with design [−Φ, I]
-            G = np.hstack([-phi, np.eye(n)])
-            sl = slice((k - 1) * n, (k + 1) * n)
-            big[sl, sl] += G.T @ Qi @ G
-            rhs[sl] += G.T @ Qi @ u
-        xb = path[k]
-        measurement_model(xb, inputs.pitch_rad[k], inputs.roll_rad[k], *inputs.rates_rad_s[k],
-                          lay.bias_index, lay.lag_index, h, H, J)
-        R = cfg.mag_noise_nT**2 * np.eye(3) + (J * cfg.att_var) @ J.T
-        Ri = np.linalg.inv(R)
-        y = inputs.mag_nT[k] - h + H @ xb
-        big[sk, sk] += H.T @ Ri @ H
-        rhs[sk] += H.T @ Ri @ y
-    # scale by the prior σ before inverting (entries span 1e-8 … 1e8)
-    d = np.tile(np.sqrt(np.diag(P0)), N)
-    cov = d[:, None] * np.linalg.inv(d[:, None] * big * d[None, :]) * d[None, :]
-    mean = cov @ rhs
-    covs = np.array([cov[k * n:(k + 1) * n, k * n:(k + 1) * n] for k in range(N)])
-    return mean.reshape(N, n), covs
-
-
 @pytest.mark.parametrize("bias", [False, True])
 def test_fixed_linearization_equals_batch_information_form(short_inputs, bias):
     """Linear-Gaussian case: RTS means and covariances equal the dense MAP solution."""
@@ -95,11 +48,13 @@ def test_fixed_linearization_equals_batch_information_form(short_inputs, bias):
     res = smooth(sub, cfg, SmootherOptions(linearization=Linearization.FIXED,
                                            keep_covariance=True), x0=x0, P0=P0)
     path = prior_path(sub, x0, cfg.layout.bias_index)
-    mean, covs = _batch_information(sub, cfg, x0, P0, path)
+    mean, covs = dense_smoother(sub, cfg, x0, P0, path)
     assert res.P is not None
     for k in (0, N // 2, N - 1):
         scale = np.sqrt(np.outer(np.diag(covs[k]), np.diag(covs[k])))
-        np.testing.assert_allclose(res.P[k] / scale, covs[k] / scale, atol=1e-6)
+        # 1e-5: the dense solve's own rounding (the attitude-error states' Gauss–Markov steps
+        # put 1/(σ²(1 − φ²)) ≈ 1e9 beside unit entries of the scaled information matrix)
+        np.testing.assert_allclose(res.P[k] / scale, covs[k] / scale, atol=1e-5)
     err = res.x - mean
     err[:, HEADING] = wrap_angle(err[:, HEADING])
     assert np.max(np.abs(err / res.sigma)) < 1e-5
@@ -137,9 +92,10 @@ def test_smoothed_coefficients_beat_filter_at_start_and_are_consistent(tmp_path)
     the smoothed NEES of (heading, a…k, P, Q, R) at the first sample lies in the χ²(13·6) band."""
     scn = _clean_scenario(tmp_path)
     # the clean scenario's coefficients are constant: a near-zero coefficient random walk is
-    # its model (the defaults let them drift as real installations do)
+    # its model (the defaults let them drift as real installations do); its attitude reference
+    # has white noise only, so no attitude-error states either
     cfg = FilterConfig(inclination_rw_deg_rts=1e-4, field_rw_nT_rts=0.01, start_window_s=60.0,
-                       induced_rw_rts=1e-6, permanent_rw_nT_rts=0.05)
+                       induced_rw_rts=1e-6, permanent_rw_nT_rts=0.05, attitude_errors=False)
     seeds = range(1, 7)
     nees = 0.0
     sq_s = sq_f = 0.0

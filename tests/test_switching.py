@@ -165,7 +165,7 @@ def test_engine_update_record_equals_ekf_step_and_gives_gaussian_loglik(change_r
     """The channels' update record (the engine's) is the Kalman core's, and its log-likelihood
     is the Gaussian density of the innovation under S."""
     _, inp, _ = change_runs[0]
-    cfg = FilterConfig(steady_tilt_deg=0.0, lag=False,  # the 15-state core of ekf_step
+    cfg = FilterConfig(steady_tilt_deg=0.0, lag=False, attitude_errors=False,  # 15-state core
                        heading_turn_rw_deg_rtdeg=0.0)
     x0, P0 = initial_state(inp, cfg)
     rng = np.random.default_rng(5)

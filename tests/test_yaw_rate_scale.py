@@ -14,6 +14,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from dense_reference import dense_smoother
 
 from magheading.estimation.api import EstimateOptions, estimate
 from magheading.estimation.batch import turned_angle, whitened_residuals
@@ -180,7 +181,7 @@ def test_prediction_transition_matches_finite_differences(layout):
                  incs: np.ndarray = incs) -> np.ndarray:
             v = v.copy()
             predict_state(v, np.zeros((n, n)), np.zeros(n), dt, rate, *incs,
-                          layout.bias_index, layout.scale_index)
+                          layout.bias_index, layout.scale_index, -1, 1.0)
             return v
 
         phi = np.empty((n, n))
@@ -195,7 +196,8 @@ def test_prediction_transition_matches_finite_differences(layout):
         A = rng.normal(size=(n, n))
         P = A @ A.T + n * np.eye(n)
         Pp = P.copy()
-        predict_state(x.copy(), Pp, q, dt, rate, *incs, layout.bias_index, layout.scale_index)
+        predict_state(x.copy(), Pp, q, dt, rate, *incs, layout.bias_index, layout.scale_index,
+                      -1, 1.0)
         np.testing.assert_allclose(Pp, phi @ P @ phi.T, rtol=1e-6, atol=1e-8)
 
 
@@ -224,7 +226,8 @@ def test_window_fit_jacobian_of_the_scale_matches_finite_differences(scaled_flig
     def residuals(th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         res, jac = np.zeros(3 * N), np.zeros((3 * N, n))
         whitened_residuals(th, z, pitch, roll, att, rates, cum, tk, 100.0, np.zeros(2),
-                           lay.bias_index, lay.lag_index, res, jac, turned, lay.scale_index)
+                           lay.bias_index, lay.lag_index, res, jac, turned, lay.scale_index,
+                           lay.attitude_error_index)
         return res, jac
 
     _, jac = residuals(theta)
@@ -242,7 +245,7 @@ def test_state_saves_and_restores_exactly_with_the_scale_state(scaled_flight):
     cfg = replace(cfg, start_window_s=60.0)
     ref = run_filter(inp, cfg)
     eng = Engine(cfg)
-    assert eng.layout.size == 17  # 15 core + scale + lag
+    assert eng.layout.size == 19  # 15 core + scale + lag + two attitude errors
     st = eng.initial_state(inp)
     st, _ = eng.run(st, inp, 0, 400)  # inside the start window
     st = FilterState.from_dict(json.loads(json.dumps(st.to_dict())))
@@ -354,49 +357,6 @@ def test_broad_trial_03_scale_agrees_with_the_optical_reference(shared_data):
 
 
 # ----------------------------------------------------------------------------- smoother
-def _dense_smoother(inputs, cfg, x0, P0, path):
-    """Smoothed means and covariances of the model linearized on ``path`` by one dense
-    information solve (the scale enters the transition: Φ[ψ, s] = ω·Δt, linear in x)."""
-    from magheading.estimation.models import measurement_model
-
-    lay = cfg.layout
-    n, N = lay.size, len(inputs)
-    q = cfg.q_rate
-    big = np.zeros((N * n, N * n))
-    rhs = np.zeros(N * n)
-    W0 = np.linalg.inv(P0)
-    big[:n, :n] += W0
-    rhs[:n] += W0 @ x0
-    h, H, J = np.zeros(3), np.zeros((3, n)), np.zeros((3, 2))
-    for k in range(N):
-        if k > 0:
-            dt = inputs.dt_s[k]
-            turn = inputs.rates_rad_s[k, 0] * dt
-            phi = np.eye(n)
-            phi[0, lay.scale_index] = turn
-            u = np.zeros(n)
-            u[0] = turn + inputs.increments[k, 0]
-            u[1:3] = inputs.increments[k, 1:3]
-            Qi = np.diag(1.0 / np.where(q > 0, q * dt, 1e-30))
-            G = np.hstack([-phi, np.eye(n)])
-            sl = slice((k - 1) * n, (k + 1) * n)
-            big[sl, sl] += G.T @ Qi @ G
-            rhs[sl] += G.T @ Qi @ u
-        xb = path[k]
-        measurement_model(xb, inputs.pitch_rad[k], inputs.roll_rad[k], *inputs.rates_rad_s[k],
-                          lay.bias_index, lay.lag_index, h, H, J)
-        R = cfg.mag_noise_nT**2 * np.eye(3) + (J * cfg.att_var) @ J.T
-        Ri = np.linalg.inv(R)
-        sk = slice(k * n, (k + 1) * n)
-        big[sk, sk] += H.T @ Ri @ H
-        rhs[sk] += H.T @ Ri @ (inputs.mag_nT[k] - h + H @ xb)
-    d = np.tile(np.sqrt(np.diag(P0)), N)
-    cov = d[:, None] * np.linalg.inv(d[:, None] * big * d[None, :]) * d[None, :]
-    mean = cov @ rhs
-    return mean.reshape(N, n), np.array([cov[k * n:(k + 1) * n, k * n:(k + 1) * n]
-                                         for k in range(N)])
-
-
 def test_smoother_with_the_scale_state_equals_the_dense_solution(scaled_flight):
     """Linear-Gaussian case (fixed linearization): the RTS smoother with the scale state gives
     the dense MAP means and covariances, through a turn (so Φ[ψ, s] ≠ 0)."""
@@ -419,7 +379,7 @@ def test_smoother_with_the_scale_state_equals_the_dense_solution(scaled_flight):
     res = smooth(sub, cfg, SmootherOptions(linearization=Linearization.FIXED,
                                            keep_covariance=True), x0=x0, P0=P0)
     path = prior_path(sub, x0, cfg.layout.bias_index, cfg.layout.scale_index)
-    mean, covs = _dense_smoother(sub, cfg, x0, P0, path)
+    mean, covs = dense_smoother(sub, cfg, x0, P0, path)
     assert res.P is not None
     for k in (0, 20, 39):
         sc = np.sqrt(np.outer(np.diag(covs[k]), np.diag(covs[k])))

@@ -103,7 +103,7 @@ def _model_at(x: np.ndarray, pitch: float, roll: float, rates: np.ndarray
     h = np.zeros(3)
     H = np.zeros((3, n))
     J = np.zeros((3, 2))
-    measurement_model(x, pitch, roll, rates[0], rates[1], rates[2], -1, -1, h, H, J)
+    measurement_model(x, pitch, roll, rates[0], rates[1], rates[2], -1, -1, -1, h, H, J)
     return H, J, h
 
 

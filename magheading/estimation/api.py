@@ -223,7 +223,8 @@ def fit_whole_flight(
     from .batch import cumulative_offsets, fit_window
     from .start import initial_state
 
-    cfg = replace(config, yaw_rate_bias=False, yaw_rate_scale=False, lag=False)
+    cfg = replace(config, yaw_rate_bias=False, yaw_rate_scale=False, lag=False,
+                  attitude_errors=False)
     x0, P0 = initial_state(inputs, cfg)
     n = len(inputs)
     step = max(1, n // max_samples)

@@ -41,13 +41,16 @@ def whitened_residuals(
     jac: np.ndarray,
     turned: np.ndarray,
     scale_idx: int,
+    att_idx: int,
 ) -> None:
     """Whitened residuals ``L⁻¹(z − h)`` (3N,) and their Jacobian ``−L⁻¹H`` (3N, n), in place.
 
     ``cum`` (N, 3): known heading/inclination/field offsets from the window start; ``tk`` (N,):
     time since the window start (for the rate-bias column); ``turned`` (N,): the heading-rate
     input's integral since the window start (for the scale-factor column, ``scale_idx``; unused
-    when −1); the residual uses the attitude
+    when −1); with the attitude-error states (``att_idx``, −1: none) ``cum`` has two more
+    columns, their offsets from the window start (the fit's random-walk knots); the residual
+    uses the attitude
     ``pitch``, ``roll``, the Jacobian and ``R = L Lᵀ`` the smoothed ``att_jac`` (N, 2).  Rows of
     samples with a NaN measurement are zero.
     """
@@ -73,12 +76,15 @@ def whitened_residuals(
             xk[HEADING] -= theta[bias_idx] * tk[k]
         if scale_idx >= 0:
             xk[HEADING] += theta[scale_idx] * turned[k]
+        if att_idx >= 0 and cum.shape[1] >= 5:
+            xk[att_idx] += cum[k, 3]
+            xk[att_idx + 1] += cum[k, 4]
         xk[INCLINATION] += cum[k, 1]
         xk[FIELD] += cum[k, 2]
         measurement_model(xk, att_jac[k, 0], att_jac[k, 1], rates[k, 0], rates[k, 1],
-                          rates[k, 2], bias_idx, lag_idx, h, H, J)
+                          rates[k, 2], bias_idx, lag_idx, att_idx, h, H, J)
         measurement_model(xk, pitch[k], roll[k], rates[k, 0], rates[k, 1], rates[k, 2],
-                          bias_idx, lag_idx, h, H2, J2)
+                          bias_idx, lag_idx, att_idx, h, H2, J2)
         if bias_idx >= 0:
             for i in range(3):
                 H[i, bias_idx] -= tk[k] * H[i, HEADING]
@@ -163,10 +169,13 @@ class BatchFit:
     offsets: np.ndarray
 
     def state_at(self, k: int, cum: np.ndarray, tk: np.ndarray, bias_idx: int = -1,
-                 scale_idx: int = -1, turned: np.ndarray | None = None) -> np.ndarray:
+                 scale_idx: int = -1, turned: np.ndarray | None = None,
+                 att_idx: int = -1) -> np.ndarray:
         """The fitted state at window sample ``k`` (``turned``: :func:`turned_angle` at the
-        fitted samples, needed with ``scale_idx``)."""
+        fitted samples, needed with ``scale_idx``; the attitude errors with their offsets)."""
         x = self.theta.copy()
+        if att_idx >= 0 and self.offsets.shape[1] >= 5:
+            x[att_idx:att_idx + 2] += self.offsets[k, 3:5]
         x[HEADING] = wrap_angle(x[HEADING] + cum[k, 0] + self.offsets[k, 0]
                                 - (x[bias_idx] * tk[k] if bias_idx >= 0 else 0.0)
                                 + (x[scale_idx] * turned[k]
@@ -210,6 +219,7 @@ def fit_window(
     guess: np.ndarray | None = None,
     scale_idx: int = -1,
     turned: np.ndarray | None = None,
+    att_idx: int = -1,
 ) -> BatchFit:
     """Regularized nonlinear least-squares MAP fit (scipy's Levenberg–Marquardt), multi-start.
 
@@ -241,6 +251,11 @@ def fit_window(
     turned : ndarray (N,) | None
         The heading-rate input integrated from the window start (:func:`turned_angle`),
         needed with ``scale_idx``.
+    att_idx : int
+        Position of the attitude-error states (−1: none).  With them and ``knot_spacing_s``,
+        ``walk_rates`` has five entries: the last two are the random-walk intensities of the
+        two states over the window (rad²/s; their Gauss–Markov intensity, the window being
+        short against its time constant).
     """
     from scipy.optimize import least_squares
 
@@ -255,11 +270,16 @@ def fit_window(
     jac = np.zeros((3 * N, n))
     hcol = int(np.flatnonzero(free == HEADING)[0]) if HEADING in free else -1
     nf = free.size
+    # the states that may wander over the window, in the column order of ``cum_eff``
+    chans = (HEADING, INCLINATION, FIELD) + ((att_idx, att_idx + 1) if att_idx >= 0 else ())
     if knot_spacing_s and walk_rates is not None:
+        if len(walk_rates) != len(chans):
+            raise ValueError(f"fit_window: walk_rates needs {len(chans)} entries (heading, "
+                             "inclination, field and, with att_idx, two attitude errors), got "
+                             f"{len(walk_rates)}")
         W = _knot_weights(tk, knot_spacing_s)
-        walk_cols = [c for c, q in zip((HEADING, INCLINATION, FIELD), walk_rates, strict=True)
-                     if q > 0 and c in free]
-        walk_q = [float(walk_rates[(HEADING, INCLINATION, FIELD).index(c)]) for c in walk_cols]
+        walk_cols = [c for c, q in zip(chans, walk_rates, strict=True) if q > 0 and c in free]
+        walk_q = [float(walk_rates[chans.index(c)]) for c in walk_cols]
     else:
         W = np.zeros((N, 0))
         walk_cols, walk_q = [], []
@@ -269,16 +289,17 @@ def fit_window(
         knot_t = np.linspace(0.0, float(tk[-1]), K + 1)
         dk = np.diff(knot_t)
         D = np.eye(K) - np.eye(K, k=-1)  # successive differences, knot 0 = 0
-    cum_eff = cum.copy()
+    cum_eff = np.zeros((N, len(chans)))
+    cum_eff[:, :3] = cum
     if scale_idx >= 0 and turned is None:
         raise ValueError("fit_window: the scale-factor state needs the turned angle")
     turned_a = (np.zeros(N) if turned is None
                 else np.ascontiguousarray(np.asarray(turned, float)))
 
     def offsets_of(v: np.ndarray) -> np.ndarray:
-        off = np.zeros((N, 3))
+        off = np.zeros((N, len(chans)))
         for i, c in enumerate(walk_cols):
-            off[:, (HEADING, INCLINATION, FIELD).index(c)] = W @ v[nf + i * K : nf + (i + 1) * K]
+            off[:, chans.index(c)] = W @ v[nf + i * K : nf + (i + 1) * K]
         return off
 
     def full(v: np.ndarray) -> np.ndarray:
@@ -299,9 +320,10 @@ def fit_window(
         return np.concatenate(out) if out else np.zeros(0)
 
     def evaluate(v: np.ndarray) -> None:
-        cum_eff[:] = cum + offsets_of(v)
+        cum_eff[:] = offsets_of(v)
+        cum_eff[:, :3] += cum
         whitened_residuals(full(v), z, pitch, roll, att_jac, rates, cum_eff, tk, mag_var,
-                           att_var, bias_idx, lag_idx, res, jac, turned_a, scale_idx)
+                           att_var, bias_idx, lag_idx, res, jac, turned_a, scale_idx, att_idx)
 
     def fun(v: np.ndarray) -> np.ndarray:
         evaluate(v)

@@ -101,6 +101,30 @@ class FilterConfig:
     The lag term of the measurement model keeps the input rate without the scale: the
     neglected term ``τ·s·ψ̇`` is 2.5·10⁻⁴ rad of heading at τ = 0.05 s, s = 0.5 %, 1 rad/s.
 
+    Attitude-reference errors (``attitude_errors``; None: on for the anchored filter, off for
+    the paper's EKF): the pitch and roll of an aided INS or an AHRS are off by errors that
+    wander over minutes (Gauss–Markov, Schuler), besides the white ``attitude_noise_deg``.  A
+    tilt error turns the body-frame field about a horizontal axis, which the heading takes
+    ``tan I`` times (3× at 72° inclination); taken for white noise it is averaged down and the
+    claimed σ is too small.  Two states ``δϑ, δγ`` (the measurement model sees the reference
+    plus them) follow a first-order Gauss–Markov process of σ ``attitude_error_sigma_deg`` and
+    time constant ``attitude_error_tau_s`` (defaults: a tactical-grade aided INS, 0.03° over
+    5 min; an AHRS wants ~0.2° over 2 min).  The start-window fit holds them at their mean
+    (zero) and its covariance pass carries them (``attitude_errors_in_window=False``); with
+    ``True`` the fit lets them wander as random walks over the window, which suits a world
+    whose only manoeuvre-correlated error is the attitude's, but elsewhere gives the
+    window's unmodelled terms (lag, eddy and manoeuvre currents) a place to go.  Measured
+    2026-12-21, heading after 5 min:
+
+    * ``seed-paper``, runs 0–11 of the Monte Carlo over the truth: pooled RMSE / mean NEES
+      0.212° / 6.0 without the states, 0.207° / 2.3 with them (0.235° / 3.1 with the walks in
+      the window); with the exact lag pair (``lag_rate_delay_samples=0``,
+      ``lag_response_share=0.75``) 0.170° / 3.9 without, 0.175° / 1.6 with (walks: 0.206° /
+      2.2).
+    * a flight whose only error besides white noise is a 0.08° Gauss–Markov attitude error
+      (``tests/test_attitude_errors.py``, 12 seeds of 12 min): 0.276° / 19.8 without,
+      0.264° / 1.7 with, 0.253° / 1.6 with the walks.
+
     Magnetometer delay against the attitude (``mag_delay_s``, s; :mod:`.timing`): a number
     applies it from the first row.  ``None`` with ``estimate_delay=True`` (experimental, off
     by default: the EKF likelihood over the start window is not yet a smooth function of the
@@ -181,6 +205,10 @@ class FilterConfig:
     lag_rate_noise_tau_s: float = 30.0
     lag_response_share: float = 0.0
     lag_rate_delay_samples: int = 1
+    attitude_errors: bool | None = None
+    attitude_error_sigma_deg: float = 0.03
+    attitude_error_tau_s: float = 300.0
+    attitude_errors_in_window: bool = False
     start_window_s: float = 120.0
     window_refits: int = 7
     init_samples: int = 1
@@ -250,6 +278,10 @@ class FilterConfig:
                              "and correlation_max_inflation >= 1")
         if not self.delay_max_s > 0:
             raise ValueError("FilterConfig.delay_max_s must be > 0")
+        if not (self.attitude_error_sigma_deg > 0 and self.attitude_error_tau_s > 0):
+            raise ValueError("FilterConfig: attitude_error_sigma_deg and attitude_error_tau_s "
+                             f"must be > 0, got {self.attitude_error_sigma_deg}, "
+                             f"{self.attitude_error_tau_s}")
         if self.lag_rate_delay_samples not in (0, 1):
             raise ValueError(f"FilterConfig.lag_rate_delay_samples must be 0 or 1, got "
                              f"{self.lag_rate_delay_samples!r}")
@@ -338,6 +370,7 @@ class FilterConfig:
     @property
     def layout(self) -> StateLayout:
         return StateLayout(yaw_rate_bias=self.yaw_rate_bias, lag=self.lag_on,
+                           attitude_error=self.attitude_errors_on,
                            yaw_rate_scale=self.yaw_rate_scale)
 
     @property
@@ -345,6 +378,12 @@ class FilterConfig:
         """Whether the lag/delay state is in the layout (``lag``; None: for the anchored
         filter, not for the paper's 15-state EKF)."""
         return self._anchored_default(self.lag)
+
+    @property
+    def attitude_errors_on(self) -> bool:
+        """Whether the attitude-error states are in the layout (``attitude_errors``; None: for
+        the anchored filter)."""
+        return self._anchored_default(self.attitude_errors)
 
     def _anchored_default(self, flag: bool | None) -> bool:
         """A feature switch whose ``None`` means: on for the anchored filter, off for the
@@ -369,6 +408,10 @@ class FilterConfig:
             q[lay.bias_index] = np.radians(self.yaw_rate_bias_rw_dps_rts) ** 2
         if self.yaw_rate_scale:
             q[lay.scale_index] = self.yaw_rate_scale_rw_rts**2
+        if lay.attitude_error:
+            # Gauss–Markov intensity 2σ²/τ (the kernels discretize it exactly)
+            q[lay.block("attitude_error").slice] = (
+                2.0 * np.radians(self.attitude_error_sigma_deg) ** 2 / self.attitude_error_tau_s)
         return q
 
     @property

@@ -662,7 +662,8 @@ class Engine:
                   np.ascontiguousarray(rates, dtype=float), np.ascontiguousarray(dt, dtype=float),
                   np.ascontiguousarray(inc, dtype=float), extra_var, skip, compute_att, out.att[a:b],
                   self.q_rate, self.mag_var, self.att_var, lay.bias_index, lay.lag_index,
-                  self.gate, int(st.mode), lay.scale_index, int(cfg.max_consecutive_gated),
+                  self.gate, int(st.mode), lay.scale_index, lay.attitude_error_index,
+                  float(cfg.attitude_error_tau_s), int(cfg.max_consecutive_gated),
                   float(cfg.gated_recovery_s), self._ws, self._wj, out.x[a:b], out.sigma[a:b],
                   out.nis[a:b], out.gated[a:b], out.loglik[a:b], out.noise[a:b], used,
                   st.load_buf, st.load_meta, ls_par, out.load_step[a:b])

@@ -417,6 +417,7 @@ def linearize(
     extra_R: np.ndarray,
     bias_idx: int,
     lag_idx: int,
+    att_idx: int,
     mode: int,
     h: np.ndarray,
     H: np.ndarray,
@@ -433,14 +434,15 @@ def linearize(
     ``extra_R`` + fluxgate variance + attitude noise mapped through ``∂h/∂(ϑ, γ)``.
     ``h_lin`` (3,) is scratch.
     """
-    measurement_model(x, pitch, roll, rates[0], rates[1], rates[2], bias_idx, lag_idx, h, H, J)
+    measurement_model(x, pitch, roll, rates[0], rates[1], rates[2], bias_idx, lag_idx, att_idx,
+                      h, H, J)
     if mode == MODE_ANCHORED:
         x_lin[HEADING] = x[HEADING]
         measurement_model(x_lin, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
-                          lag_idx, h_lin, H, J)
+                          lag_idx, att_idx, h_lin, H, J)
     elif mode == MODE_COVARIANCE:
         measurement_model(x, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
-                          lag_idx, h_lin, H, J)
+                          lag_idx, att_idx, h_lin, H, J)
     if mode != MODE_EKF and att_jac.shape[0] >= 5 and att_jac[4] > 0.5:
         _project_out_heading_rotation(H, x_lin if mode == MODE_ANCHORED else x,
                                       att_jac[2], att_jac[3])
@@ -474,12 +476,14 @@ def ekf_step(
     gate: float,
     mode: int,
     scale_idx: int = -1,
+    att_idx: int = -1,
+    att_tau_s: float = 1.0,
 ) -> tuple[float, bool, float]:
     """One predict + update (see :func:`ekf_step_ws`); allocates its own workspace."""
     ws, wj = make_workspace(x.shape[0])
     return ekf_step_ws(x, P, x_lin, z, pitch, roll, att_jac, rates, dt, increments, q_rate,
                        mag_var, att_var, extra_R, bias_idx, lag_idx, gate, mode, scale_idx,
-                       ws, wj)
+                       att_idx, att_tau_s, ws, wj)
 
 
 #: Column offsets of the update record in the workspaces of :func:`ekf_step_ws` for an
@@ -516,6 +520,8 @@ def ekf_step_ws(
     gate: float,
     mode: int,
     scale_idx: int,
+    att_idx: int,
+    att_tau_s: float,
     ws: np.ndarray,
     wj: np.ndarray,
 ) -> tuple[float, bool, float]:
@@ -558,6 +564,9 @@ def ekf_step_ws(
         ``MODE_EKF``, ``MODE_ANCHORED`` or ``MODE_COVARIANCE``.
     scale_idx : int
         Position of the heading-rate scale-factor state (−1 when absent).
+    att_idx, att_tau_s : int, float
+        Position of the attitude-error states (−1 when absent) and their Gauss–Markov time
+        constant, s.
     ws, wj : ndarray
         Workspaces from :func:`make_workspace`; afterwards they hold the update record
         (:data:`WS_H_NU`), valid when a measurement was used.
@@ -570,7 +579,7 @@ def ekf_step_ws(
     n = x.shape[0]
     if dt > 0.0:
         predict_state(x, P, q_rate, dt, rates[0], increments[0], increments[1], increments[2],
-                      bias_idx, scale_idx)
+                      bias_idx, scale_idx, att_idx, att_tau_s)
         if mode == MODE_ANCHORED:
             x_lin[1] += increments[1]
             x_lin[2] += increments[2]
@@ -584,7 +593,7 @@ def ekf_step_ws(
     nu = ws[:, n + WS_H_NU]
     h_lin = ws[:, n + 7]
     linearize(x, x_lin, pitch, roll, att_jac, rates, mag_var, att_var, extra_R, bias_idx,
-              lag_idx, mode, h, H, J, R, h_lin)
+              lag_idx, att_idx, mode, h, H, J, R, h_lin)
     for i in range(3):
         nu[i] = z[i] - h[i]
     nis, gated, loglik = joseph_update_ws(x, P, nu, H, R, gate, mode != MODE_COVARIANCE, wj)

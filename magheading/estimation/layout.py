@@ -3,8 +3,9 @@
 The paper's state is ``[ψ_m, I, T, a, b, c, d, e, f, g, h, k, P, Q, R]`` (15 states).  Optional
 blocks extend it: ``yaw_rate_bias`` (bias of the heading-rate input, rad/s — with it the filter
 outputs a corrected INS heading), ``yaw_rate_scale`` (scale-factor error of the heading-rate
-input, unit 1: the heading moves by ``(1 + s)`` times the input's increment) and ``lag``
-(fluxgate first-order time constant, s).
+input, unit 1: the heading moves by ``(1 + s)`` times the input's increment), ``lag``
+(fluxgate first-order time constant, s) and ``attitude_error`` (the slowly varying errors of
+the attitude reference's pitch and roll, rad: first-order Gauss–Markov states).
 
 Code never indexes the state with bare numbers: it uses :class:`StateLayout` slices or the
 module constants below (the fixed positions of the 15 core states).
@@ -66,11 +67,15 @@ class StateLayout:
         Add a heading-rate-input scale-factor state (unit 1).
     lag : bool
         Add a fluxgate time-constant state (s).
+    attitude_error : bool
+        Add the pitch and roll errors of the attitude reference (rad; the measurement model
+        sees ``pitch + δϑ``, ``roll + δγ``).
     """
 
     yaw_rate_bias: bool = False
     lag: bool = False
     yaw_rate_scale: bool = False
+    attitude_error: bool = False
 
     @property
     def blocks(self) -> tuple[Block, ...]:
@@ -91,6 +96,10 @@ class StateLayout:
         if self.lag:
             out.append(Block("lag", pos, ("lag",), ("s",)))
             pos += 1
+        if self.attitude_error:
+            out.append(Block("attitude_error", pos, ("pitch_error", "roll_error"),
+                             ("rad", "rad")))
+            pos += 2
         return tuple(out)
 
     @property
@@ -131,6 +140,11 @@ class StateLayout:
     def lag_index(self) -> int:
         """Index of the lag state, or -1 when absent."""
         return self.index("lag") if self.lag else -1
+
+    @property
+    def attitude_error_index(self) -> int:
+        """Index of the pitch-error state (the roll error follows it), or -1 when absent."""
+        return self.index("pitch_error") if self.attitude_error else -1
 
     def zeros(self) -> np.ndarray:
         return np.zeros(self.size)

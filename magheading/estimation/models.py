@@ -6,14 +6,18 @@ Measurement model (Poisson equations)::
 
 with ``M = C_bn(ψ_m, ϑ, γ) = R_x(γ) R_y(ϑ) R_z(ψ_m)``.  When the fluxgate lag state ``τ`` is
 present the sensor sees the field delayed by a first-order lag, approximated to first order by
-``M = C − τ Ċ`` with ``Ċ`` built from the heading, pitch and roll rates.
+``M = C − τ Ċ`` with ``Ċ`` built from the heading, pitch and roll rates.  With the
+attitude-error states ``δϑ, δγ`` the attitude in ``M`` is the reference's plus them (the
+reference reads the true attitude minus its error).
 
 Process model: the heading is propagated with the heading-rate input
 ``ψ_m(k) = ψ_m(k−1) + ((1 + s_ω)·ω_k − b_ω)·Δt_k + Δψ_k`` (``Δψ_k`` = minus the known change of
 the declination along the track; ``b_ω`` and ``s_ω`` the optional rate-bias and scale-factor
 states), ``I`` and ``T`` follow the known model increments ``ΔI_k, ΔT_k`` plus a random walk,
-the coefficients are random walks.  So ``Φ`` is the identity except for the ``−Δt`` coupling of
-heading to the rate bias and the ``ω_k·Δt_k`` coupling of heading to the scale factor.
+the coefficients are random walks, the attitude errors first-order Gauss–Markov processes
+(time constant ``τ_a``).  So ``Φ`` is the identity except for the ``−Δt`` coupling of heading to
+the rate bias, the ``ω_k·Δt_k`` coupling of heading to the scale factor and the
+``exp(−Δt/τ_a)`` of the attitude errors.
 
 All functions here are scalar numpy code compiled by numba when available (see ``_jit`` and
 :func:`jit_kernel`); they write into caller-provided arrays to avoid allocation in the inner
@@ -134,6 +138,7 @@ def measurement_model(
     roll_rate: float,
     bias_idx: int,
     lag_idx: int,
+    att_idx: int,
     h_out: np.ndarray,
     H_out: np.ndarray,
     J_att_out: np.ndarray,
@@ -153,16 +158,21 @@ def measurement_model(
     heading_rate, pitch_rate, roll_rate : float
         Euler-angle rates, rad/s (only used with the lag state; the heading rate is the raw input,
         the bias state is subtracted here).
-    bias_idx, lag_idx : int
-        Positions of the optional states, ``-1`` when absent.
+    bias_idx, lag_idx, att_idx : int
+        Positions of the optional states (``att_idx``: the pitch error, the roll error after
+        it), ``-1`` when absent.
     h_out : ndarray (3,)
         Receives ``h(x)``, nT.
     H_out : ndarray (3, n)
         Receives ``∂h/∂x``.
     J_att_out : ndarray (3, 2)
-        Receives ``∂h/∂(pitch, roll)``, nT/rad (first-order lag terms neglected).
+        Receives ``∂h/∂(pitch, roll)``, nT/rad (first-order lag terms neglected); with the
+        attitude-error states also their columns of ``H_out``.
     """
     n = x.shape[0]
+    if att_idx >= 0:
+        pitch = pitch + x[att_idx]
+        roll = roll + x[att_idx + 1]
     psi = x[HEADING]
     inc = x[INCLINATION]
     tot = x[FIELD]
@@ -202,6 +212,10 @@ def measurement_model(
     _soft(x, a, b, c, J_att_out, 0)
     a, b, c = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 0, False, True)
     _soft(x, a, b, c, J_att_out, 1)
+    if att_idx >= 0:
+        for i in range(3):
+            H_out[i, att_idx] = J_att_out[i, 0]
+            H_out[i, att_idx + 1] = J_att_out[i, 1]
     if lag_idx >= 0:
         # ∂h/∂τ = −(I + A) Ċ u
         px, py, pz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 1, False, False)
@@ -241,12 +255,17 @@ def predict_state(
     d_field: float,
     bias_idx: int,
     scale_idx: int,
+    att_idx: int,
+    att_tau_s: float,
 ) -> None:
     """Propagate state and covariance over one interval, in place.
 
     ``q_rate`` (n,) are random-walk intensities (state unit² per second); ``P += diag(q)·Δt`` after
     the transition ``Φ`` (identity, plus ``Φ[ψ, b] = −Δt`` with the bias state and
-    ``Φ[ψ, s] = ω·Δt``, the input's heading increment, with the scale-factor state).
+    ``Φ[ψ, s] = ω·Δt``, the input's heading increment, with the scale-factor state).  The two
+    attitude-error states (from ``att_idx``; -1: none) are Gauss–Markov with time constant
+    ``att_tau_s``: ``Φ = φ = exp(−Δt/τ)`` on them and, with ``q = 2σ²/τ`` their intensity, the
+    exact discrete variance ``σ²(1 − φ²)`` in place of ``q·Δt``.
     """
     n = x.shape[0]
     turn = heading_rate * dt
@@ -269,5 +288,15 @@ def predict_state(
             P[i, HEADING] -= dt * P[i, bias_idx]
     for i in range(n):
         P[i, i] += q_rate[i] * dt
+    if att_idx >= 0 and dt > 0.0:
+        phi = np.exp(-dt / att_tau_s)
+        for a in range(att_idx, att_idx + 2):
+            x[a] *= phi
+            for j in range(n):
+                P[a, j] *= phi
+            for i in range(n):
+                P[i, a] *= phi
+            # replace the q·Δt added above (now scaled by φ²) by the exact σ²(1 − φ²)
+            P[a, a] += q_rate[a] * (0.5 * att_tau_s * (1.0 - phi * phi) - phi * phi * dt)
     # keep the heading wrapped to (-pi, pi]
     x[HEADING] = wrap_pi(x[HEADING])

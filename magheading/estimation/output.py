@@ -7,8 +7,10 @@ uncertainty) ``declination_sigma_deg`` and ``heading_sigma_deg`` (σ of the true
 the anomaly map), ``inclination_deg``, ``inclination_sigma_deg``,
 ``field_nT``, ``field_sigma_nT``, ``a`` … ``k``, ``P_nT``, ``Q_nT``, ``R_nT``, each coefficient
 with a ``_sigma`` column, ``nis``, ``gated``, ``warmup`` (inside the start window), and with the
-optional states ``yaw_rate_bias_dps``, ``yaw_rate_scale`` (unit 1), ``lag_s`` (+ sigmas) and ``ins_heading_corrected_deg``
-(the INS heading corrected by the filter).
+optional states ``yaw_rate_bias_dps``, ``yaw_rate_scale`` (unit 1), ``lag_s``,
+``pitch_error_deg`` and ``roll_error_deg`` (the attitude reference's slowly varying errors:
+reference = truth − error) (+ sigmas) and ``ins_heading_corrected_deg`` (the INS heading
+corrected by the filter).
 """
 
 from __future__ import annotations
@@ -85,6 +87,11 @@ def estimate_frame(
         j = layout.lag_index
         cols["lag_s"] = x[:, j]
         cols["lag_s_sigma"] = sigma[:, j]
+    if layout.attitude_error:
+        j = layout.attitude_error_index
+        for m, name in enumerate(("pitch_error_deg", "roll_error_deg")):
+            cols[name] = np.degrees(x[:, j + m])
+            cols[f"{name}_sigma"] = np.degrees(sigma[:, j + m])
     if inputs.ins_yaw_rad is not None:
         # the INS heading error is ins_yaw − true heading; the corrected INS heading removes it
         cols["ins_heading_corrected_deg"] = cols["heading_deg"].copy()

@@ -9,7 +9,8 @@ Forward pass
     :func:`~.attitude.jacobian_attitude`.  No Kalman maths or step policy is duplicated here.
 Backward pass
     With ``Φ_k`` the transition from sample ``k−1`` to ``k`` (identity, plus ``Φ[ψ, b] = −Δt_k``
-    when the heading-rate-bias state is present)::
+    with the heading-rate-bias state, ``Φ[ψ, s]`` = the input's heading increment with the
+    scale-factor state, ``exp(−Δt_k/τ_a)`` on the attitude-error states)::
 
         C_k   = P_{k|k} Φ_{k+1}ᵀ P_{k+1|k}⁻¹
         x_k^s = x_{k|k} + C_k (x_{k+1}^s − x_{k+1|k})        (heading difference wrapped)
@@ -136,10 +137,12 @@ class SmootherResult:
 
 
 def _transition(n: int, dt: float, bias_idx: int, turn: float = 0.0,
-                scale_idx: int = -1) -> np.ndarray:
+                scale_idx: int = -1, att_idx: int = -1, att_tau_s: float = 1.0) -> np.ndarray:
     """Φ of :func:`~.models.predict_state` over an interval ``dt`` with the input's heading
     increment ``turn`` (rad)."""
     phi = np.eye(n)
+    if att_idx >= 0 and dt > 0:
+        phi[att_idx, att_idx] = phi[att_idx + 1, att_idx + 1] = np.exp(-dt / att_tau_s)
     if bias_idx >= 0:
         phi[HEADING, bias_idx] = -dt
     if scale_idx >= 0 and np.isfinite(turn):
@@ -158,6 +161,8 @@ def rts_backward_step(
     bias_idx: int = -1,
     turn_next: float = 0.0,
     scale_idx: int = -1,
+    att_idx: int = -1,
+    att_tau_s: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One RTS backward step from sample ``k+1`` to ``k``.
 
@@ -177,6 +182,8 @@ def rts_backward_step(
         The heading-rate input's increment from ``k`` to ``k+1``, rad (with ``scale_idx``).
     scale_idx : int
         Heading-rate scale-factor state index or −1.
+    att_idx, att_tau_s : int, float
+        Attitude-error states' index (−1: none) and Gauss–Markov time constant, s.
 
     Returns
     -------
@@ -184,7 +191,7 @@ def rts_backward_step(
         Smoothed mean (heading wrapped) and covariance at ``k``.
     """
     n = x_f.size
-    phi = _transition(n, dt_next, bias_idx, turn_next, scale_idx)
+    phi = _transition(n, dt_next, bias_idx, turn_next, scale_idx, att_idx, att_tau_s)
     # C = P_f Φᵀ P_p⁻¹  ⇔  P_p Cᵀ = Φ P_f  (P_p symmetric)
     cross = phi @ P_f
     try:
@@ -224,6 +231,7 @@ class _Forward:
         self.path = path
         self.att_jac = att_jac
         self.q = config.q_rate
+        self.att_tau_s = float(config.attitude_error_tau_s)
         self.engine = Engine(config)
         n = self.lay.size
         mode = Mode.EKF if path is None else Mode.ANCHORED
@@ -250,7 +258,8 @@ class _Forward:
             inc = inp.increments[k]
             predict_state(x, P, self.q, dt, float(inp.rates_rad_s[k, 0]), float(inc[0]),
                           float(inc[1]), float(inc[2]), self.lay.bias_index,
-                          self.lay.scale_index)
+                          self.lay.scale_index, self.lay.attitude_error_index,
+                          self.att_tau_s)
 
     def _engine_update(self, x: np.ndarray, P: np.ndarray, x_lin: np.ndarray, k: int,
                        z: np.ndarray) -> tuple[float, bool]:
@@ -296,8 +305,8 @@ class _Forward:
         rates = inp.rates_rad_s[k]
         aj = self.att_jac[k]
         measurement_model(xbar, float(aj[0]), float(aj[1]), float(rates[0]), float(rates[1]),
-                          float(rates[2]), lay.bias_index, lay.lag_index, self._h, self._H,
-                          self._J)
+                          float(rates[2]), lay.bias_index, lay.lag_index,
+                          lay.attitude_error_index, self._h, self._H, self._J)
         z_shift = z - self._H @ d
         xc = xbar.copy()
         nis, gated = self._engine_update(xc, P, xbar, k, z_shift)
@@ -334,10 +343,11 @@ class _Forward:
 def _backward(seg: _Segment, x_s_end: np.ndarray, P_s_end: np.ndarray, dt: np.ndarray,
               bias_idx: int, out_x: np.ndarray, out_s: np.ndarray,
               out_P: np.ndarray | None, work: WorkCounter | None = None,
-              turn: np.ndarray | None = None, scale_idx: int = -1
-              ) -> tuple[np.ndarray, np.ndarray]:
+              turn: np.ndarray | None = None, scale_idx: int = -1,
+              att: tuple[int, float] = (-1, 1.0)) -> tuple[np.ndarray, np.ndarray]:
     """Smooth a segment whose last sample's smoothed values are given; fill outputs
-    (``turn`` (N,): the input's heading increments, with the scale-factor state ``scale_idx``)."""
+    (``turn`` (N,): the input's heading increments, with the scale-factor state ``scale_idx``;
+    ``att``: the attitude-error states' index and time constant)."""
     m = seg.x_f.shape[0]
     x_s, P_s = x_s_end, P_s_end
     last = seg.start + m - 1
@@ -349,7 +359,8 @@ def _backward(seg: _Segment, x_s_end: np.ndarray, P_s_end: np.ndarray, dt: np.nd
         k = seg.start + j
         x_s, P_s = rts_backward_step(seg.x_f[j], seg.P_f[j], seg.x_p[j + 1], seg.P_p[j + 1],
                                      x_s, P_s, float(dt[k + 1]), bias_idx,
-                                     0.0 if turn is None else float(turn[k + 1]), scale_idx)
+                                     0.0 if turn is None else float(turn[k + 1]), scale_idx,
+                                     *att)
         out_x[k] = x_s
         out_s[k] = np.sqrt(np.maximum(np.diag(P_s), 0.0))
         if out_P is not None:
@@ -377,6 +388,7 @@ def _one_pass(
     dt = inputs.dt_s
     bias = lay.bias_index
     scale = lay.scale_index
+    att = (lay.attitude_error_index, float(config.attitude_error_tau_s))
     turn = inputs.rates_rad_s[:, 0] * dt
     # sample 0: prior (x0, P0) is the state "predicted" at 0 (dt[0] = 0 skips the prediction)
     if checkpoint_every <= 0 or checkpoint_every >= N:
@@ -384,7 +396,7 @@ def _one_pass(
         xf_all[:] = seg.x_f
         sf_all[:] = np.sqrt(np.maximum(np.diagonal(seg.P_f, axis1=1, axis2=2), 0.0))
         _, P_first = _backward(seg, seg.x_f[-1], seg.P_f[-1], dt, bias, out_x, out_s,
-                               out_P, work, turn, scale)
+                               out_P, work, turn, scale, att)
         P_last = seg.P_f[-1].copy()
     else:
         m = checkpoint_every
@@ -416,7 +428,7 @@ def _one_pass(
             fw.gated_run = int(ck_run[i])  # same gating decisions as the first run
             seg = fw.segment(ck_x[i], ck_P[i], s, e + 1, first_is_filtered=True)
             x_s, P_s = _backward(seg, x_s, P_s, dt, bias, out_x, out_s, out_P, work, turn,
-                                 scale)
+                                 scale, att)
         fw.nis, fw.gated = saved
         if N == 1:
             out_x[0], out_s[0] = x_s, np.sqrt(np.maximum(np.diag(P_s), 0.0))

@@ -93,6 +93,9 @@ def initial_state(inputs: FilterInputs, config: FilterConfig) -> tuple[np.ndarra
     if config.lag_on:
         x[lay.lag_index] = config.lag_prior_s
         var[lay.lag_index] = config.lag_sigma0_s**2
+    if lay.attitude_error:
+        a = lay.block("attitude_error").slice
+        var[a] = np.radians(config.attitude_error_sigma_deg) ** 2
     P = np.diag(var)
     coef = np.r_[np.arange(lay.size)[INDUCED], np.arange(lay.size)[PERMANENT]]
     if config.fix_coefficients:
@@ -162,18 +165,31 @@ def fit_start_window(
     N = z.shape[0]
     walk = np.array([q[HEADING] + turn_q * float(np.mean(w_abs)) if N else q[HEADING],
                      q[INCLINATION], q[FIELD]])
+    P0_fit, att_fit = P0, lay.attitude_error_index
+    if lay.attitude_error and config.attitude_errors_in_window:
+        # the attitude errors wander over the window as random walks of their Gauss–Markov
+        # intensity (the window is short against the time constant)
+        walk = np.r_[walk, q[lay.block("attitude_error").slice]]
+    elif lay.attitude_error:
+        # held at their mean (zero) by the fit; the covariance pass below still carries them
+        a = lay.block("attitude_error").slice
+        P0_fit = P0.copy()
+        P0_fit[a, :] = 0.0
+        P0_fit[:, a] = 0.0
+        att_fit = -1
     mag_var = (config.mag_noise_nT**2 if mag_noise_nT is None
                else float(np.mean(np.asarray(mag_noise_nT, float) ** 2)))
     step = max(1, int(np.ceil(N / max(config.window_fit_max_samples, 2))))
     idx = np.unique(np.r_[np.arange(0, N, step), N - 1])
-    fit = fit_window(x0, P0, np.ascontiguousarray(z[idx]), np.ascontiguousarray(pitch[idx]),
+    fit = fit_window(x0, P0_fit, np.ascontiguousarray(z[idx]), np.ascontiguousarray(pitch[idx]),
                      np.ascontiguousarray(roll[idx]), np.ascontiguousarray(att_jac[idx]),
                      np.ascontiguousarray(rates[idx]), np.ascontiguousarray(cum[idx]),
                      np.ascontiguousarray(tk[idx]), mag_var * step,
                      config.att_var * step, lay.bias_index, lay.lag_index,
                      knot_spacing_s=config.window_knot_spacing_s, walk_rates=walk,
                      guess=guess, scale_idx=lay.scale_index,
-                     turned=np.ascontiguousarray(turned[idx]))
+                     turned=np.ascontiguousarray(turned[idx]),
+                     att_idx=att_fit)
     # the walk offsets are piecewise linear in time: interpolate them to every sample
     offsets = np.column_stack([np.interp(tk, tk[idx], fit.offsets[:, c]) for c in range(3)])
     # covariance along the fitted path: known increments plus the fitted offsets
@@ -193,10 +209,11 @@ def fit_start_window(
               np.ascontiguousarray(inc_fit), np.zeros(N), np.zeros(N, dtype=np.bool_), False,
               np.ascontiguousarray(att_jac), config.q_rate, mag_var,
               config.att_var, lay.bias_index, lay.lag_index, config.gate, MODE_COVARIANCE,
-              lay.scale_index, 1 << 30, 0.0, ws, wj, np.empty((N, n)), np.empty((N, n)),
+              lay.scale_index, lay.attitude_error_index, config.attitude_error_tau_s,
+              1 << 30, 0.0, ws, wj, np.empty((N, n)), np.empty((N, n)),
               np.empty(N), np.zeros(N, dtype=np.bool_), np.empty(N), np.empty((N, 3)),
               np.empty((N, 3)), *new_load_step_state(n), np.zeros(N_LS_PAR),
               np.zeros(N, dtype=np.bool_))
     x_end = fit.state_at(len(idx) - 1, cum[idx], tk[idx], lay.bias_index, lay.scale_index,
-                         turned[idx])
+                         turned[idx], att_fit)
     return x_end, P, fit.theta.copy()

@@ -81,6 +81,8 @@ def run_steps(
     gate: float,
     mode: int,
     scale_idx: int,
+    att_idx: int,
+    att_tau_s: float,
     max_gated: int,
     recovery_s: float,
     ws: np.ndarray,
@@ -139,7 +141,7 @@ def run_steps(
         Compute the attitude input into ``att`` (else read it from ``att``).
     att : ndarray (N, 5)
         Attitude input of the Jacobian (:data:`~.attitude.ATT_COLUMNS`).
-    q_rate, mag_var, att_var, bias_idx, lag_idx, gate, mode, scale_idx
+    q_rate, mag_var, att_var, bias_idx, lag_idx, gate, mode, scale_idx, att_idx, att_tau_s
         As for :func:`~.kalman.ekf_step_ws`.
     max_gated : int
         Gated usable measurements in a row before an update is forced.
@@ -178,7 +180,8 @@ def run_steps(
             x, P, x_lin, ctr, att_buf, att_sums, att_ref, att_params, noise_ab, noise_par,
             z[k], pitch[k], roll[k], rk, dt[k], increments[k], extra_var[k], skip[k],
             compute_att, att[k], q_rate, mag_var, att_var, bias_idx, lag_idx, gate, mode,
-            scale_idx, max_gated, recovery_s, ws, wj, nan_z, extra_R, out_noise[k], q_eff)
+            scale_idx, att_idx, att_tau_s, max_gated, recovery_s, ws, wj, nan_z, extra_R,
+            out_noise[k], q_eff)
         out_nis[k] = nis
         out_gated[k] = gated
         out_loglik[k] = ll
@@ -221,6 +224,8 @@ def policy_step(
     gate: float,
     mode: int,
     scale_idx: int,
+    att_idx: int,
+    att_tau_s: float,
     max_gated: int,
     recovery_s: float,
     ws: np.ndarray,
@@ -279,7 +284,7 @@ def policy_step(
     zk = z if usable else nan_z
     nis, gated, ll = ekf_step_ws(x, P, x_lin, zk, pitch, roll, att, rates, dt, increments,
                                  q_eff, mv, att_var, extra_R, bias_idx, lag_idx, g, mode,
-                                 scale_idx, ws, wj)
+                                 scale_idx, att_idx, att_tau_s, ws, wj)
     if adaptive and np.isfinite(nis):
         adapt_noise(noise_ab, noise_par, ws, wj, x.shape[0])
     if adaptive and correlated and np.isfinite(nis) and not gated:
@@ -427,7 +432,7 @@ def run_batch(
             att[1] = roll[b, k]
             policy_step(x, P, x_lin, ctr, buf, sums, ref, par, noise_ab, noise_par, Z[b, k],
                         pitch[b, k], roll[b, k], rates[b, k], dt[b, k], inc, 0.0, False, False,
-                        att, q_rate, mag_var, att_var, -1, -1, gate, MODE_EKF, -1, max_gated, 0.0,
-                        ws, wj, nan_z, extra_R, noise_out, q_eff)
+                        att, q_rate, mag_var, att_var, -1, -1, gate, MODE_EKF, -1, -1, 1.0,
+                        max_gated, 0.0, ws, wj, nan_z, extra_R, noise_out, q_eff)
             out_heading[b, k] = x[0]
             out_heading_sigma[b, k] = np.sqrt(max(P[0, 0], 0.0))

@@ -359,6 +359,9 @@ def estimate_columns(layout: StateLayout) -> tuple[str, ...]:
         cols += ["yaw_rate_scale", "yaw_rate_scale_sigma"]
     if layout.lag:
         cols += ["lag_s", "lag_s_sigma"]
+    if layout.attitude_error:
+        cols += ["pitch_error_deg", "pitch_error_deg_sigma", "roll_error_deg",
+                 "roll_error_deg_sigma"]
     return (*cols, "health_ok", "health", "nis_window", "gated_share_window")
 
 
@@ -620,6 +623,10 @@ class LiveEstimator:
         if self.layout.lag:
             j = self.layout.lag_index
             vals += [x[j], s[j]]
+        if self.layout.attitude_error:
+            j = self.layout.attitude_error_index
+            vals += [math.degrees(x[j]), math.degrees(s[j]), math.degrees(x[j + 1]),
+                     math.degrees(s[j + 1])]
         vals += [u.health.ok, u.health.reason.replace(",", ";"), u.health.nis_window,
                  u.health.gated_share]
         return ",".join(_fmt(v) for v in vals) + "\n"
