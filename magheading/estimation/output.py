@@ -25,9 +25,11 @@ from ..record import COEFF_NAMES
 from .inputs import FilterInputs
 from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
 
-__all__ = ["COEFF_COLUMNS", "OUTPUT_COLUMNS", "estimate_frame"]
+__all__ = ["COEFF_COLUMNS", "ATTITUDE_ERROR_COLUMNS", "OUTPUT_COLUMNS", "estimate_frame"]
 
 COEFF_COLUMNS = (*COEFF_NAMES, "P_nT", "Q_nT", "R_nT")
+#: Columns of the two attitude-error states, in state order (each with a ``_sigma`` column).
+ATTITUDE_ERROR_COLUMNS = ("pitch_error_deg", "roll_error_deg")
 OUTPUT_COLUMNS: tuple[str, ...] = (
     "time_s",
     "heading_mag_deg",
@@ -89,7 +91,7 @@ def estimate_frame(
         cols["lag_s_sigma"] = sigma[:, j]
     if layout.attitude_error:
         j = layout.attitude_error_index
-        for m, name in enumerate(("pitch_error_deg", "roll_error_deg")):
+        for m, name in enumerate(ATTITUDE_ERROR_COLUMNS):
             cols[name] = np.degrees(x[:, j + m])
             cols[f"{name}_sigma"] = np.degrees(sigma[:, j + m])
     if inputs.ins_yaw_rad is not None:

@@ -60,7 +60,7 @@ from ..estimation.config import FilterConfig, FilterKind
 from ..estimation.engine import Engine, FilterState, Sample, UpdateInfo
 from ..estimation.inputs import FieldPrior, FilterInputs, field_prior
 from ..estimation.layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
-from ..estimation.output import COEFF_COLUMNS
+from ..estimation.output import ATTITUDE_ERROR_COLUMNS, COEFF_COLUMNS
 from ..estimation.ratelimit import BlockStream
 from ..frames import wrap_angle
 from .source import INPUT_COLUMNS, InputRow
@@ -360,8 +360,7 @@ def estimate_columns(layout: StateLayout) -> tuple[str, ...]:
     if layout.lag:
         cols += ["lag_s", "lag_s_sigma"]
     if layout.attitude_error:
-        cols += ["pitch_error_deg", "pitch_error_deg_sigma", "roll_error_deg",
-                 "roll_error_deg_sigma"]
+        cols += [c for name in ATTITUDE_ERROR_COLUMNS for c in (name, f"{name}_sigma")]
     return (*cols, "health_ok", "health", "nis_window", "gated_share_window")
 
 
@@ -625,8 +624,8 @@ class LiveEstimator:
             vals += [x[j], s[j]]
         if self.layout.attitude_error:
             j = self.layout.attitude_error_index
-            vals += [math.degrees(x[j]), math.degrees(s[j]), math.degrees(x[j + 1]),
-                     math.degrees(s[j + 1])]
+            for m in range(len(ATTITUDE_ERROR_COLUMNS)):
+                vals += [math.degrees(x[j + m]), math.degrees(s[j + m])]
         vals += [u.health.ok, u.health.reason.replace(",", ";"), u.health.nis_window,
                  u.health.gated_share]
         return ",".join(_fmt(v) for v in vals) + "\n"
