@@ -120,8 +120,15 @@ def test_switching_nominal_channel_is_the_plain_filter(flight):
     run = run_switching(inp, SwitchingConfig(filter=cfg, **QUIET))
     assert run.events == []
     _close(run.nominal_x, run.nominal_sigma, ref)
-    # the mixture differs only by the small probability of the changed structure
-    assert np.max(np.abs(np.degrees(np.angle(np.exp(1j * (run.x[:, 0] - ref.x[:, 0])))))) < 0.05
+    # the mixture differs only by the small probability of the changed structure; inside the
+    # start window (the change test runs there: SwitchingConfig.detect_in_window) the model is
+    # not yet identified and that probability is not small, so there the mixture stays within
+    # 2σ of the nominal heading (measured on textbook: at most 1.45σ, at 27 s)
+    d = np.abs(np.angle(np.exp(1j * (run.x[:, 0] - ref.x[:, 0]))))
+    settled = ~ref.warmup
+    assert settled.any()
+    assert np.max(np.degrees(d[settled])) < 0.05
+    assert np.all(d[~settled] <= 2.0 * ref.sigma[~settled, 0])
 
 
 def test_monte_carlo_run_is_the_plain_filter():

@@ -151,7 +151,10 @@ class SwitchingConfig:
         innovations of the filter anchored at the refits.  A change declared there restarts
         the start window at the declaration (prior: the collapsed estimate), so the later
         refits fit only samples after the change.  False: the switching filter starts at the
-        end of the start window (no change inside it).
+        end of the start window (no change inside it).  On by default since 2026-12-21 (issue
+        11: a magnet attached 37 s into a BROAD trial, or equipment switched on during
+        take-off, is declared like a later change); measured at 28.6 Hz on BROAD 01, 03, 05,
+        07, 10, 15, 30 (room magnet): nothing declared; 36: the attach and the detach.
     rearm_nis_alpha : float
         Model-fit condition of arming: the switching filter is armed (at the start and again
         after each declaration) only once the nominal channel's mean gate-clipped NIS over the
@@ -201,9 +204,11 @@ class SwitchingConfig:
         still) a false declaration would otherwise hide a real change that follows it.
     declare_still_deg : float
         A carrier that turned by less than this over the last ``declare_still_s`` (the
-        integrated body rate, as for ``declare_verified_deg``) is still: no coefficient error changes the
-        measurement then, so a jump of the measured field is a change even with the model
-        unidentified.
+        integrated body rate, as for ``declare_verified_deg``) is still: no coefficient error
+        changes the measurement then, so a jump of the measured field is a change even with
+        the model unidentified.  1° (was 5°): a roll-in at 10 °/s turns 5° in half a second,
+        and the unidentified model of a start window fitted in straight flight fails at
+        once (the ideal textbook flight declared a change 0.5 s into its first S-turn).
     declare_still_s : float
         Window of the stillness test, s.
     revert : bool
@@ -253,7 +258,7 @@ class SwitchingConfig:
     body_nav_ratio: float = math.inf
     confirm_rotation_deg: float = 45.0
     rearm_sigma_fraction: float = math.inf
-    detect_in_window: bool = False
+    detect_in_window: bool = True
     rearm_nis_alpha: float = 1e-3
     rearm_gated_share: float = 0.2
     declare_nis_window_s: float = 2.0
@@ -263,7 +268,7 @@ class SwitchingConfig:
     misfit_nis: MisfitNis = MisfitNis.WHITE
     declare_verified_deg: float = 90.0
     declare_verify_after_change: bool = False
-    declare_still_deg: float = 5.0
+    declare_still_deg: float = 1.0
     declare_still_s: float = 2.0
     revert: bool = True
 
@@ -655,6 +660,14 @@ class ChangeOutputs:
         self.sigma[k] = np.sqrt(np.maximum(np.diag(P), 0.0))
         self.nominal_x[k] = nominal.x
         self.nominal_sigma[k] = nominal.state.sigma
+
+    def store_row(self, k: int, info: UpdateInfo) -> None:
+        """Row ``k``: the nominal channel's own output row (``info`` of its step), for the
+        combined estimate too (no changed structure in force)."""
+        for dst in (self.x, self.nominal_x):
+            dst[k] = info.x
+        for dst in (self.sigma, self.nominal_sigma):
+            dst[k] = info.sigma
 
     def finish(self, inputs: FilterInputs, layout: StateLayout,
                detections: list[tuple[int, float]], settle_s: float, method: ChangeMethod,

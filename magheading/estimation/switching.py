@@ -374,6 +374,10 @@ def run_switching(
                 monitor.rearm(k)
             out.store(k, ch0.x, ch0.P, ch0)
             out.structure[k] = 1
+        elif refit and pending is None and ch0.info is not None:
+            # the window was refitted after this sample: its row is the step's estimate, as in
+            # the plain filter (the fit's state carries on from the next sample)
+            out.store_row(k, ch0.info)
         elif log_mu1 == -np.inf:
             out.store(k, ch0.x, ch0.P, ch0)
         else:
