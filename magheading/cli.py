@@ -424,6 +424,7 @@ def estimate_command(
     yaw_rate_bias: bool = typer.Option(False, "--yaw-rate-bias", help="Estimate the heading-rate bias (INS heading correction); filters only."),
     yaw_rate_scale: bool = typer.Option(False, "--yaw-rate-scale", help="Estimate the heading-rate scale-factor error (heading input off by a share of the angle turned, e.g. a gyro's); filters only."),
     lag: bool = typer.Option(None, "--lag/--no-lag", help="Lag/delay state (magnetometer delay plus sensor lag to first order; reported as delay_s): default on for the anchored filter, off for ekf; filters only."),
+    eddy: bool = typer.Option(False, "--eddy/--no-eddy", help="Eddy-current states: the 3x3 Tolles-Lawson matrix E (s) of a field E*dH/dt, H the body-frame Earth field (columns E_xx_s ... E_zz_s); needs the lag state; off by default (the summary's eddy_evidence says whether the start window supports them); filters only."),
     mag_noise_nT: float = typer.Option(10.0, "--mag-noise-nT", help="Magnetometer noise, nT: the prior of its online estimate (anchored) or the fixed value (ekf)."),
     delay_s: float = typer.Option(None, "--delay-s", help="Magnetometer delay behind the attitude, s (applied to every row; default none)."),
     max_update_rate_hz: float = typer.Option(30.0, "--max-update-rate-hz", help="A faster log runs its updates on causal block means at most this often, every row still estimated (0 = every sample)."),
@@ -445,7 +446,8 @@ def estimate_command(
                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                   delay_s=delay_s, calibration=calibration,
                   fixed_calibration=fixed_calibration, ctx=ctx, plot=plot, quiet=quiet,
-                  max_update_rate_hz=max_update_rate_hz, yaw_rate_scale=yaw_rate_scale)
+                  max_update_rate_hz=max_update_rate_hz, yaw_rate_scale=yaw_rate_scale,
+                  eddy=eddy)
 
 
 def _estimate_interrupted(ctx: Any, output: str, checkpoint: str | None, resumable: bool) -> str:
@@ -469,7 +471,7 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                   delay_s=None, calibration=None, fixed_calibration=False, ctx=None,
                   plot=None, quiet=False, max_update_rate_hz=30.0,
-                  yaw_rate_scale=False) -> None:
+                  yaw_rate_scale=False, eddy=False) -> None:
     """The body of ``estimate`` (and of its alias ``estimate-switching``)."""
     bar = progress_line(ctx, "estimate", quiet, unit="rows")
     with interruptible(bar, lambda: _estimate_interrupted(
@@ -479,14 +481,14 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
                        field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                        yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                        delay_s, calibration, fixed_calibration, bar, plot,
-                       is_quiet(ctx, quiet), max_update_rate_hz, yaw_rate_scale)
+                       is_quiet(ctx, quiet), max_update_rate_hz, yaw_rate_scale, eddy)
 
 
 def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  # type: ignore[no-untyped-def]
                    field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                    yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                    delay_s, calibration, fixed_calibration, bar, plot, quiet,
-                   max_update_rate_hz=30.0, yaw_rate_scale=False) -> None:
+                   max_update_rate_hz=30.0, yaw_rate_scale=False, eddy=False) -> None:
     import json
     from dataclasses import replace
     from pathlib import Path
@@ -526,7 +528,7 @@ def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  
             anomaly = read_grid(anomaly_map)
         cfg = replace(FilterConfig(), fix_field=fix_field, fix_inclination=fix_inclination,
                       yaw_rate_bias=yaw_rate_bias, yaw_rate_scale=yaw_rate_scale, lag=lag,
-                      mag_noise_nT=mag_noise_nT,
+                      eddy_currents=eddy, mag_noise_nT=mag_noise_nT,
                       attitude_noise_deg=attitude_noise_deg, mag_delay_s=delay_s,
                       max_update_rate_hz=_update_rate_limit(max_update_rate_hz))
         if fixed_calibration and not calibration:

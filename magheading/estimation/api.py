@@ -121,6 +121,8 @@ class EstimateOptions:
                            "(anchored, ekf, switching, cusum, glr)")
             if self.config.lag is True:
                 bad.append("--lag (fluxgate lag state) needs a filter")
+            if self.config.eddy_currents:
+                bad.append("--eddy (eddy-current states) needs a filter")
             if self.config.yaw_rate_bias:
                 bad.append("--yaw-rate-bias (heading-rate bias state) needs a filter")
             if self.config.yaw_rate_scale:

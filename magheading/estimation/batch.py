@@ -42,6 +42,7 @@ def whitened_residuals(
     turned: np.ndarray,
     scale_idx: int,
     att_idx: int,
+    eddy_idx: int = -1,
 ) -> None:
     """Whitened residuals ``L⁻¹(z − h)`` (3N,) and their Jacobian ``−L⁻¹H`` (3N, n), in place.
 
@@ -52,7 +53,8 @@ def whitened_residuals(
     columns, their offsets from the window start (the fit's random-walk knots); the residual
     uses the attitude
     ``pitch``, ``roll``, the Jacobian and ``R = L Lᵀ`` the smoothed ``att_jac`` (N, 2).  Rows of
-    samples with a NaN measurement are zero.
+    samples with a NaN measurement are zero.  ``eddy_idx``: the eddy-current block (−1: none;
+    constants over the window).
     """
     n = theta.shape[0]
     h = np.zeros(3)
@@ -82,9 +84,9 @@ def whitened_residuals(
         xk[INCLINATION] += cum[k, 1]
         xk[FIELD] += cum[k, 2]
         measurement_model(xk, att_jac[k, 0], att_jac[k, 1], rates[k, 0], rates[k, 1],
-                          rates[k, 2], bias_idx, lag_idx, att_idx, h, H, J)
+                          rates[k, 2], bias_idx, lag_idx, att_idx, h, H, J, eddy_idx)
         measurement_model(xk, pitch[k], roll[k], rates[k, 0], rates[k, 1], rates[k, 2],
-                          bias_idx, lag_idx, att_idx, h, H2, J2)
+                          bias_idx, lag_idx, att_idx, h, H2, J2, eddy_idx)
         if bias_idx >= 0:
             for i in range(3):
                 H[i, bias_idx] -= tk[k] * H[i, HEADING]
@@ -220,6 +222,7 @@ def fit_window(
     scale_idx: int = -1,
     turned: np.ndarray | None = None,
     att_idx: int = -1,
+    eddy_idx: int = -1,
 ) -> BatchFit:
     """Regularized nonlinear least-squares MAP fit (scipy's Levenberg–Marquardt), multi-start.
 
@@ -256,6 +259,9 @@ def fit_window(
         ``walk_rates`` has five entries: the last two are the random-walk intensities of the
         two states over the window (rad²/s; their Gauss–Markov intensity, the window being
         short against its time constant).
+    eddy_idx : int
+        Position of the eddy-current block (−1: none); fitted as constants like the
+        coefficients.
     """
     from scipy.optimize import least_squares
 
@@ -323,7 +329,8 @@ def fit_window(
         cum_eff[:] = offsets_of(v)
         cum_eff[:, :3] += cum
         whitened_residuals(full(v), z, pitch, roll, att_jac, rates, cum_eff, tk, mag_var,
-                           att_var, bias_idx, lag_idx, res, jac, turned_a, scale_idx, att_idx)
+                           att_var, bias_idx, lag_idx, res, jac, turned_a, scale_idx, att_idx,
+                           eddy_idx)
 
     def fun(v: np.ndarray) -> np.ndarray:
         evaluate(v)

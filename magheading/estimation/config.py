@@ -101,6 +101,16 @@ class FilterConfig:
     The lag term of the measurement model keeps the input rate without the scale: the
     neglected term ``τ·s·ψ̇`` is 2.5·10⁻⁴ rad of heading at τ = 0.05 s, s = 0.5 %, 1 rad/s.
 
+    Eddy currents (``eddy_currents``, off by default; needs the lag state): the Tolles–Lawson
+    eddy block, a field ``E·ḣ_E`` proportional to the body-frame rate of change of the Earth
+    field, ``E`` 3×3 in s, as 9 constant states (prior 0 ± ``eddy_sigma0_s``, random walk
+    ``eddy_rw_s_rts`` per √s).  They share the lag term's regressor (its rates, shift,
+    shrinkage and response), so together with it the filter fits a full 3×3 rate-of-change
+    term: per-axis time constants, and fields induced across the axes.  The 9 states cost
+    time and take their information from the manoeuvres only; where the carrier's eddy field
+    is small they add variance for nothing (measured below), so the data decide through
+    :func:`~.eddy.eddy_evidence` and the switch stays with the user.
+
     Attitude-reference errors (``attitude_errors``; None: on for the anchored filter, off for
     the paper's EKF): the pitch and roll of an aided INS or an AHRS are off by errors that
     wander over minutes (Gauss–Markov, Schuler), besides the white ``attitude_noise_deg``.  A
@@ -205,6 +215,9 @@ class FilterConfig:
     lag_rate_noise_tau_s: float = 30.0
     lag_response_share: float = 0.0
     lag_rate_delay_samples: int = 1
+    eddy_currents: bool = False
+    eddy_sigma0_s: float = 0.01
+    eddy_rw_s_rts: float = 0.0
     attitude_errors: bool | None = None
     attitude_error_sigma_deg: float = 0.03
     attitude_error_tau_s: float = 300.0
@@ -282,6 +295,13 @@ class FilterConfig:
             raise ValueError("FilterConfig: attitude_error_sigma_deg and attitude_error_tau_s "
                              f"must be > 0, got {self.attitude_error_sigma_deg}, "
                              f"{self.attitude_error_tau_s}")
+        if not (self.eddy_sigma0_s > 0 and self.eddy_rw_s_rts >= 0):
+            raise ValueError("FilterConfig: eddy_sigma0_s > 0 and eddy_rw_s_rts >= 0, got "
+                             f"{self.eddy_sigma0_s}, {self.eddy_rw_s_rts}")
+        if self.eddy_currents and not self.lag_on:
+            raise ValueError("FilterConfig.eddy_currents (--eddy) needs the lag state (lag, "
+                             "--lag; off for the paper's EKF unless set): the eddy block shares "
+                             "its rate regressor")
         if self.lag_rate_delay_samples not in (0, 1):
             raise ValueError(f"FilterConfig.lag_rate_delay_samples must be 0 or 1, got "
                              f"{self.lag_rate_delay_samples!r}")
@@ -371,7 +391,7 @@ class FilterConfig:
     def layout(self) -> StateLayout:
         return StateLayout(yaw_rate_bias=self.yaw_rate_bias, lag=self.lag_on,
                            attitude_error=self.attitude_errors_on,
-                           yaw_rate_scale=self.yaw_rate_scale)
+                           yaw_rate_scale=self.yaw_rate_scale, eddy=self.eddy_currents)
 
     @property
     def lag_on(self) -> bool:
@@ -408,6 +428,8 @@ class FilterConfig:
             q[lay.bias_index] = np.radians(self.yaw_rate_bias_rw_dps_rts) ** 2
         if self.yaw_rate_scale:
             q[lay.scale_index] = self.yaw_rate_scale_rw_rts**2
+        if lay.eddy:
+            q[lay.block("eddy").slice] = 0.0 if self.fix_coefficients else self.eddy_rw_s_rts**2
         if lay.attitude_error:
             # Gauss–Markov intensity 2σ²/τ (the kernels discretize it exactly)
             q[lay.block("attitude_error").slice] = (

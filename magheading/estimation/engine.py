@@ -666,7 +666,7 @@ class Engine:
                   float(cfg.attitude_error_tau_s), int(cfg.max_consecutive_gated),
                   float(cfg.gated_recovery_s), self._ws, self._wj, out.x[a:b], out.sigma[a:b],
                   out.nis[a:b], out.gated[a:b], out.loglik[a:b], out.noise[a:b], used,
-                  st.load_buf, st.load_meta, ls_par, out.load_step[a:b])
+                  st.load_buf, st.load_meta, ls_par, out.load_step[a:b], lay.eddy_index)
         return used
 
     def _anchor(self, st: FilterState, final: bool = True) -> None:

@@ -424,6 +424,7 @@ def linearize(
     J: np.ndarray,
     R: np.ndarray,
     h_lin: np.ndarray,
+    eddy_idx: int = -1,
 ) -> None:
     """Predicted measurement ``h`` (at ``x``), Jacobian ``H`` and noise ``R`` of one update.
 
@@ -435,14 +436,14 @@ def linearize(
     ``h_lin`` (3,) is scratch.
     """
     measurement_model(x, pitch, roll, rates[0], rates[1], rates[2], bias_idx, lag_idx, att_idx,
-                      h, H, J)
+                      h, H, J, eddy_idx)
     if mode == MODE_ANCHORED:
         x_lin[HEADING] = x[HEADING]
         measurement_model(x_lin, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
-                          lag_idx, att_idx, h_lin, H, J)
+                          lag_idx, att_idx, h_lin, H, J, eddy_idx)
     elif mode == MODE_COVARIANCE:
         measurement_model(x, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
-                          lag_idx, att_idx, h_lin, H, J)
+                          lag_idx, att_idx, h_lin, H, J, eddy_idx)
     if mode != MODE_EKF and att_jac.shape[0] >= 5 and att_jac[4] > 0.5:
         _project_out_heading_rotation(H, x_lin if mode == MODE_ANCHORED else x,
                                       att_jac[2], att_jac[3])
@@ -478,12 +479,13 @@ def ekf_step(
     scale_idx: int = -1,
     att_idx: int = -1,
     att_tau_s: float = 1.0,
+    eddy_idx: int = -1,
 ) -> tuple[float, bool, float]:
     """One predict + update (see :func:`ekf_step_ws`); allocates its own workspace."""
     ws, wj = make_workspace(x.shape[0])
     return ekf_step_ws(x, P, x_lin, z, pitch, roll, att_jac, rates, dt, increments, q_rate,
                        mag_var, att_var, extra_R, bias_idx, lag_idx, gate, mode, scale_idx,
-                       att_idx, att_tau_s, ws, wj)
+                       att_idx, att_tau_s, ws, wj, eddy_idx)
 
 
 #: Column offsets of the update record in the workspaces of :func:`ekf_step_ws` for an
@@ -524,6 +526,7 @@ def ekf_step_ws(
     att_tau_s: float,
     ws: np.ndarray,
     wj: np.ndarray,
+    eddy_idx: int = -1,
 ) -> tuple[float, bool, float]:
     """One predict + update of the heading filter, in place (no policy: see ``engine``).
 
@@ -570,6 +573,9 @@ def ekf_step_ws(
     ws, wj : ndarray
         Workspaces from :func:`make_workspace`; afterwards they hold the update record
         (:data:`WS_H_NU`), valid when a measurement was used.
+    eddy_idx : int
+        Position of the eddy-current block (9 states, −1 when absent; see
+        :func:`~.models.measurement_model`).  Its states are constants (no transition).
 
     Returns
     -------
@@ -593,7 +599,7 @@ def ekf_step_ws(
     nu = ws[:, n + WS_H_NU]
     h_lin = ws[:, n + 7]
     linearize(x, x_lin, pitch, roll, att_jac, rates, mag_var, att_var, extra_R, bias_idx,
-              lag_idx, att_idx, mode, h, H, J, R, h_lin)
+              lag_idx, att_idx, mode, h, H, J, R, h_lin, eddy_idx)
     for i in range(3):
         nu[i] = z[i] - h[i]
     nis, gated, loglik = joseph_update_ws(x, P, nu, H, R, gate, mode != MODE_COVARIANCE, wj)

@@ -4,8 +4,10 @@ The paper's state is ``[ψ_m, I, T, a, b, c, d, e, f, g, h, k, P, Q, R]`` (15 st
 blocks extend it: ``yaw_rate_bias`` (bias of the heading-rate input, rad/s — with it the filter
 outputs a corrected INS heading), ``yaw_rate_scale`` (scale-factor error of the heading-rate
 input, unit 1: the heading moves by ``(1 + s)`` times the input's increment), ``lag``
-(fluxgate first-order time constant, s) and ``attitude_error`` (the slowly varying errors of
-the attitude reference's pitch and roll, rad: first-order Gauss–Markov states).
+(fluxgate first-order time constant, s), ``eddy`` (the 3×3 eddy-current matrix of the
+Tolles–Lawson model, s: the field ``E·ḣ_E`` proportional to the body-frame rate of change of the
+Earth field, row-major ``E_xx, E_xy, … E_zz``) and ``attitude_error`` (the slowly varying errors
+of the attitude reference's pitch and roll, rad: first-order Gauss–Markov states).
 
 Code never indexes the state with bare numbers: it uses :class:`StateLayout` slices or the
 module constants below (the fixed positions of the 15 core states).
@@ -17,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Block", "StateLayout", "CORE_LABELS", "CORE_UNITS"]
+__all__ = ["Block", "StateLayout", "CORE_LABELS", "CORE_UNITS", "EDDY_LABELS"]
 
 # Fixed positions of the core states; optional blocks come after them.
 HEADING = 0
@@ -35,6 +37,9 @@ CORE_LABELS: tuple[str, ...] = (
     "P", "Q", "R",
 )
 CORE_UNITS: tuple[str, ...] = ("rad", "rad", "nT", *(["1"] * 9), "nT", "nT", "nT")
+#: Eddy-current matrix entries, row-major (row: sensor axis of the field, column: axis of the
+#: Earth field's rate of change).
+EDDY_LABELS: tuple[str, ...] = tuple(f"E_{r}{c}" for r in "xyz" for c in "xyz")
 
 
 @dataclass(frozen=True)
@@ -67,6 +72,9 @@ class StateLayout:
         Add a heading-rate-input scale-factor state (unit 1).
     lag : bool
         Add a fluxgate time-constant state (s).
+    eddy : bool
+        Add the 9 eddy-current coefficients (s; the measurement model adds ``E·ḣ_E``, with
+        ``ḣ_E`` the body-frame rate of change of the Earth field — the lag term's regressor).
     attitude_error : bool
         Add the pitch and roll errors of the attitude reference (rad; the measurement model
         sees ``pitch + δϑ``, ``roll + δγ``).
@@ -76,6 +84,7 @@ class StateLayout:
     lag: bool = False
     yaw_rate_scale: bool = False
     attitude_error: bool = False
+    eddy: bool = False
 
     @property
     def blocks(self) -> tuple[Block, ...]:
@@ -96,6 +105,9 @@ class StateLayout:
         if self.lag:
             out.append(Block("lag", pos, ("lag",), ("s",)))
             pos += 1
+        if self.eddy:
+            out.append(Block("eddy", pos, EDDY_LABELS, ("s",) * 9))
+            pos += 9
         if self.attitude_error:
             out.append(Block("attitude_error", pos, ("pitch_error", "roll_error"),
                              ("rad", "rad")))
@@ -140,6 +152,11 @@ class StateLayout:
     def lag_index(self) -> int:
         """Index of the lag state, or -1 when absent."""
         return self.index("lag") if self.lag else -1
+
+    @property
+    def eddy_index(self) -> int:
+        """Index of ``E_xx`` (the other eight follow it, row-major), or -1 when absent."""
+        return self.index("E_xx") if self.eddy else -1
 
     @property
     def attitude_error_index(self) -> int:

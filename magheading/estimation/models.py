@@ -6,7 +6,10 @@ Measurement model (Poisson equations)::
 
 with ``M = C_bn(ψ_m, ϑ, γ) = R_x(γ) R_y(ϑ) R_z(ψ_m)``.  When the fluxgate lag state ``τ`` is
 present the sensor sees the field delayed by a first-order lag, approximated to first order by
-``M = C − τ Ċ`` with ``Ċ`` built from the heading, pitch and roll rates.  With the
+``M = C − τ Ċ`` with ``Ċ`` built from the heading, pitch and roll rates.  The eddy-current
+block adds ``E · Ċ u`` (Tolles–Lawson: a field proportional to the body-frame rate of change of
+the Earth field, ``E`` 3×3 in s; with the lag state the pair reads ``(E − τ(I + A)) Ċ u``, so
+``E`` carries what differs between the axes and what the common term lacks).  With the
 attitude-error states ``δϑ, δγ`` the attitude in ``M`` is the reference's plus them (the
 reference reads the true attitude minus its error).
 
@@ -104,6 +107,21 @@ def _c_u(
 
 
 @jit_kernel
+def _cdot_u(
+    ux: float, uz: float, cp: float, sp: float, ct: float, st: float, cg: float, sg: float,
+    d_psi: int, rate_psi: float, rate_pitch: float, rate_roll: float,
+) -> tuple[float, float, float]:
+    """``Ċ u`` (d_psi = 0) or ``∂(Ċ u)/∂ψ`` (d_psi = 1): the body-frame rate of change of the
+    Earth field from the Euler-angle rates (the regressor of the lag and eddy terms)."""
+    px, py, pz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, d_psi + 1, False, False)
+    tx, ty, tz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, d_psi, True, False)
+    gx, gy, gz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, d_psi, False, True)
+    return (rate_psi * px + rate_pitch * tx + rate_roll * gx,
+            rate_psi * py + rate_pitch * ty + rate_roll * gy,
+            rate_psi * pz + rate_pitch * tz + rate_roll * gz)
+
+
+@jit_kernel
 def _m_u(
     ux: float, uz: float, cp: float, sp: float, ct: float, st: float, cg: float, sg: float,
     d_psi: int, tau: float, rate_psi: float, rate_pitch: float, rate_roll: float,
@@ -111,13 +129,21 @@ def _m_u(
     """``M u`` (d_psi = 0) or ``∂M/∂ψ u`` (d_psi = 1) with ``M = C − τ Ċ``."""
     wx, wy, wz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, d_psi, False, False)
     if tau != 0.0:
-        px, py, pz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, d_psi + 1, False, False)
-        tx, ty, tz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, d_psi, True, False)
-        gx, gy, gz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, d_psi, False, True)
-        wx -= tau * (rate_psi * px + rate_pitch * tx + rate_roll * gx)
-        wy -= tau * (rate_psi * py + rate_pitch * ty + rate_roll * gy)
-        wz -= tau * (rate_psi * pz + rate_pitch * tz + rate_roll * gz)
+        dx, dy, dz = _cdot_u(ux, uz, cp, sp, ct, st, cg, sg, d_psi, rate_psi, rate_pitch,
+                             rate_roll)
+        wx -= tau * dx
+        wy -= tau * dy
+        wz -= tau * dz
     return wx, wy, wz
+
+
+@jit_kernel
+def _eddy_add(x: np.ndarray, eddy_idx: int, rx: float, ry: float, rz: float,
+              out: np.ndarray, col: int) -> None:
+    """``E r`` added to column ``col`` of ``out`` (3, n)."""
+    for i in range(3):
+        e0 = eddy_idx + 3 * i
+        out[i, col] += x[e0] * rx + x[e0 + 1] * ry + x[e0 + 2] * rz
 
 
 @jit_kernel
@@ -142,6 +168,7 @@ def measurement_model(
     h_out: np.ndarray,
     H_out: np.ndarray,
     J_att_out: np.ndarray,
+    eddy_idx: int = -1,
 ) -> None:
     """Predicted measurement, its Jacobian, and its sensitivity to the attitude reference.
 
@@ -166,8 +193,12 @@ def measurement_model(
     H_out : ndarray (3, n)
         Receives ``∂h/∂x``.
     J_att_out : ndarray (3, 2)
-        Receives ``∂h/∂(pitch, roll)``, nT/rad (first-order lag terms neglected); with the
-        attitude-error states also their columns of ``H_out``.
+        Receives ``∂h/∂(pitch, roll)``, nT/rad (first-order lag and eddy terms neglected); with
+        the attitude-error states also their columns of ``H_out``.
+    eddy_idx : int
+        Position of ``E_xx`` of the eddy-current block (9 states, row-major), ``-1`` when
+        absent: ``h`` gains ``E·(Ċ u)``, the Tolles–Lawson eddy field of the Earth field's
+        body-frame rate of change (the same regressor, rates and bias as the lag term).
     """
     n = x.shape[0]
     if att_idx >= 0:
@@ -185,8 +216,8 @@ def measurement_model(
     rate_psi = heading_rate
     if lag_idx >= 0:
         tau = x[lag_idx]
-        if bias_idx >= 0:
-            rate_psi = heading_rate - x[bias_idx]
+    if (lag_idx >= 0 or eddy_idx >= 0) and bias_idx >= 0:
+        rate_psi = heading_rate - x[bias_idx]
     for i in range(3):
         for j in range(n):
             H_out[i, j] = 0.0
@@ -218,16 +249,32 @@ def measurement_model(
             H_out[i, att_idx + 1] = J_att_out[i, 1]
     if lag_idx >= 0:
         # ∂h/∂τ = −(I + A) Ċ u
-        px, py, pz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 1, False, False)
-        tx, ty, tz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 0, True, False)
-        gx, gy, gz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 0, False, True)
-        dx = -(rate_psi * px + pitch_rate * tx + roll_rate * gx)
-        dy = -(rate_psi * py + pitch_rate * ty + roll_rate * gy)
-        dz = -(rate_psi * pz + pitch_rate * tz + roll_rate * gz)
-        _soft(x, dx, dy, dz, H_out, lag_idx)
+        dx, dy, dz = _cdot_u(ux, uz, cp, sp, ct, st, cg, sg, 0, rate_psi, pitch_rate, roll_rate)
+        _soft(x, -dx, -dy, -dz, H_out, lag_idx)
         if bias_idx >= 0:
             # ψ̇ = ω − b enters through −τ ψ̇ C_ψ u: ∂/∂b = τ (I + A) C_ψ u
+            px, py, pz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 1, False, False)
             _soft(x, tau * px, tau * py, tau * pz, H_out, bias_idx)
+    if eddy_idx >= 0:
+        # h += E r with r = Ċ u: ∂h_i/∂E_ij = r_j; ψ, I, T (and the rate bias) through r
+        rx, ry, rz = _cdot_u(ux, uz, cp, sp, ct, st, cg, sg, 0, rate_psi, pitch_rate, roll_rate)
+        for i in range(3):
+            e0 = eddy_idx + 3 * i
+            h_out[i] += x[e0] * rx + x[e0 + 1] * ry + x[e0 + 2] * rz
+            H_out[i, e0] = rx
+            H_out[i, e0 + 1] = ry
+            H_out[i, e0 + 2] = rz
+        a, b, c = _cdot_u(ux, uz, cp, sp, ct, st, cg, sg, 1, rate_psi, pitch_rate, roll_rate)
+        _eddy_add(x, eddy_idx, a, b, c, H_out, HEADING)
+        a, b, c = _cdot_u(-tot * si, tot * ci, cp, sp, ct, st, cg, sg, 0, rate_psi, pitch_rate,
+                          roll_rate)
+        _eddy_add(x, eddy_idx, a, b, c, H_out, INCLINATION)
+        a, b, c = _cdot_u(ci, si, cp, sp, ct, st, cg, sg, 0, rate_psi, pitch_rate, roll_rate)
+        _eddy_add(x, eddy_idx, a, b, c, H_out, FIELD)
+        if bias_idx >= 0:
+            # ∂r/∂b = −C_ψ u
+            px, py, pz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 1, False, False)
+            _eddy_add(x, eddy_idx, -px, -py, -pz, H_out, bias_idx)
 
 
 @jit_kernel

@@ -8,7 +8,7 @@ the anomaly map), ``inclination_deg``, ``inclination_sigma_deg``,
 ``field_nT``, ``field_sigma_nT``, ``a`` … ``k``, ``P_nT``, ``Q_nT``, ``R_nT``, each coefficient
 with a ``_sigma`` column, ``nis``, ``gated``, ``warmup`` (inside the start window), and with the
 optional states ``yaw_rate_bias_dps``, ``yaw_rate_scale`` (unit 1), ``lag_s``,
-``pitch_error_deg`` and ``roll_error_deg`` (the attitude reference's slowly varying errors:
+``E_xx_s`` … ``E_zz_s`` (the eddy-current matrix, row-major), ``pitch_error_deg`` and ``roll_error_deg`` (the attitude reference's slowly varying errors:
 reference = truth − error) (+ sigmas) and ``ins_heading_corrected_deg`` (the INS heading
 corrected by the filter).
 """
@@ -23,13 +23,16 @@ import pandas as pd
 from ..frames import wrap_angle, wrap_deg_360
 from ..record import COEFF_NAMES
 from .inputs import FilterInputs
-from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
+from .layout import EDDY_LABELS, FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
 
-__all__ = ["COEFF_COLUMNS", "ATTITUDE_ERROR_COLUMNS", "OUTPUT_COLUMNS", "estimate_frame"]
+__all__ = ["COEFF_COLUMNS", "ATTITUDE_ERROR_COLUMNS", "EDDY_COLUMNS", "OUTPUT_COLUMNS",
+           "estimate_frame"]
 
 COEFF_COLUMNS = (*COEFF_NAMES, "P_nT", "Q_nT", "R_nT")
 #: Columns of the two attitude-error states, in state order (each with a ``_sigma`` column).
 ATTITUDE_ERROR_COLUMNS = ("pitch_error_deg", "roll_error_deg")
+#: Columns of the eddy-current block, s, in state order (each with a ``_sigma`` column).
+EDDY_COLUMNS = tuple(f"{lbl}_s" for lbl in EDDY_LABELS)
 OUTPUT_COLUMNS: tuple[str, ...] = (
     "time_s",
     "heading_mag_deg",
@@ -89,6 +92,11 @@ def estimate_frame(
         j = layout.lag_index
         cols["lag_s"] = x[:, j]
         cols["lag_s_sigma"] = sigma[:, j]
+    if layout.eddy:
+        j = layout.eddy_index
+        for m, name in enumerate(EDDY_COLUMNS):
+            cols[name] = x[:, j + m]
+            cols[f"{name}_sigma"] = sigma[:, j + m]
     if layout.attitude_error:
         j = layout.attitude_error_index
         for m, name in enumerate(ATTITUDE_ERROR_COLUMNS):

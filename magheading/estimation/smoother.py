@@ -306,7 +306,8 @@ class _Forward:
         aj = self.att_jac[k]
         measurement_model(xbar, float(aj[0]), float(aj[1]), float(rates[0]), float(rates[1]),
                           float(rates[2]), lay.bias_index, lay.lag_index,
-                          lay.attitude_error_index, self._h, self._H, self._J)
+                          lay.attitude_error_index, self._h, self._H, self._J,
+                          lay.eddy_index)
         z_shift = z - self._H @ d
         xc = xbar.copy()
         nis, gated = self._engine_update(xc, P, xbar, k, z_shift)

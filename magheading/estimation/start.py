@@ -96,6 +96,8 @@ def initial_state(inputs: FilterInputs, config: FilterConfig) -> tuple[np.ndarra
     if lay.attitude_error:
         a = lay.block("attitude_error").slice
         var[a] = np.radians(config.attitude_error_sigma_deg) ** 2
+    if lay.eddy:
+        var[lay.block("eddy").slice] = config.eddy_sigma0_s**2
     P = np.diag(var)
     coef = np.r_[np.arange(lay.size)[INDUCED], np.arange(lay.size)[PERMANENT]]
     if config.fix_coefficients:
@@ -189,7 +191,7 @@ def fit_start_window(
                      knot_spacing_s=config.window_knot_spacing_s, walk_rates=walk,
                      guess=guess, scale_idx=lay.scale_index,
                      turned=np.ascontiguousarray(turned[idx]),
-                     att_idx=att_fit)
+                     att_idx=att_fit, eddy_idx=lay.eddy_index)
     # the walk offsets are piecewise linear in time: interpolate them to every sample
     offsets = np.column_stack([np.interp(tk, tk[idx], fit.offsets[:, c]) for c in range(3)])
     # covariance along the fitted path: known increments plus the fitted offsets
@@ -213,7 +215,7 @@ def fit_start_window(
               1 << 30, 0.0, ws, wj, np.empty((N, n)), np.empty((N, n)),
               np.empty(N), np.zeros(N, dtype=np.bool_), np.empty(N), np.empty((N, 3)),
               np.empty((N, 3)), *new_load_step_state(n), np.zeros(N_LS_PAR),
-              np.zeros(N, dtype=np.bool_))
+              np.zeros(N, dtype=np.bool_), lay.eddy_index)
     x_end = fit.state_at(len(idx) - 1, cum[idx], tk[idx], lay.bias_index, lay.scale_index,
                          turned[idx], att_fit)
     return x_end, P, fit.theta.copy()

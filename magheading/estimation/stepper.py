@@ -98,6 +98,7 @@ def run_steps(
     ls_meta: np.ndarray,
     ls_par: np.ndarray,
     out_step: np.ndarray,
+    eddy_idx: int = -1,
 ) -> None:
     """Advance a filter over N samples in place (see the module docstring for the policy).
 
@@ -163,6 +164,8 @@ def run_steps(
     out_step : ndarray (N,) bool
         A step of the permanent field was declared at this sample (its row includes the
         correction).
+    eddy_idx : int
+        Position of the eddy-current block (−1: none), as for :func:`~.kalman.ekf_step_ws`.
     """
     N = z.shape[0]
     n = x.shape[0]
@@ -181,7 +184,7 @@ def run_steps(
             z[k], pitch[k], roll[k], rk, dt[k], increments[k], extra_var[k], skip[k],
             compute_att, att[k], q_rate, mag_var, att_var, bias_idx, lag_idx, gate, mode,
             scale_idx, att_idx, att_tau_s, max_gated, recovery_s, ws, wj, nan_z, extra_R,
-            out_noise[k], q_eff)
+            out_noise[k], q_eff, eddy_idx)
         out_nis[k] = nis
         out_gated[k] = gated
         out_loglik[k] = ll
@@ -234,6 +237,7 @@ def policy_step(
     extra_R: np.ndarray,
     noise_out: np.ndarray,
     q_eff: np.ndarray,
+    eddy_idx: int = -1,
 ) -> tuple[float, bool, float]:
     """One sample of :func:`run_steps` (the policy of the module docstring), in place.
 
@@ -284,7 +288,7 @@ def policy_step(
     zk = z if usable else nan_z
     nis, gated, ll = ekf_step_ws(x, P, x_lin, zk, pitch, roll, att, rates, dt, increments,
                                  q_eff, mv, att_var, extra_R, bias_idx, lag_idx, g, mode,
-                                 scale_idx, att_idx, att_tau_s, ws, wj)
+                                 scale_idx, att_idx, att_tau_s, ws, wj, eddy_idx)
     if adaptive and np.isfinite(nis):
         adapt_noise(noise_ab, noise_par, ws, wj, x.shape[0])
     if adaptive and correlated and np.isfinite(nis) and not gated:

@@ -60,7 +60,7 @@ from ..estimation.config import FilterConfig, FilterKind
 from ..estimation.engine import Engine, FilterState, Sample, UpdateInfo
 from ..estimation.inputs import FieldPrior, FilterInputs, field_prior
 from ..estimation.layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
-from ..estimation.output import ATTITUDE_ERROR_COLUMNS, COEFF_COLUMNS
+from ..estimation.output import ATTITUDE_ERROR_COLUMNS, COEFF_COLUMNS, EDDY_COLUMNS
 from ..estimation.ratelimit import BlockStream
 from ..frames import wrap_angle
 from .source import INPUT_COLUMNS, InputRow
@@ -359,6 +359,8 @@ def estimate_columns(layout: StateLayout) -> tuple[str, ...]:
         cols += ["yaw_rate_scale", "yaw_rate_scale_sigma"]
     if layout.lag:
         cols += ["lag_s", "lag_s_sigma"]
+    if layout.eddy:
+        cols += [c for name in EDDY_COLUMNS for c in (name, f"{name}_sigma")]
     if layout.attitude_error:
         cols += [c for name in ATTITUDE_ERROR_COLUMNS for c in (name, f"{name}_sigma")]
     return (*cols, "health_ok", "health", "nis_window", "gated_share_window")
@@ -622,6 +624,10 @@ class LiveEstimator:
         if self.layout.lag:
             j = self.layout.lag_index
             vals += [x[j], s[j]]
+        if self.layout.eddy:
+            j = self.layout.eddy_index
+            for m in range(len(EDDY_COLUMNS)):
+                vals += [x[j + m], s[j + m]]
         if self.layout.attitude_error:
             j = self.layout.attitude_error_index
             for m in range(len(ATTITUDE_ERROR_COLUMNS)):
