@@ -106,10 +106,19 @@ class FilterConfig:
     field, ``E`` 3×3 in s, as 9 constant states (prior 0 ± ``eddy_sigma0_s``, random walk
     ``eddy_rw_s_rts`` per √s).  They share the lag term's regressor (its rates, shift,
     shrinkage and response), so together with it the filter fits a full 3×3 rate-of-change
-    term: per-axis time constants, and fields induced across the axes.  The 9 states cost
-    time and take their information from the manoeuvres only; where the carrier's eddy field
-    is small they add variance for nothing (measured below), so the data decide through
-    :func:`~.eddy.eddy_evidence` and the switch stays with the user.
+    term: per-axis time constants, and fields induced across the axes.  The 9 states take
+    their information from the manoeuvres only and where the carrier's eddy field is small
+    they add variance for nothing, so they stay off; :func:`~.eddy.eddy_evidence` tests on the
+    start window whether the data ask for them.  Measured 2026-12-21, heading after 5 min:
+
+    * the textbook flight with a strong eddy matrix (entries 0.005–0.04 s;
+      ``tests/test_eddy.py``, 8 seeds of 12 min): pooled RMSE 0.053° with the states, 0.27°
+      without; mean NEES 0.59 and 13.9.
+    * ``seed-paper`` (eddy entries up to 0.0025 s), 20 runs over the truth: 0.238° / NEES 2.9
+      with them, 0.224° / 2.6 without (evidence 13–18 against the 99 % quantile 21.7).
+    * BROAD 01/03/05/07/10/15 inside 2σ: at 28.6 Hz 98/93/84/90/89/78 % with them against
+      96/78/79/89/84/81 %; at the full rate 49/60/84/90/98/68 % against 94/56/78/85/98/69 %
+      (trial 01's start window again: 90 % with the settled offset).
 
     Attitude-reference errors (``attitude_errors``; None: on for the anchored filter, off for
     the paper's EKF): the pitch and roll of an aided INS or an AHRS are off by errors that
