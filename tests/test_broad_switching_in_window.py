@@ -21,7 +21,9 @@ current model's 15–25), and the 2-s likelihood ratio of the two declares the r
 100.28 s (measured 2026-12-21, 28.6 Hz, in-window test on; the window's LR had stayed below
 −160 while the magnet was on).  01, 03, 05, 07, 10, 15, 30: still nothing; 36: 37.0 and
 100.28 s; with the in-window test off all eight declare nothing; at the full rate 36 declares
-nothing (the attach is missed there, so no model is kept).
+nothing (the attach is missed there, so no model is kept).  Since the change followers run
+under the update-rate limit (block means of 10 samples at the full rate), 36 at 285.7 Hz
+declares 37.03 and 100.31 s, 01 and 07 nothing (measured 2026-12-21).
 """
 
 from __future__ import annotations
@@ -48,12 +50,12 @@ NO_OWN_FIELD_CHANGE = ("01", "03", "05", "07", "10", "15", "30")  # 30: magnet i
 
 
 @lru_cache(maxsize=4)
-def _declared(data: Path, trial: str) -> tuple[float, ...]:
+def _declared(data: Path, trial: str, full_rate: bool = False) -> tuple[float, ...]:
     hits = sorted(p for p in (data / "broad").glob(f"{trial}_*")
                   if p.suffix in (".mat", ".hdf5"))
     if not hits:
         pytest.skip(f"BROAD trial {trial} not in ../shared/data")
-    rec = read_log(hits[0], downsample_hz=RATE_HZ)
+    rec = read_log(hits[0]) if full_rate else read_log(hits[0], downsample_hz=RATE_HZ)
     opts = EstimateOptions(kind=Method.SWITCHING, site=BROAD_SITE,
                            switching=SwitchingConfig(detect_in_window=True))
     res = estimate_robust(rec, opts)
@@ -79,3 +81,17 @@ def test_attached_magnet_detach_declared_within_3_s(shared_data):
     """The detach is a return to the model before the attach (``SwitchingConfig.revert``)."""
     times = np.array(_declared(shared_data, "36"))
     assert np.any(np.abs(times - T_DETACH_S) <= TOLERANCE_S), times
+
+
+def test_full_rate_attach_and_detach_declared_and_nothing_on_a_fast_trial(shared_data):
+    """At the full 285.7 Hz the switching filter runs on the update-rate limit's block means
+    (28.6 Hz, as the plain filter does): the attach and the detach are declared within 3 s
+    and nothing else (measured 2026-12-21: 37.03 and 100.31 s; before the limit applied to the
+    change followers, the attach was missed at this rate); fast rotation (07): nothing."""
+    times = np.array(_declared(shared_data, "36", True))
+    assert np.any(np.abs(times - T_ATTACH_S) <= TOLERANCE_S), times
+    assert np.any(np.abs(times - T_DETACH_S) <= TOLERANCE_S), times
+    near = ((np.abs(times - T_ATTACH_S) <= TOLERANCE_S)
+            | (np.abs(times - T_DETACH_S) <= TOLERANCE_S))
+    assert near.all(), times
+    assert _declared(shared_data, "07", True) == ()

@@ -33,8 +33,9 @@ The block factor is decided at row 1 (from its interval, as the attitude smoothe
 window at the first positive interval); ``m = 1`` (a log at or below the limit, the limit off)
 is the plain engine run, number for number.
 
-One implementation for every path: :func:`run_rate_limited` (whole logs: ``estimate``) and
-:class:`BlockStream` (sample by sample: the live loop, checkpoints) call the same
+One implementation for every path: :func:`run_rate_limited` (whole logs: ``estimate``),
+the change followers (``estimate --filter switching|cusum|glr``, through :func:`row_sources`)
+and :class:`BlockStream` (sample by sample: the live loop, checkpoints) call the same
 :func:`row_deltas`, :func:`block_samples`, :func:`row_offsets` and :func:`propagate_rows`;
 :func:`block_mean` is also the BROAD reader's block mean.
 """
@@ -58,6 +59,9 @@ __all__ = [
     "block_factor",
     "row_deltas",
     "BlockSamples",
+    "RowSources",
+    "row_sources",
+    "block_inputs",
     "block_samples",
     "row_offsets",
     "propagate_rows",
@@ -297,7 +301,7 @@ def propagate_rows(x: np.ndarray, sigma: np.ndarray, offsets: np.ndarray,
     return xo, np.sqrt(var)
 
 
-def _block_inputs(inputs: FilterInputs, bs: BlockSamples, m: int) -> FilterInputs:
+def block_inputs(inputs: FilterInputs, bs: BlockSamples, m: int) -> FilterInputs:
     """The blocks as :class:`FilterInputs` (time = block epoch; prior and INS yaw of the last
     row of each block, the values the increments end at)."""
     nb = len(bs.dt_s)
@@ -343,13 +347,65 @@ def run_rate_limited(engine: Engine, state: FilterState, inputs: FilterInputs,
         return st, out, 1
     lay = engine.layout
     st0, out0 = engine.run(state, inputs, 0, 1)  # row 0 alone: the rows before block 0 ends
+    rows = row_sources(inputs, m)
+    bs, src, off = rows.blocks, rows.source, rows.offsets
+    nb = len(bs.dt_s)
+    st = state.copy()
+    bout = engine.run_into(st, block_inputs(inputs, bs, m)) if nb else None
+    x_src = np.vstack([out0.x, bout.x]) if bout is not None else out0.x
+    s_src = np.vstack([out0.sigma, bout.sigma]) if bout is not None else out0.sigma
+    x, sigma = propagate_rows(x_src[src + 1], s_src[src + 1], off, engine.config)
+    res = RunOutput.empty(n, lay.size)
+    res.x[:] = x
+    res.sigma[:] = sigma
+
+    def pick(name: str) -> np.ndarray:
+        a = getattr(out0, name)
+        return np.concatenate([a, getattr(bout, name)]) if bout is not None else a
+
+    for name in ("gated", "warmup", "att", "noise"):
+        getattr(res, name)[:] = pick(name)[src + 1]
+    for name in ("nis", "loglik"):
+        a = pick(name)[src + 1]
+        getattr(res, name)[:] = np.where(rows.completes, a, np.nan)
+        getattr(res, name)[0] = getattr(out0, name)[0]
+    return st, res, m
+
+
+@dataclass(frozen=True)
+class RowSources:
+    """Where each row of a rate-limited run takes its estimate from (:func:`row_sources`).
+
+    Attributes
+    ----------
+    blocks : BlockSamples
+        The engine samples of the complete blocks.
+    source : ndarray (N,) int
+        −1: the engine's update of row 0 alone; ``b ≥ 0``: block ``b``.
+    offsets : ndarray (N, 6)
+        Deltas from the source's epoch to the row (:func:`propagate_rows`).
+    completes : ndarray (N,) bool
+        The row completes its block (its own update: ``nis`` is shown there only).
+    """
+
+    blocks: BlockSamples
+    source: np.ndarray
+    offsets: np.ndarray
+    completes: np.ndarray
+
+
+def row_sources(inputs: FilterInputs, m: int) -> RowSources:
+    """The blocks of ``m`` rows of a whole log and the source of every row (module
+    docstring): the row completing block ``b`` takes block ``b``, a row inside it block
+    ``b − 1``, rows of a trailing partial block the last block, and the rows of block 0
+    before its last the update of row 0 alone.  :func:`run_rate_limited` and the
+    change-following filters (:func:`~.switching.estimate_changes`) map their outputs with
+    it."""
+    n = len(inputs)
     deltas = row_deltas(inputs.rates_rad_s, inputs.dt_s, inputs.increments)
     bs = block_samples(inputs.mag_nT, inputs.pitch_rad, inputs.roll_rad, inputs.rates_rad_s,
                        deltas, m, np.zeros(N_DELTA), np.zeros(5), True)
     nb = len(bs.dt_s)
-    st = state.copy()
-    bout = engine.run_into(st, _block_inputs(inputs, bs, m)) if nb else None
-    # source of every row: −1 the row-0 update, b ≥ 0 block b; and the offsets from its epoch
     src = np.empty(n, dtype=np.int64)
     off = np.empty((n, N_DELTA))
     full = nb * m
@@ -365,26 +421,9 @@ def run_rate_limited(engine: Engine, state: FilterState, inputs: FilterInputs,
         tail = bs.tail[-1:] if nb else np.zeros((1, N_DELTA))
         src[full:] = nb - 1
         off[full:] = row_offsets(tail, deltas[None, full:])[0]
-    x_src = np.vstack([out0.x, bout.x]) if bout is not None else out0.x
-    s_src = np.vstack([out0.sigma, bout.sigma]) if bout is not None else out0.sigma
-    x, sigma = propagate_rows(x_src[src + 1], s_src[src + 1], off, engine.config)
-    res = RunOutput.empty(n, lay.size)
-    res.x[:] = x
-    res.sigma[:] = sigma
-
-    def pick(name: str) -> np.ndarray:
-        a = getattr(out0, name)
-        return np.concatenate([a, getattr(bout, name)]) if bout is not None else a
-
-    for name in ("gated", "warmup", "att", "noise"):
-        getattr(res, name)[:] = pick(name)[src + 1]
     done = np.zeros(n, bool)
     done[m - 1: full: m] = True
-    for name in ("nis", "loglik"):
-        a = pick(name)[src + 1]
-        getattr(res, name)[:] = np.where(done, a, np.nan)
-        getattr(res, name)[0] = getattr(out0, name)[0]
-    return st, res, m
+    return RowSources(bs, src, off, done)
 
 
 def _held_info(src: UpdateInfo, x: np.ndarray, sigma: np.ndarray) -> UpdateInfo:

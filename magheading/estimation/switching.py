@@ -56,7 +56,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -82,9 +82,11 @@ from .changes import (
 )
 from .detectors import run_cusum, run_glr, run_known_time
 from .disturbance import DisturbanceMonitor
+from .engine import Engine
 from .inputs import FilterInputs, SiteOverride, prepare_inputs
 from .layout import HEADING, INDUCED, PERMANENT
 from .output import estimate_frame
+from .ratelimit import block_factor, block_inputs, propagate_rows, row_sources
 
 __all__ = [
     "ChangeMethod",
@@ -846,19 +848,69 @@ def estimate_changes(
     m = ChangeMethod(name)
     if m is ChangeMethod.KNOWN_TIME and not event_times_s:
         raise ValueError("method known-time needs at least one event time (--event-time)")
-    if m is ChangeMethod.SWITCHING:
-        run = run_switching(inputs, cfg, progress, started, event_times_s)
-    elif m is ChangeMethod.EKF_CUSUM:
-        run = run_cusum(inputs, cfg, event_times_s, progress, started)
-    elif m is ChangeMethod.GLR:
-        run = run_glr(inputs, cfg, event_times_s, progress, started)
-    else:
-        run = run_known_time(inputs, cfg, event_times_s, progress, started)
+
+    def follow(inp: FilterInputs) -> ChangeRun:
+        if m is ChangeMethod.SWITCHING:
+            return run_switching(inp, cfg, progress, started, event_times_s)
+        if m is ChangeMethod.EKF_CUSUM:
+            return run_cusum(inp, cfg, event_times_s, progress, started)
+        if m is ChangeMethod.GLR:
+            return run_glr(inp, cfg, event_times_s, progress, started)
+        return run_known_time(inp, cfg, event_times_s, progress, started)
+
+    factor = (block_factor(float(inputs.dt_s[1]), cfg.filter.max_update_rate_hz)
+              if len(inputs) > 1 and started is None else 1)
+    run = follow(inputs) if factor == 1 else _rate_limited(inputs, cfg, factor, follow)
     frame = estimate_frame(inputs, run.layout, run.x, run.sigma, run.nis, run.gated, run.warmup)
     frame["change_prob"] = run.change_prob
     frame["structure"] = run.structure.astype(int)
     frame["disturbed"] = run.disturbed.astype(bool)
     return frame, run.events
+
+
+def _rate_limited(inputs: FilterInputs, cfg: SwitchingConfig, m: int,
+                  follow: Callable[[FilterInputs], ChangeRun]) -> ChangeRun:
+    """A change follower under the update-rate limit (``FilterConfig.max_update_rate_hz``):
+    run on the causal block means of ``m`` rows and mapped back to every row as the plain
+    filter's rows are (:func:`~.ratelimit.row_sources`, :func:`~.ratelimit.propagate_rows`).
+    A change declared at a block is dated at the row that completes it (the first row whose
+    samples it used)."""
+    rows = row_sources(inputs, m)
+    block_in = block_inputs(inputs, rows.blocks, m)
+    engine = Engine(cfg.filter)
+    _, out0 = engine.run(engine.initial_state(inputs), inputs, 0, 1)
+    run = follow(block_in) if len(block_in) else None
+    src = rows.source + 1
+
+    def rows_of(first: np.ndarray, blocks: np.ndarray | None) -> np.ndarray:
+        a = np.asarray(first)
+        return (np.concatenate([a, blocks]) if blocks is not None else a)[src]
+
+    def mapped(x0: np.ndarray, s0: np.ndarray, xb: np.ndarray | None,
+               sb: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        return propagate_rows(rows_of(x0, xb), rows_of(s0, sb), rows.offsets, cfg.filter)
+
+    x, sigma = mapped(out0.x, out0.sigma, run.x if run else None, run.sigma if run else None)
+    nominal = (mapped(out0.x, out0.sigma, run.nominal_x, run.nominal_sigma)
+               if run is not None and run.nominal_x is not None and run.nominal_sigma is not None
+               else (x, sigma))
+    nis = np.where(rows.completes, rows_of(out0.nis, run.nis if run else None), np.nan)
+    nis[0] = out0.nis[0]
+    events = []
+    if run is not None:
+        for e in run.events:
+            k = min((int(e.index) + 1) * m - 1, len(inputs) - 1)
+            events.append(replace(e, index=k, time_s=float(inputs.time_s[k])))
+    lay = cfg.filter.layout
+    return ChangeRun(
+        lay, x, sigma, nis,
+        rows_of(out0.gated, run.gated if run else None),
+        rows_of(out0.warmup, run.warmup if run else None),
+        rows_of(np.zeros(1), run.change_prob if run else None),
+        rows_of(np.zeros(1, run.structure.dtype if run else np.int8),
+                run.structure if run else None),
+        rows_of(np.zeros(1, bool), run.disturbed if run else None),
+        events, nominal[0], nominal[1])
 
 
 def events_path(estimate_path: Any) -> Any:
