@@ -17,6 +17,7 @@ from .cli_support import (
     check_plot_dir,
     command_line,
     filter_config_from_options,
+    filter_option_values,
     interruptible,
     is_quiet,
     progress_line,
@@ -433,6 +434,7 @@ def estimate_command(
     attitude_noise_deg: float = typer.Option(0.05, "--attitude-noise-deg", help="Attitude reference noise, deg."),
     checkpoint: str = typer.Option(None, "--checkpoint", help="Checkpoint directory (anchored or ekf, clean logs): save progress every 60 s of log, resume an interrupted run."),
     plot: str = typer.Option(None, "--plot", help=PLOT_HELP),
+    filter_option: list[str] = typer.Option(None, "--filter-option", help="KEY=VALUE: set any FilterConfig field (repeatable; VALUE as JSON, e.g. attitude_error_sigma_deg=0.2 or start_window_s=180); applied after the named options, so it wins over them."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help=QUIET_HELP),
 ) -> None:
     """Estimate magnetic and true heading, the 12 Poisson coefficients, I and T over a log.
@@ -447,7 +449,7 @@ def estimate_command(
                   delay_s=delay_s, calibration=calibration,
                   fixed_calibration=fixed_calibration, ctx=ctx, plot=plot, quiet=quiet,
                   max_update_rate_hz=max_update_rate_hz, yaw_rate_scale=yaw_rate_scale,
-                  eddy=eddy)
+                  eddy=eddy, filter_option=tuple(filter_option or ()))
 
 
 def _estimate_interrupted(ctx: Any, output: str, checkpoint: str | None, resumable: bool) -> str:
@@ -471,7 +473,7 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                   delay_s=None, calibration=None, fixed_calibration=False, ctx=None,
                   plot=None, quiet=False, max_update_rate_hz=30.0,
-                  yaw_rate_scale=False, eddy=False) -> None:
+                  yaw_rate_scale=False, eddy=False, filter_option=()) -> None:
     """The body of ``estimate`` (and of its alias ``estimate-switching``)."""
     bar = progress_line(ctx, "estimate", quiet, unit="rows")
     with interruptible(bar, lambda: _estimate_interrupted(
@@ -481,14 +483,16 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
                        field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                        yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                        delay_s, calibration, fixed_calibration, bar, plot,
-                       is_quiet(ctx, quiet), max_update_rate_hz, yaw_rate_scale, eddy)
+                       is_quiet(ctx, quiet), max_update_rate_hz, yaw_rate_scale, eddy,
+                       filter_option)
 
 
 def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  # type: ignore[no-untyped-def]
                    field_model, anomaly_map, axis_map, swing, fix_field, fix_inclination,
                    yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                    delay_s, calibration, fixed_calibration, bar, plot, quiet,
-                   max_update_rate_hz=30.0, yaw_rate_scale=False, eddy=False) -> None:
+                   max_update_rate_hz=30.0, yaw_rate_scale=False, eddy=False,
+                   filter_option=()) -> None:
     import json
     from dataclasses import replace
     from pathlib import Path
@@ -531,6 +535,11 @@ def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  
                       eddy_currents=eddy, mag_noise_nT=mag_noise_nT,
                       attitude_noise_deg=attitude_noise_deg, mag_delay_s=delay_s,
                       max_update_rate_hz=_update_rate_limit(max_update_rate_hz))
+        if filter_option:
+            try:
+                cfg = replace(cfg, **filter_option_values(filter_option))
+            except TypeError as exc:  # a value of the wrong kind (text for a number)
+                raise ValueError(f"--filter-option: {exc}") from None
         if fixed_calibration and not calibration:
             _fail("--fixed-calibration needs --calibration CAL.json")
         if calibration:

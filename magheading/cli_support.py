@@ -63,25 +63,26 @@ FILTER_OPTION_HELP = ("KEY=VALUE: set a FilterConfig field for every run (repeat
                       "as JSON, e.g. lag_response_share=0.75 or adaptive_noise=false).")
 
 
-def filter_config_from_options(pairs: list[str] | tuple[str, ...] | None) -> Any:
-    """``FilterConfig()`` with ``KEY=VALUE`` overrides (``--filter-option``); None without any.
+def filter_option_values(pairs: list[str] | tuple[str, ...] | None) -> dict[str, Any]:
+    """The ``KEY=VALUE`` pairs of ``--filter-option`` as FilterConfig field values (VALUE as
+    JSON, a list as a tuple; a bare word as a string).
 
     Raises
     ------
     ValueError
-        A pair without ``=``, an unknown field (or ``kind``: the command's ``--filter`` sets it),
-        or a value the configuration refuses.
+        A pair without ``=`` or an unknown field (or ``kind``: the command's ``--filter``
+        sets it).
     """
-    if not pairs:
-        return None
     import dataclasses
     import json
 
     from .estimation.config import FilterConfig
 
-    fields = {f.name for f in dataclasses.fields(FilterConfig)} - {"kind"}
+    defaults = {f.name: f.default for f in dataclasses.fields(FilterConfig)}
+    types = {f.name: str(f.type) for f in dataclasses.fields(FilterConfig)}
+    fields = set(defaults) - {"kind"}
     kw: dict[str, Any] = {}
-    for pair in pairs:
+    for pair in pairs or ():
         key, sep, raw = pair.partition("=")
         key = key.strip()
         if not sep or not key:
@@ -93,9 +94,32 @@ def filter_config_from_options(pairs: list[str] | tuple[str, ...] | None) -> Any
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw.strip()
+        d = defaults[key]
+        if types[key] in ("bool", "bool | None") and not (
+                isinstance(value, bool) or (value is None and d is None)):
+            raise ValueError(f"--filter-option {key}: expected true or false"
+                             f"{' or null' if d is None else ''}, got {raw!r}")
+        if (isinstance(d, (int, float)) and not isinstance(d, bool)
+                and not (isinstance(value, (int, float)) and not isinstance(value, bool))):
+            raise ValueError(f"--filter-option {key}: expected a number, got {raw!r}")
         kw[key] = tuple(value) if isinstance(value, list) else value
+    return kw
+
+
+def filter_config_from_options(pairs: list[str] | tuple[str, ...] | None) -> Any:
+    """``FilterConfig()`` with ``KEY=VALUE`` overrides (``--filter-option``); None without any.
+
+    Raises
+    ------
+    ValueError
+        As :func:`filter_option_values`, or a value the configuration refuses.
+    """
+    if not pairs:
+        return None
+    from .estimation.config import FilterConfig
+
     try:
-        return FilterConfig(**kw)
+        return FilterConfig(**filter_option_values(pairs))
     except TypeError as exc:
         raise ValueError(f"--filter-option: {exc}") from None
 
