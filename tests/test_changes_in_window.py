@@ -58,8 +58,8 @@ def test_change_inside_start_window_no_other_declaration(in_window_runs):
 @pytest.mark.slow
 def test_switching_without_window_detection_is_blind_there(in_window_runs):
     inp = in_window_runs[0][0]
-    cfg = SwitchingConfig()  # default: detect_in_window=False
-    assert not cfg.detect_in_window
+    assert SwitchingConfig().detect_in_window  # the default since 2026-12-21
+    cfg = SwitchingConfig(detect_in_window=False)
     _frame, events = estimate_changes(inp, "switching", cfg)
     assert all(e.time_s >= cfg.filter.start_window_s for e in events)
 
