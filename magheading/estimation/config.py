@@ -50,6 +50,12 @@ class FilterConfig:
     sample (the previous fit only gives its first start point), so the end of the window is
     fitted on the same terms with or without the refits; a different start can still end the
     iterations at a slightly different point (measured: within 0.7 σ of each coefficient).
+    Window length, measured 2026-12-21 on 20 runs of ``seed-paper`` over the truth (heading
+    after 5 min, pooled PCRB 0.110°): 120 s 0.224° (NEES 2.6); 240 s, which covers all the
+    manoeuvres, 0.198° (2.05); 300 s 0.198° (2.09); 240 s with the exact lag pair (below)
+    0.172° (1.55).  It stays at 120 s because the BROAD trials last 3 min: with 300 s the
+    window is the whole trial and their share inside 2σ moves from 94/56/78/85/98/69 % to
+    82/48/80/94/52/96 % (full rate).
 
     Coefficient random walks (``induced_rw_rts`` per √s, ``permanent_rw_nT_rts`` nT per √s):
     what the 12 coefficients look like from the magnetometer drifts during a flight.  A slowly
