@@ -434,6 +434,7 @@ def estimate_command(
     attitude_noise_deg: float = typer.Option(0.05, "--attitude-noise-deg", help="Attitude reference noise, deg."),
     checkpoint: str = typer.Option(None, "--checkpoint", help="Checkpoint directory (anchored or ekf, clean logs): save progress every 60 s of log, resume an interrupted run."),
     plot: str = typer.Option(None, "--plot", help=PLOT_HELP),
+    eddy_evidence: bool = typer.Option(False, "--eddy-evidence", help="Also test the eddy-current block on the start window (Wald test of E = 0 at 99 %; the summary's eddy_evidence says whether the data ask for --eddy); anchored filter only."),
     filter_option: list[str] = typer.Option(None, "--filter-option", help="KEY=VALUE: set any FilterConfig field (repeatable; VALUE as JSON, e.g. attitude_error_sigma_deg=0.2 or start_window_s=180); applied after the named options, so it wins over them."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help=QUIET_HELP),
 ) -> None:
@@ -449,7 +450,8 @@ def estimate_command(
                   delay_s=delay_s, calibration=calibration,
                   fixed_calibration=fixed_calibration, ctx=ctx, plot=plot, quiet=quiet,
                   max_update_rate_hz=max_update_rate_hz, yaw_rate_scale=yaw_rate_scale,
-                  eddy=eddy, filter_option=tuple(filter_option or ()))
+                  eddy=eddy, filter_option=tuple(filter_option or ()),
+                  eddy_evidence=eddy_evidence)
 
 
 def _estimate_interrupted(ctx: Any, output: str, checkpoint: str | None, resumable: bool) -> str:
@@ -473,7 +475,8 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
                   yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                   delay_s=None, calibration=None, fixed_calibration=False, ctx=None,
                   plot=None, quiet=False, max_update_rate_hz=30.0,
-                  yaw_rate_scale=False, eddy=False, filter_option=()) -> None:
+                  yaw_rate_scale=False, eddy=False, filter_option=(),
+                  eddy_evidence=False) -> None:
     """The body of ``estimate`` (and of its alias ``estimate-switching``)."""
     bar = progress_line(ctx, "estimate", quiet, unit="rows")
     with interruptible(bar, lambda: _estimate_interrupted(
@@ -484,7 +487,7 @@ def _run_estimate(log, output, filter_kind, event_times, date, lat, lon, alt,  #
                        yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                        delay_s, calibration, fixed_calibration, bar, plot,
                        is_quiet(ctx, quiet), max_update_rate_hz, yaw_rate_scale, eddy,
-                       filter_option)
+                       filter_option, eddy_evidence)
 
 
 def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  # type: ignore[no-untyped-def]
@@ -492,7 +495,7 @@ def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  
                    yaw_rate_bias, lag, mag_noise_nT, attitude_noise_deg, checkpoint,
                    delay_s, calibration, fixed_calibration, bar, plot, quiet,
                    max_update_rate_hz=30.0, yaw_rate_scale=False, eddy=False,
-                   filter_option=()) -> None:
+                   filter_option=(), eddy_evidence=False) -> None:
     import json
     from dataclasses import replace
     from pathlib import Path
@@ -553,7 +556,7 @@ def _estimate_body(log, output, filter_kind, event_times, date, lat, lon, alt,  
                                site=SiteOverride(lat, lon, alt, when), field_model=field_model,
                                anomaly=anomaly, axis_map=axis_map,
                                swing=pd.read_csv(swing) if swing else None,
-                               event_times_s=event_times)
+                               event_times_s=event_times, eddy_evidence=eddy_evidence)
         n_rows = len(record)
         preflight = _preflight_errors(record, lat, lon, alt, when, field_model)
         bar.counting(f"{method.value} filter" if method.runs_engine else method.value)

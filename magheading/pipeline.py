@@ -309,6 +309,7 @@ def estimate_robust(
     field_model = opt.field_model
     delay_info: tuple[Any, Any] | None = None
     rate_info: tuple[float, int] | None = None  # update-rate limit applied (Hz, rows per block)
+    evidence_info: dict[str, Any] | None = None  # eddy_evidence of the first segment
     while k < len(queue):
         s, why = queue[k]
         e = queue[k + 1][0] if k + 1 < len(queue) else n
@@ -375,6 +376,8 @@ def estimate_robust(
                 field_model = out.summary.get("field_model", field_model)
                 if delay_info is None and "delay_s" in out.summary:
                     delay_info = (out.summary["delay_s"], out.summary.get("delay_source"))
+                if evidence_info is None and "eddy_evidence" in out.summary:
+                    evidence_info = out.summary["eddy_evidence"]  # the first segment's window
                 if rate_info is None and "update_rate_hz" in out.summary:
                     rate_info = (out.summary["update_rate_hz"],
                                  out.summary["update_block_samples"])
@@ -446,6 +449,8 @@ def estimate_robust(
         summary["delay_s"], summary["delay_source"] = delay_info
     if rate_info is not None:
         summary["update_rate_hz"], summary["update_block_samples"] = rate_info
+    if evidence_info is not None:
+        summary["eddy_evidence"] = evidence_info
     return PipelineResult(out_frame, summary, rep, events)
 
 

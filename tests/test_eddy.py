@@ -203,3 +203,22 @@ def test_the_start_window_tells_an_eddy_field_from_none(eddy_runs):
         assert ev.eddy_s.shape == (3, 3) and np.all(ev.eddy_sigma_s > 0)
     with pytest.raises(ValueError, match="window_s"):
         eddy_evidence(prepare_inputs(simulate("textbook", seed=0, minutes=0.5)), window_s=0.0)
+
+
+def test_estimate_reports_the_evidence_on_request(tmp_path):
+    """``EstimateOptions(eddy_evidence=True)`` (``estimate --eddy-evidence``): the robust
+    pipeline's summary carries the test of the first start window; refused for the EKF."""
+    from magheading.estimation.api import EstimateOptions, Method
+    from magheading.pipeline import estimate_robust
+
+    strong = estimate_robust(simulate(_eddy_world(tmp_path), seed=1, minutes=2.5),
+                             EstimateOptions(eddy_evidence=True)).summary["eddy_evidence"]
+    none = estimate_robust(simulate("textbook", seed=1, minutes=2.5),
+                           EstimateOptions(eddy_evidence=True)).summary["eddy_evidence"]
+    assert strong["supported"] and strong["wald"] > strong["wald_threshold"]
+    assert not none["supported"] and none["wald"] < none["wald_threshold"]
+    assert np.asarray(strong["eddy_s"]).shape == (3, 3)
+    assert "eddy_evidence" not in estimate_robust(simulate("textbook", seed=1, minutes=2.5),
+                                                  EstimateOptions()).summary
+    with pytest.raises(ValueError, match="eddy-evidence"):
+        EstimateOptions(kind=Method.EKF, eddy_evidence=True)

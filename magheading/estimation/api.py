@@ -92,7 +92,10 @@ EstimatorKind = Method
 class EstimateOptions:
     """What to run and how (see :class:`FilterConfig` for the filter tuning).
 
-    ``event_times_s``: known carrier-field change times, s (record time).  ``switching``:
+    ``event_times_s``: known carrier-field change times, s (record time).  ``eddy_evidence``:
+    also test the eddy-current block on the start window (:func:`~.eddy.eddy_evidence`; the
+    summary's ``eddy_evidence``; one more run of the window; anchored filter with the lag
+    state).  ``switching``:
     tuning of the change followers (its ``filter`` is replaced by ``config`` with the method's
     filter kind).  Options that do not apply to ``kind`` raise ``ValueError`` naming both.
     """
@@ -106,6 +109,7 @@ class EstimateOptions:
     swing: pd.DataFrame | None = None  # columns heading_mag_deg, compass_deg (swing baseline)
     swing_noise_deg: float = 0.1
     event_times_s: tuple[float, ...] = ()
+    eddy_evidence: bool = False
     switching: Any = None
 
     def __post_init__(self) -> None:
@@ -129,6 +133,10 @@ class EstimateOptions:
                 bad.append("--yaw-rate-scale (heading-rate scale-factor state) needs a filter")
             if self.config.mag_delay_s is not None:
                 bad.append("--delay-s (magnetometer delay) needs a filter")
+        if self.eddy_evidence and not (kind is Method.ANCHORED and self.config.lag is not False
+                                       and not self.event_times_s):
+            bad.append("--eddy-evidence (the start window's test of the eddy block) needs "
+                       "--filter anchored with the lag state and no --event-time")
         if self.switching is not None and not (kind.follows_changes or self.event_times_s):
             bad.append("a switching configuration applies only to switching, cusum, glr or "
                        "--event-time")
@@ -334,6 +342,7 @@ def estimate_inputs(record: FlightRecord | None, inputs: FilterInputs,
     """:func:`estimate` on prepared inputs (``record`` only for a simulated swing's truth)."""
     opt = options
     result: FilterResult | None = None
+    evidence: dict[str, Any] | None = None
     events: list[Any] = []
     block_rows = 1
     kind = opt.kind
@@ -349,6 +358,10 @@ def estimate_inputs(record: FlightRecord | None, inputs: FilterInputs,
         result, block_rows = run_filter_limited(inputs, cfg)
         frame = estimate_frame(inputs, cfg.layout, result.x, result.sigma, result.nis,
                                result.gated, result.warmup)
+        if opt.eddy_evidence:
+            from .eddy import eddy_evidence
+
+            evidence = eddy_evidence(inputs, cfg).as_dict()
     elif kind is Method.BATCH:
         frame = _run_batch(inputs, opt.config)
         delay = None
@@ -377,6 +390,8 @@ def estimate_inputs(record: FlightRecord | None, inputs: FilterInputs,
     if kind.follows_changes or opt.event_times_s:
         summary["changes"] = len(events)
         summary["change_times_s"] = [e.time_s for e in events]
+    if evidence is not None:
+        summary["eddy_evidence"] = evidence
     return EstimateOutput(frame, summary, inputs, result, events)
 
 

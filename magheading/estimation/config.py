@@ -114,8 +114,8 @@ class FilterConfig:
     shrinkage and response), so together with it the filter fits a full 3×3 rate-of-change
     term: per-axis time constants, and fields induced across the axes.  The 9 states take
     their information from the manoeuvres only and where the carrier's eddy field is small
-    they add variance for nothing, so they stay off; :func:`~.eddy.eddy_evidence` tests on the
-    start window whether the data ask for them.  Measured 2026-12-21, heading after 5 min:
+    they add variance for nothing, so they stay off; :func:`~.eddy.eddy_evidence`
+    (``estimate --eddy-evidence``) tests on the start window whether the data ask for them.  Measured 2026-12-21, heading after 5 min:
 
     * the textbook flight with a strong eddy matrix (entries 0.005–0.04 s;
       ``tests/test_eddy.py``, 8 seeds of 12 min): pooled RMSE 0.053° with the states, 0.27°
