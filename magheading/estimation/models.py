@@ -247,17 +247,19 @@ def measurement_model(
         for i in range(3):
             H_out[i, att_idx] = J_att_out[i, 0]
             H_out[i, att_idx + 1] = J_att_out[i, 1]
+    if lag_idx < 0 and eddy_idx < 0:
+        return
+    # the regressor r = Ċ u of the lag and eddy terms, and C_ψ u of their rate-bias columns
+    rx, ry, rz = _cdot_u(ux, uz, cp, sp, ct, st, cg, sg, 0, rate_psi, pitch_rate, roll_rate)
+    px, py, pz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 1, False, False)
     if lag_idx >= 0:
-        # ∂h/∂τ = −(I + A) Ċ u
-        dx, dy, dz = _cdot_u(ux, uz, cp, sp, ct, st, cg, sg, 0, rate_psi, pitch_rate, roll_rate)
-        _soft(x, -dx, -dy, -dz, H_out, lag_idx)
+        # ∂h/∂τ = −(I + A) r
+        _soft(x, -rx, -ry, -rz, H_out, lag_idx)
         if bias_idx >= 0:
             # ψ̇ = ω − b enters through −τ ψ̇ C_ψ u: ∂/∂b = τ (I + A) C_ψ u
-            px, py, pz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 1, False, False)
             _soft(x, tau * px, tau * py, tau * pz, H_out, bias_idx)
     if eddy_idx >= 0:
-        # h += E r with r = Ċ u: ∂h_i/∂E_ij = r_j; ψ, I, T (and the rate bias) through r
-        rx, ry, rz = _cdot_u(ux, uz, cp, sp, ct, st, cg, sg, 0, rate_psi, pitch_rate, roll_rate)
+        # h += E r: ∂h_i/∂E_ij = r_j; ψ, I, T (and the rate bias) through r
         for i in range(3):
             e0 = eddy_idx + 3 * i
             h_out[i] += x[e0] * rx + x[e0 + 1] * ry + x[e0 + 2] * rz
@@ -273,7 +275,6 @@ def measurement_model(
         _eddy_add(x, eddy_idx, a, b, c, H_out, FIELD)
         if bias_idx >= 0:
             # ∂r/∂b = −C_ψ u
-            px, py, pz = _c_u(ux, uz, cp, sp, ct, st, cg, sg, 1, False, False)
             _eddy_add(x, eddy_idx, -px, -py, -pz, H_out, bias_idx)
 
 
