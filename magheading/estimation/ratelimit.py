@@ -345,30 +345,22 @@ def run_rate_limited(engine: Engine, state: FilterState, inputs: FilterInputs,
     if m == 1:
         st, out = engine.run(state, inputs)
         return st, out, 1
-    lay = engine.layout
-    st0, out0 = engine.run(state, inputs, 0, 1)  # row 0 alone: the rows before block 0 ends
+    _, out0 = engine.run(state, inputs, 0, 1)  # row 0 alone: the rows before block 0 ends
     rows = row_sources(inputs, m)
-    bs, src, off = rows.blocks, rows.source, rows.offsets
-    nb = len(bs.dt_s)
     st = state.copy()
-    bout = engine.run_into(st, block_inputs(inputs, bs, m)) if nb else None
-    x_src = np.vstack([out0.x, bout.x]) if bout is not None else out0.x
-    s_src = np.vstack([out0.sigma, bout.sigma]) if bout is not None else out0.sigma
-    x, sigma = propagate_rows(x_src[src + 1], s_src[src + 1], off, engine.config)
-    res = RunOutput.empty(n, lay.size)
-    res.x[:] = x
-    res.sigma[:] = sigma
+    bout = (engine.run_into(st, block_inputs(inputs, rows.blocks, m))
+            if len(rows.blocks.dt_s) else None)
 
-    def pick(name: str) -> np.ndarray:
-        a = getattr(out0, name)
-        return np.concatenate([a, getattr(bout, name)]) if bout is not None else a
+    def blk(name: str) -> np.ndarray | None:
+        return None if bout is None else getattr(bout, name)
 
+    res = RunOutput.empty(n, engine.layout.size)
+    res.x[:], res.sigma[:] = rows.carry(out0.x, out0.sigma, blk("x"), blk("sigma"),
+                                        engine.config)
     for name in ("gated", "warmup", "att", "noise"):
-        getattr(res, name)[:] = pick(name)[src + 1]
+        getattr(res, name)[:] = rows.take(getattr(out0, name), blk(name))
     for name in ("nis", "loglik"):
-        a = pick(name)[src + 1]
-        getattr(res, name)[:] = np.where(rows.completes, a, np.nan)
-        getattr(res, name)[0] = getattr(out0, name)[0]
+        getattr(res, name)[:] = rows.per_update(getattr(out0, name), blk(name))
     return st, res, m
 
 
@@ -392,6 +384,26 @@ class RowSources:
     source: np.ndarray
     offsets: np.ndarray
     completes: np.ndarray
+
+    def take(self, first: np.ndarray, blocks: np.ndarray | None) -> np.ndarray:
+        """Per row, the value of its source: ``first`` (1, …) is row 0's own update,
+        ``blocks`` (nb, …) the blocks' (None: no complete block)."""
+        a = np.asarray(first)
+        return (np.concatenate([a, blocks]) if blocks is not None else a)[self.source + 1]
+
+    def carry(self, first_x: np.ndarray, first_sigma: np.ndarray, x: np.ndarray | None,
+              sigma: np.ndarray | None, config: FilterConfig) -> tuple[np.ndarray, np.ndarray]:
+        """Estimates and σ of every row: its source's, propagated to it
+        (:func:`propagate_rows`)."""
+        return propagate_rows(self.take(first_x, x), self.take(first_sigma, sigma),
+                              self.offsets, config)
+
+    def per_update(self, first: np.ndarray, blocks: np.ndarray | None) -> np.ndarray:
+        """A per-update value (``nis``, ``loglik``) on the rows that complete a block and on
+        row 0, NaN elsewhere (each update is seen once)."""
+        out = np.where(self.completes, self.take(first, blocks), np.nan)
+        out[0] = np.asarray(first)[0]
+        return out
 
 
 def row_sources(inputs: FilterInputs, m: int) -> RowSources:

@@ -86,7 +86,7 @@ from .engine import Engine
 from .inputs import FilterInputs, SiteOverride, prepare_inputs
 from .layout import HEADING, INDUCED, PERMANENT
 from .output import estimate_frame
-from .ratelimit import block_factor, block_inputs, propagate_rows, row_sources
+from .ratelimit import block_factor, block_inputs, row_sources
 
 __all__ = [
     "ChangeMethod",
@@ -880,36 +880,26 @@ def _rate_limited(inputs: FilterInputs, cfg: SwitchingConfig, m: int,
     engine = Engine(cfg.filter)
     _, out0 = engine.run(engine.initial_state(inputs), inputs, 0, 1)
     run = follow(block_in) if len(block_in) else None
-    src = rows.source + 1
 
-    def rows_of(first: np.ndarray, blocks: np.ndarray | None) -> np.ndarray:
-        a = np.asarray(first)
-        return (np.concatenate([a, blocks]) if blocks is not None else a)[src]
+    def blk(name: str) -> np.ndarray | None:
+        return None if run is None else getattr(run, name)
 
-    def mapped(x0: np.ndarray, s0: np.ndarray, xb: np.ndarray | None,
-               sb: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        return propagate_rows(rows_of(x0, xb), rows_of(s0, sb), rows.offsets, cfg.filter)
-
-    x, sigma = mapped(out0.x, out0.sigma, run.x if run else None, run.sigma if run else None)
-    nominal = (mapped(out0.x, out0.sigma, run.nominal_x, run.nominal_sigma)
+    x, sigma = rows.carry(out0.x, out0.sigma, blk("x"), blk("sigma"), cfg.filter)
+    nominal = (rows.carry(out0.x, out0.sigma, blk("nominal_x"), blk("nominal_sigma"),
+                          cfg.filter)
                if run is not None and run.nominal_x is not None and run.nominal_sigma is not None
                else (x, sigma))
-    nis = np.where(rows.completes, rows_of(out0.nis, run.nis if run else None), np.nan)
-    nis[0] = out0.nis[0]
     events = []
     if run is not None:
         for e in run.events:
             k = min((int(e.index) + 1) * m - 1, len(inputs) - 1)
             events.append(replace(e, index=k, time_s=float(inputs.time_s[k])))
-    lay = cfg.filter.layout
     return ChangeRun(
-        lay, x, sigma, nis,
-        rows_of(out0.gated, run.gated if run else None),
-        rows_of(out0.warmup, run.warmup if run else None),
-        rows_of(np.zeros(1), run.change_prob if run else None),
-        rows_of(np.zeros(1, run.structure.dtype if run else np.int8),
-                run.structure if run else None),
-        rows_of(np.zeros(1, bool), run.disturbed if run else None),
+        cfg.filter.layout, x, sigma, rows.per_update(out0.nis, blk("nis")),
+        rows.take(out0.gated, blk("gated")), rows.take(out0.warmup, blk("warmup")),
+        rows.take(np.zeros(1), blk("change_prob")),
+        rows.take(np.zeros(1, np.int8), blk("structure")),
+        rows.take(np.zeros(1, bool), blk("disturbed")),
         events, nominal[0], nominal[1])
 
 
