@@ -26,7 +26,7 @@ from .inputs import FilterInputs
 from .layout import EDDY_LABELS, FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
 
 __all__ = ["COEFF_COLUMNS", "ATTITUDE_ERROR_COLUMNS", "EDDY_COLUMNS", "OUTPUT_COLUMNS",
-           "estimate_frame"]
+           "optional_state_columns", "estimate_frame"]
 
 COEFF_COLUMNS = (*COEFF_NAMES, "P_nT", "Q_nT", "R_nT")
 #: Columns of the two attitude-error states, in state order (each with a ``_sigma`` column).
@@ -49,6 +49,25 @@ OUTPUT_COLUMNS: tuple[str, ...] = (
     "gated",
 )
 
+
+
+def optional_state_columns(layout: StateLayout) -> tuple[tuple[str, int, bool], ...]:
+    """The columns of the optional states, in table order: ``(name, state index, in
+    degrees)``; each has a ``name_sigma`` column after it.  The estimate table and the live
+    log both write them from this list."""
+    cols: list[tuple[str, int, bool]] = []
+    if layout.yaw_rate_bias:
+        cols.append(("yaw_rate_bias_dps", layout.bias_index, True))
+    if layout.yaw_rate_scale:
+        cols.append(("yaw_rate_scale", layout.scale_index, False))
+    if layout.lag:
+        cols.append(("lag_s", layout.lag_index, False))
+    if layout.eddy:
+        cols += [(name, layout.eddy_index + m, False) for m, name in enumerate(EDDY_COLUMNS)]
+    if layout.attitude_error:
+        cols += [(name, layout.attitude_error_index + m, True)
+                 for m, name in enumerate(ATTITUDE_ERROR_COLUMNS)]
+    return tuple(cols)
 
 
 def estimate_frame(
@@ -80,28 +99,9 @@ def estimate_frame(
     cols["nis"] = nis
     cols["gated"] = gated.astype(bool)
     cols["warmup"] = warmup.astype(bool)
-    if layout.yaw_rate_bias:
-        b = layout.bias_index
-        cols["yaw_rate_bias_dps"] = np.degrees(x[:, b])
-        cols["yaw_rate_bias_dps_sigma"] = np.degrees(sigma[:, b])
-    if layout.yaw_rate_scale:
-        j = layout.scale_index
-        cols["yaw_rate_scale"] = x[:, j]
-        cols["yaw_rate_scale_sigma"] = sigma[:, j]
-    if layout.lag:
-        j = layout.lag_index
-        cols["lag_s"] = x[:, j]
-        cols["lag_s_sigma"] = sigma[:, j]
-    if layout.eddy:
-        j = layout.eddy_index
-        for m, name in enumerate(EDDY_COLUMNS):
-            cols[name] = x[:, j + m]
-            cols[f"{name}_sigma"] = sigma[:, j + m]
-    if layout.attitude_error:
-        j = layout.attitude_error_index
-        for m, name in enumerate(ATTITUDE_ERROR_COLUMNS):
-            cols[name] = np.degrees(x[:, j + m])
-            cols[f"{name}_sigma"] = np.degrees(sigma[:, j + m])
+    for name, j, deg in optional_state_columns(layout):
+        cols[name] = np.degrees(x[:, j]) if deg else x[:, j]
+        cols[f"{name}_sigma"] = np.degrees(sigma[:, j]) if deg else sigma[:, j]
     if inputs.ins_yaw_rad is not None:
         # the INS heading error is ins_yaw − true heading; the corrected INS heading removes it
         cols["ins_heading_corrected_deg"] = cols["heading_deg"].copy()

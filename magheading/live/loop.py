@@ -60,7 +60,7 @@ from ..estimation.config import FilterConfig, FilterKind
 from ..estimation.engine import Engine, FilterState, Sample, UpdateInfo
 from ..estimation.inputs import FieldPrior, FilterInputs, field_prior
 from ..estimation.layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
-from ..estimation.output import ATTITUDE_ERROR_COLUMNS, COEFF_COLUMNS, EDDY_COLUMNS
+from ..estimation.output import COEFF_COLUMNS, optional_state_columns
 from ..estimation.ratelimit import BlockStream
 from ..frames import wrap_angle
 from .source import INPUT_COLUMNS, InputRow
@@ -353,16 +353,7 @@ def estimate_columns(layout: StateLayout) -> tuple[str, ...]:
             "declination_deg", "inclination_deg", "inclination_sigma_deg", "field_nT",
             "field_sigma_nT", *COEFF_COLUMNS, *(f"{c}_sigma" for c in COEFF_COLUMNS), "nis",
             "gated", "warmup"]
-    if layout.yaw_rate_bias:
-        cols += ["yaw_rate_bias_dps", "yaw_rate_bias_dps_sigma"]
-    if layout.yaw_rate_scale:
-        cols += ["yaw_rate_scale", "yaw_rate_scale_sigma"]
-    if layout.lag:
-        cols += ["lag_s", "lag_s_sigma"]
-    if layout.eddy:
-        cols += [c for name in EDDY_COLUMNS for c in (name, f"{name}_sigma")]
-    if layout.attitude_error:
-        cols += [c for name in ATTITUDE_ERROR_COLUMNS for c in (name, f"{name}_sigma")]
+    cols += [c for name, _, _ in optional_state_columns(layout) for c in (name, f"{name}_sigma")]
     return (*cols, "health_ok", "health", "nis_window", "gated_share_window")
 
 
@@ -615,23 +606,8 @@ class LiveEstimator:
         coef_s = np.concatenate([s[INDUCED], s[PERMANENT]])
         vals += list(coef) + list(coef_s)
         vals += [u.info.nis, bool(u.info.gated), bool(u.warmup)]
-        if self.layout.yaw_rate_bias:
-            b = self.layout.bias_index
-            vals += [math.degrees(x[b]), math.degrees(s[b])]
-        if self.layout.yaw_rate_scale:
-            j = self.layout.scale_index
-            vals += [x[j], s[j]]
-        if self.layout.lag:
-            j = self.layout.lag_index
-            vals += [x[j], s[j]]
-        if self.layout.eddy:
-            j = self.layout.eddy_index
-            for m in range(len(EDDY_COLUMNS)):
-                vals += [x[j + m], s[j + m]]
-        if self.layout.attitude_error:
-            j = self.layout.attitude_error_index
-            for m in range(len(ATTITUDE_ERROR_COLUMNS)):
-                vals += [math.degrees(x[j + m]), math.degrees(s[j + m])]
+        for _, j, deg in optional_state_columns(self.layout):
+            vals += [math.degrees(x[j]), math.degrees(s[j])] if deg else [x[j], s[j]]
         vals += [u.health.ok, u.health.reason.replace(",", ";"), u.health.nis_window,
                  u.health.gated_share]
         return ",".join(_fmt(v) for v in vals) + "\n"
