@@ -78,16 +78,36 @@ class FilterConfig:
     roll rates of the interval before the sample's own (``lag_rate_delay_samples = 1``, the
     default): that keeps this sample's attitude error out of the regressor but puts the term one
     sample late, hundreds of nT at a 10 Hz roll-in; 0 takes the sample's own.
-    ``lag_response_share`` (default 0: off) splits the state into a sensor time constant (that
-    share) and a delay, and passes the term's pitch and roll rates through the time constant's
-    first-order response, which the first-order expansion lacks at a roll-in (:mod:`.rates`).
-    The pair (0, 0.75) is the physically exact one; measured 2026-12-20 on 12 Monte Carlo runs
-    of ``seed-paper`` it lowered the pooled heading RMSE from 0.22° to 0.19° and the NEES from
-    7.2 to 5.2.  It stays off because on the BROAD trials at full rate it lowered the share
-    inside 2σ of trials 01 and 03 below half (46 % and 27 %) — but those two trials also swing
-    from 88 / 55 % to 51 / 17 % when only the order of shift and shrinkage changes, so they do
-    not yet separate the two (their start-window fit is unstable).  Heading-rate input errors
-    that grow with the angle turned (scale factor, axis misalignment of a MEMS gyro) enter as
+    ``lag_response_share`` (default 0.75; 0 until 2026-12-21) splits the state into a sensor
+    time constant (that share) and a delay, and passes the term's pitch and roll rates through
+    the time constant's first-order response, which the first-order expansion lacks at a
+    roll-in (:mod:`.rates`; SPEC §2 puts a fluxgate's time constant at 0.1–0.5 s and a bus
+    delay at tens of ms).  Measured 2026-12-21 (heading after 5 min; ``seed-paper`` 20 runs
+    over the truth, pooled PCRB 0.110°; BROAD 01/03/05/07/10/15 inside 2σ with one offset over
+    all rows):
+
+    * (1, 0): ``seed-paper`` RMSE / mean NEES 0.224° / 2.62; BROAD at full rate
+      94/56/78/85/98/69 %, at 28.6 Hz 96/78/79/89/84/81 %;
+    * (1, 0.75), the default: 0.210° / 2.35; 88/56/78/85/98/68 %, 97/78/79/89/84/81 %;
+    * (0, 0.75): 0.182° / 1.72; 64/27/77/96/92/68 %, 54/53/72/96/84/82 %;
+    * (0, 0): BROAD 58/47/76/96/92/68 %, 54/53/72/96/84/81 %.
+
+    On ``seed-paper`` run 7 with only the fluxgate's 0.1-s lag left in the simulator the pooled
+    heading RMSE is 0.152° with (1, 0), 0.085° with (1, 0.75), 0.090° with (0, 0) and 0.026°
+    with (0, 0.75), the physically exact pair; ``level-cruise`` (20 runs) 14.0° / NEES 9.0 with
+    (1, 0) and 13.9° / 8.3 with (0, 0.75).  The own interval stays off because of the BROAD
+    trials: trial 03 at full rate falls to 27 % (``tests/test_rate_limit.py`` asks for half),
+    01 to 54–64 %.  What drops there are the first 15–45 s, which pull the one offset (with the
+    offset fitted after the window, ``settled``, the full-rate shares are 85/70/78/85/61/69 %
+    with (1, 0) and 87/86/77/97/93/69 % with (0, 0.75)): on 03 the short refits of the window
+    drive the lag state to +205 ms within the first 15 s (−79 ms with the interval before) and
+    the heading 26° off at σ 11°; holding the lag at its prior in the fits shorter than 20 or
+    40 s does not remove that error, so it is the short fits, not the lag.  The start-window
+    fit's data cost (same parameters, so the likelihood chooses) is nevertheless lower with
+    the own interval on 01, 03, 05 and 10 (65.7 against 70.2, 79.8 / 97.7, 57.8 / 73.4,
+    2.4 / 2.5) and higher on 07 (98.6 / 11.9).
+
+    Heading-rate input errors that grow with the angle turned (scale factor, axis misalignment of a MEMS gyro) enter as
     a random walk of ``heading_turn_rw_deg_rtdeg`` degrees per √degree turned, on top of
     ``heading_rw_deg_rts`` per √s.  A constant scale-factor error of that input (a gyro's heading
     integrated by ``1 + s`` times the angle turned) is better modelled as a state:
@@ -228,7 +248,7 @@ class FilterConfig:
     lag_sigma0_s: float = 0.05
     lag_rate_shrink_sigmas: float = 3.0
     lag_rate_noise_tau_s: float = 30.0
-    lag_response_share: float = 0.0
+    lag_response_share: float = 0.75
     lag_rate_delay_samples: int = 1
     eddy_currents: bool = False
     eddy_sigma0_s: float = 0.01

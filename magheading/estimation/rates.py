@@ -34,7 +34,7 @@ so the term uses the effective rate ``e_k / τ``: the rates through a first-orde
 lag state's own time constant.  A delay shorter than a sample needs no such filter (its lag
 angle is ``d ω_k``), and the one state carries both: ``FilterConfig.lag_response_share`` is the
 share of it taken as the time constant (SPEC §2 puts a fluxgate's time constant at 0.1–0.5 s
-and a bus delay at tens of ms, so ≥ 70 % of the sum; it stays off by default, see
+and a bus delay at tens of ms, so ≥ 70 % of the sum; 0.75 by default, measured in
 :class:`~.config.FilterConfig`).  The exact recursion needs the rates of the sample's own
 interval (``lag_rate_delay_samples = 0``); with those of the interval before it is one sample
 late.  Measured on a simulated 10 Hz flight with only a 0.1 s sensor lag
