@@ -34,7 +34,8 @@ import numpy as np
 from .attitude import attitude_params, resize_attitude_ring
 from .config import FilterConfig, FilterKind
 from .inputs import FilterInputs
-from .kalman import MODE_ANCHORED, MODE_COVARIANCE, MODE_EKF, WS_H_NU, make_workspace
+from .kalman import (MODE_ANCHORED, MODE_COVARIANCE, MODE_EKF, MODE_FIRST_ESTIMATE, WS_H_NU,
+                     make_workspace)
 from .layout import StateLayout
 from .loadstep import LS_STEPS, N_LS_META, load_step_columns, new_load_step_state
 from .rates import new_lag_response_state, new_rate_noise_state, shrink_for
@@ -70,6 +71,7 @@ class Mode:
     EKF = MODE_EKF
     ANCHORED = MODE_ANCHORED
     COVARIANCE = MODE_COVARIANCE
+    FIRST_ESTIMATE = MODE_FIRST_ESTIMATE  # anchored after the start window (kalman.linearize)
 
 
 @dataclass(frozen=True)
@@ -652,7 +654,8 @@ class Engine:
         lay = self.layout
         cfg = self.config
         # the step test runs on the anchored filter after its start window only
-        ls_par = (self.load_params if st.window is None and st.mode == MODE_ANCHORED
+        ls_par = (self.load_params if st.window is None
+                  and st.mode in (MODE_ANCHORED, MODE_FIRST_ESTIMATE)
                   else self._load_off)
         run_steps(st.x, st.P, st.x_lin, st.counters, st.att_buf, st.att_sums, st.att_ref,
                   self.att_params, st.noise_ab, self.noise_params, st.lag_response[0],
@@ -683,7 +686,8 @@ class Engine:
             np.ascontiguousarray(w[:, _W_DT]), np.ascontiguousarray(w[:, _W_INC]),
             st.mag_noise_nT if self.config.noise_adaptive else None, st.window_guess)
         st.x, st.P, st.x_lin = x, P, x.copy()
-        st.mode = MODE_ANCHORED
+        # inside the window the anchor's heading follows the estimate (kalman.linearize)
+        st.mode = MODE_FIRST_ESTIMATE if final else MODE_ANCHORED
         if not final:
             st.window_guess = theta0
             return

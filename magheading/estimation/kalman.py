@@ -28,6 +28,7 @@ __all__ = [
     "MODE_EKF",
     "MODE_ANCHORED",
     "MODE_COVARIANCE",
+    "MODE_FIRST_ESTIMATE",
 ]
 
 _LOG_2PI = 1.8378770664093453  # log(2π)
@@ -36,6 +37,8 @@ _LOG_2PI = 1.8378770664093453  # log(2π)
 MODE_EKF = 0  # Jacobian at the current estimate (the paper's EKF)
 MODE_ANCHORED = 1  # Jacobian of the parameter blocks at a fixed anchor (first-estimate Jacobians)
 MODE_COVARIANCE = 2  # mean held (it is the anchor), covariance updated with Jacobians at the mean
+#: Anchored, and in steady flight the anchor keeps its own heading (see :func:`linearize`)
+MODE_FIRST_ESTIMATE = 3
 
 
 @jit
@@ -431,21 +434,34 @@ def linearize(
     ``H`` is taken at ``x`` (``MODE_EKF``), at the anchor ``x_lin`` with the current heading
     and the smoothed attitude ``att_jac`` (``MODE_ANCHORED``; sets ``x_lin``'s heading), or at
     ``x`` with the smoothed attitude (``MODE_COVARIANCE``); in steady flight the unobservable
-    heading-rotation direction is projected out (``att_jac`` of 5 entries).  ``R`` is
+    heading-rotation direction is projected out (``att_jac`` of 5 entries).
+
+    ``MODE_FIRST_ESTIMATE`` (the anchored filter after its start window) is ``MODE_ANCHORED``
+    except for the anchor's heading in steady flight: it keeps its own value there, carried by
+    the prediction's heading step, instead of following the estimate (a first-estimate
+    Jacobian); while manoeuvring it follows the estimate.  Steady flight holds no heading
+    information beyond one sample's geometry (the permanent field absorbs a heading change
+    exactly), and a Jacobian that follows the estimate turns that geometry with every update's
+    noise and takes the turns for information: on two minutes of straight flight the heading σ
+    fell from the 13° a window fit gives to 6° within a second (no anchor of its own: 1.2°).
+    Inside the start window the heading estimate still moves by degrees between the refits,
+    and a Jacobian left at a stale heading made the switching filter declare a change at the
+    2.8-s refit of ideal flights, so there the anchor follows the estimate as before.  ``R`` is
     ``extra_R`` + fluxgate variance + attitude noise mapped through ``∂h/∂(ϑ, γ)``.
     ``h_lin`` (3,) is scratch.
     """
     measurement_model(x, pitch, roll, rates[0], rates[1], rates[2], bias_idx, lag_idx, att_idx,
                       h, H, J, eddy_idx)
-    if mode == MODE_ANCHORED:
-        x_lin[HEADING] = x[HEADING]
+    if mode == MODE_ANCHORED or mode == MODE_FIRST_ESTIMATE:
+        if mode == MODE_ANCHORED or not (att_jac.shape[0] >= 5 and att_jac[4] > 0.5):
+            x_lin[HEADING] = x[HEADING]
         measurement_model(x_lin, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
                           lag_idx, att_idx, h_lin, H, J, eddy_idx)
     elif mode == MODE_COVARIANCE:
         measurement_model(x, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
                           lag_idx, att_idx, h_lin, H, J, eddy_idx)
     if mode != MODE_EKF and att_jac.shape[0] >= 5 and att_jac[4] > 0.5:
-        _project_out_heading_rotation(H, x_lin if mode == MODE_ANCHORED else x,
+        _project_out_heading_rotation(H, x if mode == MODE_COVARIANCE else x_lin,
                                       att_jac[2], att_jac[3])
     for i in range(3):
         for j in range(3):
@@ -535,7 +551,8 @@ def ekf_step_ws(
     x, P : ndarray (n,), (n, n)
         Estimate and covariance (updated in place).
     x_lin : ndarray (n,)
-        Linearization anchor (``MODE_ANCHORED``); propagated with the same known increments.
+        Linearization anchor (``MODE_ANCHORED``, ``MODE_FIRST_ESTIMATE``); propagated with the
+        same known increments (its heading too in ``MODE_FIRST_ESTIMATE``).
     z : ndarray (3,)
         Magnetometer, body axes, nT.  Any NaN skips the update (prediction only).
     pitch, roll : float
@@ -564,7 +581,7 @@ def ekf_step_ws(
     gate : float
         NIS gate.
     mode : int
-        ``MODE_EKF``, ``MODE_ANCHORED`` or ``MODE_COVARIANCE``.
+        ``MODE_EKF``, ``MODE_ANCHORED``, ``MODE_FIRST_ESTIMATE`` or ``MODE_COVARIANCE``.
     scale_idx : int
         Position of the heading-rate scale-factor state (−1 when absent).
     att_idx, att_tau_s : int, float
@@ -584,11 +601,15 @@ def ekf_step_ws(
     """
     n = x.shape[0]
     if dt > 0.0:
+        psi_before = x[HEADING]
         predict_state(x, P, q_rate, dt, rates[0], increments[0], increments[1], increments[2],
                       bias_idx, scale_idx, att_idx, att_tau_s)
-        if mode == MODE_ANCHORED:
+        if mode == MODE_ANCHORED or mode == MODE_FIRST_ESTIMATE:
             x_lin[1] += increments[1]
             x_lin[2] += increments[2]
+        if mode == MODE_FIRST_ESTIMATE:
+            # the anchor's heading moves with the prediction, never with an update
+            x_lin[HEADING] = wrap_pi(x_lin[HEADING] + (x[HEADING] - psi_before))
     for i in range(3):
         if not np.isfinite(z[i]):
             return np.nan, True, np.nan
