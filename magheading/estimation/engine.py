@@ -34,8 +34,14 @@ import numpy as np
 from .attitude import attitude_params, resize_attitude_ring
 from .config import FilterConfig, FilterKind
 from .inputs import FilterInputs
-from .kalman import (MODE_ANCHORED, MODE_COVARIANCE, MODE_EKF, MODE_FIRST_ESTIMATE, WS_H_NU,
-                     make_workspace)
+from .kalman import (
+    MODE_ANCHORED,
+    MODE_COVARIANCE,
+    MODE_EKF,
+    MODE_FIRST_ESTIMATE,
+    WS_H_NU,
+    make_workspace,
+)
 from .layout import StateLayout
 from .loadstep import LS_STEPS, N_LS_META, load_step_columns, new_load_step_state
 from .rates import new_lag_response_state, new_rate_noise_state, shrink_for
