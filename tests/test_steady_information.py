@@ -69,6 +69,6 @@ def test_bound_of_the_test_is_what_one_sample_gives(straight):
     prior's rounding), so the test above compares like with like."""
     cfg = FilterConfig()
     eng = Engine(cfg)
-    _, out = eng.run(eng.initial_state(straight), straight)
+    out = eng.run_into(eng.initial_state(straight), straight, 0, 1)
     assert np.degrees(out.sigma[0, 0]) == pytest.approx(_static_bound_deg(straight, cfg),
                                                         rel=0.1)

@@ -107,8 +107,9 @@ class FilterConfig:
     the own interval on 01, 03, 05 and 10 (65.7 against 70.2, 79.8 / 97.7, 57.8 / 73.4,
     2.4 / 2.5) and higher on 07 (98.6 / 11.9).
 
-    Heading-rate input errors that grow with the angle turned (scale factor, axis misalignment of a MEMS gyro) enter as
-    a random walk of ``heading_turn_rw_deg_rtdeg`` degrees per √degree turned, on top of
+    Heading-rate input errors that grow with the angle turned (scale factor, axis misalignment
+    of a MEMS gyro) enter as a random walk of ``heading_turn_rw_deg_rtdeg`` degrees per
+    √degree turned, on top of
     ``heading_rw_deg_rts`` per √s.  A constant scale-factor error of that input (a gyro's heading
     integrated by ``1 + s`` times the angle turned) is better modelled as a state:
     ``yaw_rate_scale`` (off by default) adds it, ``ψ_{k+1} = ψ_k + (1 + s)·Δψ_input``, with prior
@@ -135,7 +136,8 @@ class FilterConfig:
     term: per-axis time constants, and fields induced across the axes.  The 9 states take
     their information from the manoeuvres only and where the carrier's eddy field is small
     they add variance for nothing, so they stay off; :func:`~.eddy.eddy_evidence`
-    (``estimate --eddy-evidence``) tests on the start window whether the data ask for them.  Measured 2026-12-21, heading after 5 min:
+    (``estimate --eddy-evidence``) tests on the start window whether the data ask for them.
+    Measured 2026-12-21, heading after 5 min:
 
     * the textbook flight with a strong eddy matrix (entries 0.005–0.04 s;
       ``tests/test_eddy.py``, 8 seeds of 12 min): pooled RMSE 0.053° with the states, 0.27°

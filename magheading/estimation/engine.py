@@ -40,6 +40,7 @@ from .kalman import (
     MODE_EKF,
     MODE_FIRST_ESTIMATE,
     WS_H_NU,
+    is_anchored,
     make_workspace,
 )
 from .layout import StateLayout
@@ -660,8 +661,7 @@ class Engine:
         lay = self.layout
         cfg = self.config
         # the step test runs on the anchored filter after its start window only
-        ls_par = (self.load_params if st.window is None
-                  and st.mode in (MODE_ANCHORED, MODE_FIRST_ESTIMATE)
+        ls_par = (self.load_params if st.window is None and is_anchored(st.mode)
                   else self._load_off)
         run_steps(st.x, st.P, st.x_lin, st.counters, st.att_buf, st.att_sums, st.att_ref,
                   self.att_params, st.noise_ab, self.noise_params, st.lag_response[0],

@@ -29,6 +29,7 @@ __all__ = [
     "MODE_ANCHORED",
     "MODE_COVARIANCE",
     "MODE_FIRST_ESTIMATE",
+    "is_anchored",
 ]
 
 _LOG_2PI = 1.8378770664093453  # log(2π)
@@ -39,6 +40,13 @@ MODE_ANCHORED = 1  # Jacobian of the parameter blocks at a fixed anchor (first-e
 MODE_COVARIANCE = 2  # mean held (it is the anchor), covariance updated with Jacobians at the mean
 #: Anchored, and in steady flight the anchor keeps its own heading (see :func:`linearize`)
 MODE_FIRST_ESTIMATE = 3
+
+
+@jit_inline
+def is_anchored(mode: int) -> bool:
+    """Whether ``mode`` linearizes at the anchor ``x_lin`` (``MODE_ANCHORED`` and
+    ``MODE_FIRST_ESTIMATE``)."""
+    return mode == MODE_ANCHORED or mode == MODE_FIRST_ESTIMATE
 
 
 @jit
@@ -452,15 +460,16 @@ def linearize(
     """
     measurement_model(x, pitch, roll, rates[0], rates[1], rates[2], bias_idx, lag_idx, att_idx,
                       h, H, J, eddy_idx)
-    if mode == MODE_ANCHORED or mode == MODE_FIRST_ESTIMATE:
-        if mode == MODE_ANCHORED or not (att_jac.shape[0] >= 5 and att_jac[4] > 0.5):
+    steady = att_jac.shape[0] >= 5 and att_jac[4] > 0.5
+    if is_anchored(mode):
+        if mode == MODE_ANCHORED or not steady:
             x_lin[HEADING] = x[HEADING]
         measurement_model(x_lin, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
                           lag_idx, att_idx, h_lin, H, J, eddy_idx)
     elif mode == MODE_COVARIANCE:
         measurement_model(x, att_jac[0], att_jac[1], rates[0], rates[1], rates[2], bias_idx,
                           lag_idx, att_idx, h_lin, H, J, eddy_idx)
-    if mode != MODE_EKF and att_jac.shape[0] >= 5 and att_jac[4] > 0.5:
+    if mode != MODE_EKF and steady:
         _project_out_heading_rotation(H, x if mode == MODE_COVARIANCE else x_lin,
                                       att_jac[2], att_jac[3])
     for i in range(3):
@@ -604,7 +613,7 @@ def ekf_step_ws(
         psi_before = x[HEADING]
         predict_state(x, P, q_rate, dt, rates[0], increments[0], increments[1], increments[2],
                       bias_idx, scale_idx, att_idx, att_tau_s)
-        if mode == MODE_ANCHORED or mode == MODE_FIRST_ESTIMATE:
+        if is_anchored(mode):
             x_lin[1] += increments[1]
             x_lin[2] += increments[2]
         if mode == MODE_FIRST_ESTIMATE:

@@ -23,7 +23,7 @@ import numpy as np
 
 from ._jit import jit, jit_parallel, prange
 from .attitude import attitude_step
-from .kalman import MODE_ANCHORED, MODE_EKF, MODE_FIRST_ESTIMATE, ekf_step_ws, make_workspace
+from .kalman import MODE_EKF, ekf_step_ws, is_anchored, make_workspace
 from .loadstep import load_step_update
 from .models import jit_kernel
 from .rates import lag_response_step
@@ -256,7 +256,7 @@ def policy_step(
     g = gate
     if usable and ctr[0] >= max_gated:
         g = np.inf
-        if mode == MODE_ANCHORED or mode == MODE_FIRST_ESTIMATE:
+        if is_anchored(mode):
             for i in range(3):
                 P[i, i] += q_rate[i] * recovery_s
                 x_lin[i] = x[i]
