@@ -123,7 +123,7 @@ def test_switching_nominal_channel_is_the_plain_filter(flight):
     # the mixture differs only by the small probability of the changed structure; inside the
     # start window (the change test runs there: SwitchingConfig.detect_in_window) the model is
     # not yet identified and that probability is not small, so there the mixture stays within
-    # 2σ of the nominal heading (measured on textbook: at most 1.45σ, at 27 s)
+    # 2σ of the nominal heading (measured on textbook: at most 1.3σ, at 21 s)
     d = np.abs(np.angle(np.exp(1j * (run.x[:, 0] - ref.x[:, 0]))))
     settled = ~ref.warmup
     assert settled.any()

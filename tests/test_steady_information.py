@@ -6,9 +6,9 @@ adds nothing about the heading.  With the engine's own prior the linear posterio
 number of such samples is a fixed σ (about 15° for the default coefficient prior).  A filter
 whose Jacobian follows its own heading estimate turns that geometry with every update's noise
 and takes the turns for information (measured before the fix: 6° within a second of every
-window fit, 1.2° for the plain EKF).  After the start window the anchored filter keeps the
-anchor's own heading in steady flight (``MODE_FIRST_ESTIMATE``); inside the window it still
-follows the estimate (the refits re-anchor it; see :func:`magheading.estimation.kalman.linearize`).
+window fit, 1.2° for the plain EKF).  The anchored filter keeps the anchor's own heading in
+steady flight (``MODE_FIRST_ESTIMATE``), inside the start window too (the refits re-anchor it;
+``FilterConfig.window_first_estimate``, :func:`magheading.estimation.kalman.linearize`).
 """
 
 from __future__ import annotations

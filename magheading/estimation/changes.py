@@ -147,7 +147,7 @@ class SwitchingConfig:
         ``inf`` (default): re-arm after ``rearm_s`` only.
     detect_in_window : bool
         Switching filter with the anchored start: test for changes inside the start window
-        too, from the window's first refit (``start_window_s / 2^window_refits``) on, on the
+        too, from the window's first refit (``FilterConfig.window_fit_times_s``) on, on the
         innovations of the filter anchored at the refits.  A change declared there restarts
         the start window at the declaration (prior: the collapsed estimate), so the later
         refits fit only samples after the change.  False: the switching filter starts at the

@@ -42,14 +42,45 @@ class FilterConfig:
     samples after them).  The Jacobian's attitude smoother sizes its window from the first
     positive sampling interval (``jacobian_attitude_window_s`` of samples).  The start-window
     fit uses at most ``window_fit_max_samples`` samples (decimated at higher rates).  Inside
-    the window the anchored filter does not wait for its end: the window so far is fitted at
-    ``start_window_s / 2^j`` (j = ``window_refits`` … 1; 7.5, 15, 30 and 60 s by default) and
-    the filter continues anchored at each fit, so the window's rows come from a fit of the
-    samples before them (causal) instead of the plain EKF, whose linearization at its moving
-    estimate made them overconfident.  Every fit starts from the prior at the window's first
-    sample (the previous fit only gives its first start point), so the end of the window is
-    fitted on the same terms with or without the refits; a different start can still end the
-    iterations at a slightly different point (measured: within 0.7 σ of each coefficient).
+    the window the anchored filter does not wait for its end: the window so far is refitted at
+    the times of :meth:`window_fit_times_s` (the first at ``start_window_s / 2^window_refits``,
+    each next ``window_refit_ratio`` times later but at most ``window_refit_max_gap_s`` after
+    it: 0.94, 1.17, 1.46 … 21.3, 26.3, 31.3 … 116.3, 120 s, 35 fits by default) and the filter
+    continues anchored at each fit, so the window's rows come from a fit of the samples before
+    them (causal) instead of the plain EKF, whose linearization at its moving estimate made
+    them overconfident.  Every fit starts from the prior at the window's first sample (the
+    previous fit only gives its first start point), so the end of the window is fitted on the
+    same terms with or without the refits; a different start can still end the iterations at
+    a slightly different point (measured: within 0.7 σ of each coefficient).  Between two
+    refits the filter runs on its own, and with the coefficients still poorly known it can walk
+    far along a nearly unobservable ridge while its σ shrinks: with the halvings of before
+    (ratio 2, no cap) the ideal textbook flight (90-s window) held a 30° bank from 26 to 45 s
+    at 8–14° heading error with σ 0.3–0.9°; a fit at 30 s puts it back inside σ
+    (``tests/test_window_refits.py``: window NEES 21.6 → 1.6 over six flights).
+    ``window_first_estimate`` (default on): inside the window the anchored filter linearizes
+    as after it (``Mode.FIRST_ESTIMATE``): from the first sample at the prior, and in steady
+    flight the anchor keeps its own heading between the refits instead of following the
+    estimate.  Off: the rows before the first refit are the plain EKF's and the anchor's
+    heading follows the estimate until the window's end.  Measured 2026-12-21 against the
+    halvings without it (seed-paper, 20 runs over the truth, heading after 5 min; BROAD
+    01/03/05/07/10/15 at full rate, share inside 2σ with one offset for the whole trial /
+    with the offset fitted after the window):
+
+    ============================  =================  =====================  =====================
+    schedule, window rows         seed-paper         BROAD, one offset      BROAD, settled offset
+    ============================  =================  =====================  =====================
+    halvings, EKF start           0.210°, NEES 2.34  88/56/78/85/98/68 %    85/71/78/85/68/69 %
+    halvings, first-estimate      0.199°, NEES 2.09  94/66/78/86/90/78 %    88/77/80/85/59/76 %
+    every 5 s + halvings          0.207°, NEES 2.28  51/96/92/64/95/96 %    91/95/92/78/93/96 %
+    every 5 s + h., first-est.    0.200°, NEES 2.12  46/75/85/85/91/97 %    85/96/92/88/90/97 %
+    ratio 1.25, first-estimate    —                  48/67/84/84/78/82 %    89/97/88/86/89/83 %
+    default (1.25, 5 s, f.-e.)    0.200°, NEES 2.10  43/57/84/79/90/98 %    86/96/92/80/91/99 %
+    ============================  =================  =====================  =====================
+
+    The window's own rows (seed-paper, 0–120 s): NEES 7.3 → 3.0.  The refits cost time
+    (10-Hz simulated bench 1190 → 500 × real time).  The one-offset share of BROAD 01 falls
+    because the window's rows and the settled ones disagree by 3–4° on it (30 s at rest, then
+    a fit 13° off at σ 1.3° when the motion starts, measured at 28.6 Hz).
     Window length, measured 2026-12-21 on 20 runs of ``seed-paper`` over the truth (heading
     after 5 min, pooled PCRB 0.110°): 120 s 0.224° (NEES 2.6); 240 s, which covers all the
     manoeuvres, 0.198° (2.05); 300 s 0.198° (2.09); 240 s with the exact lag pair (below)
@@ -261,6 +292,9 @@ class FilterConfig:
     attitude_errors_in_window: bool = False
     start_window_s: float = 120.0
     window_refits: int = 7
+    window_refit_ratio: float = 1.25
+    window_refit_max_gap_s: float = 5.0
+    window_first_estimate: bool = True
     init_samples: int = 1
     jacobian_attitude_window_s: float = 40.0
     mag_delay_s: float | None = None
@@ -353,6 +387,11 @@ class FilterConfig:
                              "of at most a few seconds (units?)")
         if not 0 <= self.window_refits <= 10:
             raise ValueError("FilterConfig.window_refits must be in 0…10")
+        if not self.window_refit_max_gap_s > 0:
+            raise ValueError("FilterConfig.window_refit_max_gap_s must be > 0 s (inf: no cap)")
+        if not 1.05 <= self.window_refit_ratio <= 4.0:
+            raise ValueError(f"FilterConfig.window_refit_ratio {self.window_refit_ratio}: "
+                             "expected 1.05…4 (each refit's window ÷ the previous one's)")
         if self.window_fit_max_samples < 10:
             raise ValueError("FilterConfig.window_fit_max_samples must be >= 10")
         if self.init_samples < 1 or self.max_consecutive_gated < 1:
@@ -367,11 +406,25 @@ class FilterConfig:
         if self.jacobian_attitude_window_s < 0:
             raise ValueError("FilterConfig.jacobian_attitude_window_s must be >= 0")
 
+    def window_fit_times_s(self) -> tuple[float, ...]:
+        """Start-window times of the window fits, s (ascending; the last is the window's end).
+
+        The first at ``start_window_s / 2^window_refits``, then each ``window_refit_ratio``
+        times the one before but never more than ``window_refit_max_gap_s`` after it.
+        """
+        end = float(self.start_window_s)
+        t = end / 2.0**self.window_refits
+        times = []
+        while t < end * (1.0 - 1e-9):
+            times.append(t)
+            t = min(t * self.window_refit_ratio, t + self.window_refit_max_gap_s)
+        times.append(end)
+        return tuple(times)
+
     def next_window_fit_s(self, elapsed_s: float) -> float:
-        """Start-window time of the next window fit after ``elapsed_s``, s: the refits at
-        ``start_window_s / 2^j`` (j = ``window_refits`` … 1), then the window's end."""
-        for j in range(self.window_refits, 0, -1):
-            t = self.start_window_s / 2.0**j
+        """Start-window time of the next window fit after ``elapsed_s``, s (one of
+        :meth:`window_fit_times_s`; the window's end once the refits are past)."""
+        for t in self.window_fit_times_s():
             if t > elapsed_s:
                 return t
         return self.start_window_s

@@ -6,13 +6,14 @@ Both are :class:`~.engine.Engine` runs; this module is their whole-log and strea
     The discrete EKF of the paper: Jacobians at the current estimate.  Known to be overconfident
     when it starts far from the truth (false observability, SPEC §3).
 ``FilterKind.ANCHORED`` (default)
-    Starts like the EKF; at the end of a start window (``start_window_s``) it fits the window by
+    Collects a start window; at its end (``start_window_s``) it fits the window by
     Gauss–Newton MAP with all residuals linearized at one point (multi-start in heading) and
     carries on causally with the Jacobians of the parameter blocks anchored at that fit
     (first-estimate Jacobians: the unobservable directions stay fixed, so the filter gains no
     spurious information in them).  Inside the start window the window so far is refitted at
-    ``start_window_s / 2^j`` (``window_refits``) and the filter continues anchored at each
-    fit; only the rows before the first refit are the plain EKF's.
+    the times of ``FilterConfig.window_fit_times_s`` and the filter continues anchored at each
+    fit; the rows before the first refit are anchored at the prior
+    (``FilterConfig.window_first_estimate``; off: the plain EKF's).
 
 Streaming (:class:`HeadingFilter`) and batch (:func:`run_filter`) run the same engine, so a log
 fed sample by sample gives the same estimates as the batch run.

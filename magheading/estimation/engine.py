@@ -19,9 +19,9 @@ fit of :mod:`.start`).  A run split into blocks anywhere — one sample at a tim
 chunks, robust segments — gives the same numbers as one block.
 
 Causality: the output for sample ``k`` depends on samples ``0 … k`` only.  Inside its start
-window the anchored filter refits the window so far at ``start_window_s / 2^j`` (the plain EKF
-gives only the rows before the first refit) and continues anchored at each fit; every fit
-replaces the state *after* its last sample, never the rows already produced.
+window the anchored filter refits the window so far at ``FilterConfig.window_fit_times_s``
+(the rows before the first refit are anchored at the prior) and continues anchored at each
+fit; every fit replaces the state *after* its last sample, never the rows already produced.
 """
 
 from __future__ import annotations
@@ -421,9 +421,11 @@ class Engine:
                          mode: int | None = None) -> FilterState:
         """A fresh state from a prior.
 
-        With ``mode=None`` the anchored kind starts in its start window (EKF mode, collecting)
-        and the EKF kind in the EKF mode.  An explicit ``mode`` gives a state without a start
-        window (a restart that keeps its linearization anchor at ``x0``).
+        With ``mode=None`` the anchored kind starts in its start window (collecting; anchored
+        at the prior in ``MODE_FIRST_ESTIMATE``, or in the EKF mode without
+        ``FilterConfig.window_first_estimate``) and the EKF kind in the EKF mode.  An explicit
+        ``mode`` gives a state without a start window (a restart that keeps its linearization
+        anchor at ``x0``).
         """
         x0 = np.array(x0, dtype=float)
         P0 = np.array(P0, dtype=float)
@@ -432,8 +434,12 @@ class Engine:
             raise ValueError(f"prior of shape {x0.shape}, {P0.shape} does not fit the "
                              f"{n}-state layout")
         collect = mode is None and self.config.kind is FilterKind.ANCHORED
-        st = FilterState(x0.copy(), P0.copy(), x0.copy(),
-                         MODE_EKF if mode is None else int(mode))
+        if mode is None:
+            # the start window opens anchored at the prior (window_first_estimate) or in the
+            # plain EKF until its first fit
+            mode = (MODE_FIRST_ESTIMATE if collect and self.config.window_first_estimate
+                    else MODE_EKF)
+        st = FilterState(x0.copy(), P0.copy(), x0.copy(), int(mode))
         a0 = float(self.noise_params[2])
         st.noise_ab = _noise_state(None)
         st.noise_ab[0] = a0
@@ -681,8 +687,8 @@ class Engine:
     def _anchor(self, st: FilterState, final: bool = True) -> None:
         """Fit the start window so far and continue anchored at the fit (the state after the
         last sample is replaced; no output row is rewritten).  At the window's end (``final``)
-        the window is dropped; before it (the refits of ``window_refits``) it keeps growing and
-        the next fit starts again from the prior at its first sample."""
+        the window is dropped; before it (the refits of ``FilterConfig.window_fit_times_s``)
+        it keeps growing and the next fit starts again from the prior at its first sample."""
         w = st.window_data
         assert w is not None and st.prior_x is not None and st.prior_P is not None
         x, P, theta0 = fit_start_window(
@@ -692,8 +698,10 @@ class Engine:
             np.ascontiguousarray(w[:, _W_DT]), np.ascontiguousarray(w[:, _W_INC]),
             st.mag_noise_nT if self.config.noise_adaptive else None, st.window_guess)
         st.x, st.P, st.x_lin = x, P, x.copy()
-        # inside the window the anchor's heading follows the estimate (kalman.linearize)
-        st.mode = MODE_FIRST_ESTIMATE if final else MODE_ANCHORED
+        # without window_first_estimate the anchor's heading follows the estimate inside the
+        # window (kalman.linearize)
+        st.mode = (MODE_FIRST_ESTIMATE if final or self.config.window_first_estimate
+                   else MODE_ANCHORED)
         if not final:
             st.window_guess = theta0
             return

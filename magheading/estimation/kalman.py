@@ -452,9 +452,9 @@ def linearize(
     exactly), and a Jacobian that follows the estimate turns that geometry with every update's
     noise and takes the turns for information: on two minutes of straight flight the heading σ
     fell from the 13° a window fit gives to 6° within a second (no anchor of its own: 1.2°).
-    Inside the start window the heading estimate still moves by degrees between the refits,
-    and a Jacobian left at a stale heading made the switching filter declare a change at the
-    2.8-s refit of ideal flights, so there the anchor follows the estimate as before.  ``R`` is
+    The engine uses it inside the start window too (``FilterConfig.window_first_estimate``),
+    where the refits re-anchor it; with the sparser refits of ratio 2 a stale anchor heading
+    made the switching filter declare a change at the 2.8-s refit of ideal flights.  ``R`` is
     ``extra_R`` + fluxgate variance + attitude noise mapped through ``∂h/∂(ϑ, γ)``.
     ``h_lin`` (3,) is scratch.
     """
