@@ -261,7 +261,10 @@ def test_health_rule_window():
         info = eng.advance(st, Sample.from_inputs(inp, k))
         h = mon.update(float(inp.time_s[k]), info, st)
     assert h is not None and h.updates == 50  # 5 s at 10 Hz
-    assert h.reason != "" and (h.ok or "NIS" in h.reason or "sigma" in h.reason)
+    assert h.reason != "" and (h.ok or any(w in h.reason for w in ("NIS", "sigma", "gated")))
+    # the verdict names what the window's statistics show (here at 25-30 s of seed-paper the
+    # filter gates about half of its updates as the first manoeuvre starts)
+    assert ("gated share" in h.reason) == (h.gated_share > mon.rule.max_gated_share)
     strict = HealthMonitor(HealthRule(), eng.gate).update(0.0, info, st)
     assert not strict.ok and "start window" in strict.reason
 

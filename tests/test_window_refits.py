@@ -28,7 +28,7 @@ SPARSE = dict(window_refit_ratio=2.0, window_refit_max_gap_s=math.inf,
 
 def test_refit_schedule_is_geometric_then_capped():
     cfg = FilterConfig(start_window_s=120.0, window_refits=7, window_refit_ratio=1.25,
-                       window_refit_max_gap_s=5.0)
+                       window_refit_max_gap_s=5.0)  # (default 10 s)
     t = np.array(cfg.window_fit_times_s())
     assert t[0] == pytest.approx(120.0 / 2**7)
     assert t[-1] == 120.0

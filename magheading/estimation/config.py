@@ -45,7 +45,7 @@ class FilterConfig:
     the window the anchored filter does not wait for its end: the window so far is refitted at
     the times of :meth:`window_fit_times_s` (the first at ``start_window_s / 2^window_refits``,
     each next ``window_refit_ratio`` times later but at most ``window_refit_max_gap_s`` after
-    it: 0.94, 1.17, 1.46 … 21.3, 26.3, 31.3 … 116.3, 120 s, 35 fits by default) and the filter
+    it: 0.94, 1.17, 1.46 … 33.3, 41.6, 51.6 … 111.6, 120 s, 26 fits by default) and the filter
     continues anchored at each fit, so the window's rows come from a fit of the samples before
     them (causal) instead of the plain EKF, whose linearization at its moving estimate made
     them overconfident.  Every fit starts from the prior at the window's first sample (the
@@ -74,11 +74,14 @@ class FilterConfig:
     every 5 s + halvings          0.207°, NEES 2.28  51/96/92/64/95/96 %    91/95/92/78/93/96 %
     every 5 s + h., first-est.    0.200°, NEES 2.12  46/75/85/85/91/97 %    85/96/92/88/90/97 %
     ratio 1.25, first-estimate    —                  48/67/84/84/78/82 %    89/97/88/86/89/83 %
-    default (1.25, 5 s, f.-e.)    0.200°, NEES 2.10  43/57/84/79/90/98 %    86/96/92/80/91/99 %
+    1.25, 5 s, first-estimate     0.200°, NEES 2.10  43/57/84/79/90/98 %    86/96/92/80/91/99 %
+    default (1.25, 10 s, f.-e.)   0.199°, NEES 2.09  48/61/89/78/83/96 %    87/96/97/81/89/97 %
     ============================  =================  =====================  =====================
 
-    The window's own rows (seed-paper, 0–120 s): NEES 7.3 → 3.0.  The refits cost time
-    (10-Hz simulated bench 1190 → 500 × real time).  The one-offset share of BROAD 01 falls
+    At 28.6 Hz the default gives 93/97/87/81/83/97 % (one offset) and 92/97/97/84/89/97 %
+    (settled), against 97/78/79/89/84/81 % and 91/89/79/85/57/81 % before.  The window's own
+    rows (seed-paper, 0–120 s): NEES 7.3 → 3.0.  The refits cost time (BROAD 01 at full
+    rate: 7 s for 199 s of log).  The one-offset share of BROAD 01 falls
     because the window's rows and the settled ones disagree by 3–4° on it (30 s at rest, then
     a fit 13° off at σ 1.3° when the motion starts, measured at 28.6 Hz).
     Window length, measured 2026-12-21 on 20 runs of ``seed-paper`` over the truth (heading
@@ -293,7 +296,7 @@ class FilterConfig:
     start_window_s: float = 120.0
     window_refits: int = 7
     window_refit_ratio: float = 1.25
-    window_refit_max_gap_s: float = 5.0
+    window_refit_max_gap_s: float = 10.0
     window_first_estimate: bool = True
     init_samples: int = 1
     jacobian_attitude_window_s: float = 40.0
