@@ -78,18 +78,25 @@ def test_shrinkage_is_causal_and_the_same_sample_by_sample():
     assert np.array_equal(changed[:300], whole[:300])
 
 
+#: the lag term with the rates of the interval before the sample's own (no shared attitude
+#: error with the residual; the default until 2026-12-21)
+BEFORE = {"lag_rate_delay_samples": 1}
+
+
 @pytest.mark.parametrize("delay_s", [0.03, 0.08])
 def test_lag_state_recovers_a_delay_on_noisy_attitude(textbook, delay_s):
     rec = delayed_magnetometer(textbook, delay_s)
-    f = estimate(rec).frame
+    f = estimate(rec, EstimateOptions(config=FilterConfig(**BEFORE))).frame
     lag, sig = f["lag_s"].iloc[-1], f["lag_s_sigma"].iloc[-1]
     assert abs(lag - delay_s) < max(4.0 * sig, 0.05 * delay_s), (lag, sig)
     # without the shrinkage the same flight reads the delay attenuated (errors in variables)
-    off = estimate(rec, EstimateOptions(config=FilterConfig(lag_rate_shrink_sigmas=0.0)))
+    off = estimate(rec, EstimateOptions(config=FilterConfig(lag_rate_shrink_sigmas=0.0,
+                                                            **BEFORE)))
     assert off.frame["lag_s"].iloc[-1] < 0.85 * delay_s
 
 
-#: the physically exact lag term (the sample's own interval, through the sensor's response)
+#: the physically exact lag term (the sample's own interval, through the sensor's response;
+#: the defaults since 2026-12-21, spelled out so the test keeps its meaning)
 EXACT = {"lag_rate_delay_samples": 0, "lag_response_share": 0.75}
 
 

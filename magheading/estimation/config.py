@@ -109,37 +109,38 @@ class FilterConfig:
     noise measured in the data (``lag_rate_shrink_sigmas`` σ, noise averaged over
     ``lag_rate_noise_tau_s``; 0 turns it off, see :mod:`.rates`): noisy attitude differences
     otherwise pull the state towards zero (errors in variables).  The term takes the pitch and
-    roll rates of the interval before the sample's own (``lag_rate_delay_samples = 1``, the
-    default): that keeps this sample's attitude error out of the regressor but puts the term one
-    sample late, hundreds of nT at a 10 Hz roll-in; 0 takes the sample's own.
+    roll rates of the sample's own interval (``lag_rate_delay_samples = 0``, the default since
+    2026-12-21, when the dense start-window refits came): the exact first-order term; 1 takes
+    those of the interval before, which keeps this sample's attitude error out of the regressor
+    but puts the term one sample late, hundreds of nT at a 10 Hz roll-in.
     ``lag_response_share`` (default 0.75; 0 until 2026-12-21) splits the state into a sensor
     time constant (that share) and a delay, and passes the term's pitch and roll rates through
     the time constant's first-order response, which the first-order expansion lacks at a
     roll-in (:mod:`.rates`; SPEC §2 puts a fluxgate's time constant at 0.1–0.5 s and a bus
-    delay at tens of ms).  Measured 2026-12-21 (heading after 5 min; ``seed-paper`` 20 runs
-    over the truth, pooled PCRB 0.110°; BROAD 01/03/05/07/10/15 inside 2σ with one offset over
-    all rows):
+    delay at tens of ms).  Measured 2026-12-21 with the start-window refits of before (8
+    halvings; heading after 5 min; ``seed-paper`` 20 runs over the truth, pooled PCRB 0.110°;
+    BROAD 01/03/05/07/10/15 inside 2σ with one offset over all rows):
 
     * (1, 0): ``seed-paper`` RMSE / mean NEES 0.224° / 2.62; BROAD at full rate
       94/56/78/85/98/69 %, at 28.6 Hz 96/78/79/89/84/81 %;
-    * (1, 0.75), the default: 0.210° / 2.35; 88/56/78/85/98/68 %, 97/78/79/89/84/81 %;
+    * (1, 0.75): 0.210° / 2.35; 88/56/78/85/98/68 %, 97/78/79/89/84/81 %;
     * (0, 0.75): 0.182° / 1.72; 64/27/77/96/92/68 %, 54/53/72/96/84/82 %;
     * (0, 0): BROAD 58/47/76/96/92/68 %, 54/53/72/96/84/81 %.
 
     On ``seed-paper`` run 7 with only the fluxgate's 0.1-s lag left in the simulator the pooled
     heading RMSE is 0.152° with (1, 0), 0.085° with (1, 0.75), 0.090° with (0, 0) and 0.026°
     with (0, 0.75), the physically exact pair; ``level-cruise`` (20 runs) 14.0° / NEES 9.0 with
-    (1, 0) and 13.9° / 8.3 with (0, 0.75).  The own interval stays off because of the BROAD
-    trials: trial 03 at full rate falls to 27 % (``tests/test_rate_limit.py`` asks for half),
-    01 to 54–64 %.  What drops there are the first 15–45 s, which pull the one offset (with the
-    offset fitted after the window, ``settled``, the full-rate shares are 85/70/78/85/61/69 %
-    with (1, 0) and 87/86/77/97/93/69 % with (0, 0.75)): on 03 the short refits of the window
-    drive the lag state to +205 ms within the first 15 s (−79 ms with the interval before) and
-    the heading 26° off at σ 11°; holding the lag at its prior in the fits shorter than 20 or
-    40 s does not remove that error, so it is the short fits, not the lag.  The start-window
-    fit's data cost (same parameters, so the likelihood chooses) is nevertheless lower with
-    the own interval on 01, 03, 05 and 10 (65.7 against 70.2, 79.8 / 97.7, 57.8 / 73.4,
-    2.4 / 2.5) and higher on 07 (98.6 / 11.9).
+    (1, 0) and 13.9° / 8.3 with (0, 0.75).  What kept the own interval off then were the BROAD
+    trials' first 15–45 s: on 03 the short refits of the window drove the lag state to +205 ms
+    within the first 15 s and the heading 26° off at σ 11° (holding the lag at its prior in
+    the short fits did not remove it: the short fits, not the lag).  With the dense refits
+    (``window_refit_ratio``, ``window_refit_max_gap_s``) that is gone, and the exact pair wins
+    on both.  Measured 2026-12-21, (1, 0.75) → (0, 0.75): ``seed-paper`` 20 runs 0.199° /
+    NEES 2.09 / 1.81 × PCRB / 82 % inside 2σ → 0.176° / 1.60 / 1.60 × / 87 %; BROAD at full
+    rate heading RMS 4.16/2.50/1.56/6.40/9.24/4.45° → 4.06/2.46/1.44/1.74/9.46/4.74°, inside
+    2σ with one offset 48/61/89/78/83/96 → 48/62/89/90/83/98 %, with the settled offset
+    87/96/97/81/89/97 → 87/97/96/83/89/99 %; at 28.6 Hz RMS 4.54/1.46/1.81/6.24/9.12/3.95° →
+    3.77/1.41/1.51/1.54/9.30/4.23°, settled 92/97/97/84/89/97 → 86/97/95/81/89/100 %.
 
     Heading-rate input errors that grow with the angle turned (scale factor, axis misalignment
     of a MEMS gyro) enter as a random walk of ``heading_turn_rw_deg_rtdeg`` degrees per
@@ -285,7 +286,7 @@ class FilterConfig:
     lag_rate_shrink_sigmas: float = 3.0
     lag_rate_noise_tau_s: float = 30.0
     lag_response_share: float = 0.75
-    lag_rate_delay_samples: int = 1
+    lag_rate_delay_samples: int = 0
     eddy_currents: bool = False
     eddy_sigma0_s: float = 0.01
     eddy_rw_s_rts: float = 0.0

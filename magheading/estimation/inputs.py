@@ -204,8 +204,8 @@ def prepare_inputs(
         raise RecordError("record has neither yaw_rate_dps nor ins_yaw_deg")
     # pitch and roll rates (used only by the lag/delay term) of the interval ending at each
     # sample, aligned with the heading rate; the engine takes those of the interval before
-    # when FilterConfig.lag_rate_delay_samples = 1 (the rule until 2026-12-20: one sample late,
-    # hundreds of nT at every roll-in at 10 Hz)
+    # when FilterConfig.lag_rate_delay_samples = 1 (the default until 2026-12-21: one sample
+    # late, hundreds of nT at every roll-in at 10 Hz)
     pitch_rate = _interval_rate(pitch, dt)
     roll_rate = _interval_rate(roll, dt)
     bad_att = ~(np.isfinite(pitch) & np.isfinite(roll))
