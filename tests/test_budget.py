@@ -87,10 +87,10 @@ def test_budget_cli_passes_filter_options(tmp_path):
     args = ["budget", "seed-paper", "--runs", "1", "--minutes", "6", "--terms", "lag-delay",
             "--quiet"]
     plain = CliRunner().invoke(app, args)
-    exact = CliRunner().invoke(app, [*args, "--filter-option", "lag_response_share=0.75",
-                                     "--filter-option", "lag_rate_delay_samples=0"])
-    assert plain.exit_code == 0 and exact.exit_code == 0, exact.output
-    assert "--filter-option lag_response_share=0.75" in exact.output  # the command in the table
-    assert plain.output.splitlines()[4] != exact.output.splitlines()[4]  # another filter
+    other = CliRunner().invoke(app, [*args, "--filter-option", "lag_response_share=0",
+                                     "--filter-option", "lag_rate_delay_samples=1"])
+    assert plain.exit_code == 0 and other.exit_code == 0, other.output
+    assert "--filter-option lag_response_share=0" in other.output  # the command in the table
+    assert plain.output.splitlines()[4] != other.output.splitlines()[4]  # another filter
     bad = CliRunner().invoke(app, [*args, "--filter-option", "nope=1"])
     assert bad.exit_code != 0 and "nope" in bad.output
