@@ -232,7 +232,21 @@ class FilterConfig:
     them down as if every sample were independent (σ shrinks as 1/√rate).  Per axis, the
     normalized innovation averaged over ``correlation_time_s`` is compared with what white
     innovations give (its mean square over ``correlation_average_s``); the ratio, at most
-    ``correlation_max_inflation``, multiplies that axis's noise variance.
+    ``correlation_max_inflation``, multiplies that axis's noise variance.  ``correlation_time_s``
+    is 5 s since 2026-12-21 (10 s before).  Measured with the other defaults of that day (heading
+    after 5 min; ``seed-paper`` 20 runs over the truth; BROAD 01/03/05/07/10/15, inside 2σ with
+    the offset fitted after the start window / with one offset for all rows), 10 s → 5 s:
+
+    * ``seed-paper``: 0.176° / NEES 1.60 / 1.60 × PCRB → 0.180° / 1.67 / 1.63 ×;
+    * BROAD full rate: heading RMS 4.06/2.46/1.44/1.74/9.46/4.74° → 3.46/2.43/1.40/1.66/9.79/
+      4.56°, settled 87/97/96/83/89/99 → 90/95/97/86/89/100 %, one offset 48/62/89/90/83/98 →
+      65/59/90/90/79/99 %;
+    * BROAD 28.6 Hz: 3.77/1.41/1.51/1.54/9.30/4.23° → 3.59/1.29/1.46/1.39/9.72/4.10°, settled
+      86/97/95/81/89/100 → 89/96/96/85/89/100 %, one offset 90/97/88/86/82/99 →
+      92/90/90/88/76/99 %.
+
+    20 s gave 85/97/92/73/88/99 % settled at 28.6 Hz, and a 20-s ``correlation_average_s`` (60
+    s by default) 88/98/98/66/90/97 %.
 
     Steps of the permanent field (``load_steps``; ``None``: on for the anchored filter, off
     for the paper's EKF): a switched electrical load is a step of the carrier field, which
@@ -309,7 +323,7 @@ class FilterConfig:
     noise_prior_strength: float = 2.0
     noise_innovation_cap: float = 25.0
     correlated_noise: bool = True
-    correlation_time_s: float = 10.0
+    correlation_time_s: float = 5.0
     correlation_average_s: float = 60.0
     correlation_max_inflation: float = 1000.0
     load_steps: bool | None = None
