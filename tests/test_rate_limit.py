@@ -255,9 +255,11 @@ def test_broad_full_rate_runs_limited_fast_and_mostly_honest(shared_data, trial)
     gated share ≤ 20 % and mostly honest (the first version of the limit lost a quarter of the
     blocks to the cleaner's scattered NaN rows: 33–87 % inside, 26–40 % gated).  Honest is
     judged with the offset fitted after the start window: at least three quarters inside 2σ
-    (measured 2026-12-21 with the dense refits: 87/96/97/81/89/97 %).  With one offset for the
-    whole trial at least 40 % (48/61/89/78/83/96 %; trial 01, at rest for 30 s, has window rows
-    3–4° off its settled ones; before the dense refits 88/56/78/85/98/68 %)."""
+    (measured 2026-12-21 with the dense refits: 87/96/97/81/89/97 %; with the own-interval lag
+    term and the 5-s correlation time after them 90/95/97/86/89/100 %).  With one offset for
+    the whole trial at least 40 % (48/61/89/78/83/96 %, then 65/59/90/90/79/99 %; trial 01, at
+    rest for 30 s, has window rows 3–4° off its settled ones; before the dense refits
+    88/56/78/85/98/68 %)."""
     sc = _broad_score(shared_data, trial)
     assert sc.rate_hz > 200.0
     assert sc.update_rate_hz is not None and 25.0 < sc.update_rate_hz <= 30.0
@@ -269,7 +271,7 @@ def test_broad_full_rate_runs_limited_fast_and_mostly_honest(shared_data, trial)
 
 @pytest.mark.shared_data
 @pytest.mark.xfail(reason="issue 11 acceptance not met on every trial at defaults (measured "
-                          "2026-12-21: 48, 61, 89, 78, 83, 96 % inside 2σ)", strict=False)
+                          "2026-12-21: 65, 59, 90, 90, 79, 99 % inside 2σ)", strict=False)
 def test_broad_full_rate_acceptance_inside_two_sigma(shared_data):
     """Issue 11 acceptance: ≥ 85 % of the errors inside 2σ on every undisturbed trial."""
     shares = {t: _broad_score(shared_data, t).inside_2sigma for t in _TRIALS}

@@ -49,7 +49,7 @@ observable.  They are named by matching against the known degeneracies of SPEC Â
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -342,8 +342,7 @@ def bound_model(record: FlightRecord, inputs: FilterInputs,
     prior[12:15] = cfg.permanent_sigma0_nT
     gen = record.meta.get("generator") if isinstance(record.meta, dict) else None
     if not isinstance(gen, dict):
-        plain = FilterConfig(**{**cfg.__dict__, "yaw_rate_bias": False,
-                                "yaw_rate_scale": False, "lag": False})
+        plain = replace(cfg, yaw_rate_bias=False, yaw_rate_scale=False, lag=False)
         return BoundModel(
             source="filter", prior_sigma=prior, core_rw=plain.q_rate[:N_CORE],
             attitude_white=math.radians(cfg.attitude_noise_deg), mag_white=cfg.mag_noise_nT,
@@ -473,9 +472,8 @@ def pcrb(
     # prior
     P = np.zeros((n, n))
     if bm.source == "filter":
-        _, P0 = initial_state(inputs, FilterConfig(**{**cfg.__dict__, "yaw_rate_bias": False,
-                                                          "yaw_rate_scale": False,
-                                                          "lag": False}))
+        _, P0 = initial_state(inputs, replace(cfg, yaw_rate_bias=False, yaw_rate_scale=False,
+                                              lag=False))
         P[:N_CORE, :N_CORE] = P0[:N_CORE, :N_CORE]
     else:
         P[np.diag_indices(N_CORE)] = bm.prior_sigma**2

@@ -7,8 +7,10 @@ coefficients derived from a config (random-walk intensities, gate, noise varianc
 
 from __future__ import annotations
 
+import bisect
 import enum
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.stats import chi2
@@ -430,6 +432,12 @@ class FilterConfig:
         The first at ``start_window_s / 2^window_refits``, then each ``window_refit_ratio``
         times the one before but never more than ``window_refit_max_gap_s`` after it.
         """
+        return self._window_fit_schedule
+
+    @cached_property
+    def _window_fit_schedule(self) -> tuple[float, ...]:
+        # computed once per (frozen) configuration: the engine and the switching filter ask
+        # for the next fit at every sample of the window
         end = float(self.start_window_s)
         t = end / 2.0**self.window_refits
         times = []
@@ -442,10 +450,9 @@ class FilterConfig:
     def next_window_fit_s(self, elapsed_s: float) -> float:
         """Start-window time of the next window fit after ``elapsed_s``, s (one of
         :meth:`window_fit_times_s`; the window's end once the refits are past)."""
-        for t in self.window_fit_times_s():
-            if t > elapsed_s:
-                return t
-        return self.start_window_s
+        times = self._window_fit_schedule
+        i = bisect.bisect_right(times, elapsed_s)
+        return times[i] if i < len(times) else self.start_window_s
 
     def jacobian_attitude_samples(self, dt_s: float) -> int:
         """Samples of the attitude smoother for a sampling interval ``dt_s``."""
