@@ -25,14 +25,14 @@ nothing (the attach is missed there, so no model is kept).  Since the change fol
 under the update-rate limit (block means of 10 samples at the full rate), 36 at 285.7 Hz
 declares 37.03 and 100.31 s, 01 and 07 nothing (measured 2026-12-21).
 
-These tests run the lag term on the rates of the interval before each sample
-(``FilterConfig.lag_rate_delay_samples = 1``, the default until 2026-12-21).  With the
-sample's own interval (the default since) trial 36 declares 37.0 and 93.2 s at both rates and
-misses the detach (~98.3 s): the plain filter's NIS rises over 90–93 s with either regressor
-(2-s means 2.3 / 5.8 with the own interval, 1.9 / 3.3 with the one before, 0.5–0.9 around
-them) while the magnet is still on, and with the own interval the change test takes that for a
-change, after which the kept model is the magnet-on one and the detach is no return to it
-(measured 2026-12-21; an open point of issue 11).
+With the lag term on the sample's own interval (``FilterConfig.lag_rate_delay_samples = 0``,
+the default since 2026-12-21) and the declaration at the crossing, trial 36 declared 37.0 and
+93.2 s and missed the detach: a fast turn with the magnet still on raises the white NIS to 4–6
+times its usual level over 91–93 s, the change test took that for a change, and the kept model
+was then the magnet-on one.  With the persistence test (``SwitchingConfig.confirm_s`` 1 s, the
+default since): 38.01 and 99.78 s (the return) at 28.6 Hz, 38.05 and 99.82 s at the full rate;
+01, 03, 05, 07, 10, 15, 30 nothing at 28.6 Hz, 01 and 07 nothing at the full rate (measured
+2026-12-21).  These tests run the defaults.
 """
 
 from __future__ import annotations
@@ -46,7 +46,6 @@ import pytest
 from magheading.analysis.broad_changes import BROAD_SITE
 from magheading.estimation.api import EstimateOptions, Method
 from magheading.estimation.changes import SwitchingConfig
-from magheading.estimation.config import FilterConfig
 from magheading.io import read_log
 from magheading.pipeline import estimate_robust
 
@@ -66,9 +65,7 @@ def _declared(data: Path, trial: str, full_rate: bool = False) -> tuple[float, .
     if not hits:
         pytest.skip(f"BROAD trial {trial} not in ../shared/data")
     rec = read_log(hits[0]) if full_rate else read_log(hits[0], downsample_hz=RATE_HZ)
-    opts = EstimateOptions(kind=Method.SWITCHING, site=BROAD_SITE,
-                           config=FilterConfig(lag_rate_delay_samples=1),
-                           switching=SwitchingConfig(detect_in_window=True))
+    opts = EstimateOptions(kind=Method.SWITCHING, site=BROAD_SITE, switching=SwitchingConfig())
     res = estimate_robust(rec, opts)
     return tuple(float(e.time_s) for e in res.events)
 
@@ -97,7 +94,7 @@ def test_attached_magnet_detach_declared_within_3_s(shared_data):
 def test_full_rate_attach_and_detach_declared_and_nothing_on_a_fast_trial(shared_data):
     """At the full 285.7 Hz the switching filter runs on the update-rate limit's block means
     (28.6 Hz, as the plain filter does): the attach and the detach are declared within 3 s
-    and nothing else (measured 2026-12-21: 37.03 and 100.31 s; before the limit applied to the
+    and nothing else (measured 2026-12-21: 38.05 and 99.82 s; before the limit applied to the
     change followers, the attach was missed at this rate); fast rotation (07): nothing."""
     times = np.array(_declared(shared_data, "36", True))
     assert np.any(np.abs(times - T_ATTACH_S) <= TOLERANCE_S), times

@@ -67,13 +67,13 @@ def _run(seed: int, times: tuple[float, ...], revert: bool = True):
     return inp, frame, events
 
 
-def _restoration(inp, frame) -> float:
-    """Largest coefficient difference 1 s after the detach from 1 s before the attach, in
-    units of :data:`JUMP_SCALE`."""
+def _restoration(inp, frame, t_return: float) -> float:
+    """Largest coefficient difference 0.5 s after the declared return (``t_return``) from 1 s
+    before the attach, in units of :data:`JUMP_SCALE`."""
     t = inp.time_s
     x = frame[list(COEFFS)].to_numpy()
     before = int(np.searchsorted(t, T_ATTACH - 1.0))
-    after = int(np.searchsorted(t, T_DETACH + 1.0))
+    after = int(np.searchsorted(t, t_return + 0.5))
     return float(np.max(np.abs(x[after] - x[before]) / JUMP_SCALE))
 
 
@@ -85,11 +85,12 @@ def test_attach_and_detach_declared_and_the_old_model_restored(seed):
     assert T_ATTACH <= times[0] <= T_ATTACH + TOLERANCE_S, times
     assert T_DETACH <= times[1] <= T_DETACH + TOLERANCE_S, times
     # the return restores the model before the attach at once (measured 0.02-0.04)
-    assert _restoration(inp, frame) < 0.2
+    assert _restoration(inp, frame, times[1]) < 0.2
     # a declaration of a new change instead leaves the coefficients to be identified again
     # (measured 2.9-3.1 without the reversion test): the test above can tell
     inp_off, frame_off, events_off = _run(seed, (T_ATTACH, T_DETACH), revert=False)
-    assert _restoration(inp_off, frame_off) > 1.0
+    assert len(events_off) == 2, [e.time_s for e in events_off]
+    assert _restoration(inp_off, frame_off, events_off[1].time_s) > 1.0
 
 
 @pytest.mark.parametrize("seed", SEEDS)

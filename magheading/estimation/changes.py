@@ -127,7 +127,15 @@ class SwitchingConfig:
         threshold and the window's residuals are a body-fixed offset (see ``body_*``);
         otherwise the samples are flagged as disturbed and the filter goes on with the nominal
         channel.  The declaration time is the end of the window (the jump is measured from the
-        onset).  0 (default): declare at the crossing.
+        onset).  With ``revert``, a confirmed change that the kept model explains better than
+        the changed channel over the samples since it was suspected is a return (the probe
+        with the kept model keeps updating through the window).  0: declare at the crossing.
+        1 s (default since 2026-12-21): a short misfit that does not last is no change.  On
+        BROAD 36 (magnet attached at ~36.6 s, removed at ~98.3 s) a fast turn with the magnet
+        on raised the white NIS to 4–6 times its usual level over 91–93 s and was declared at
+        93.3 s at the crossing; the magnet-on model was then kept and the detach was no return
+        to it.  With 1 s: 38.0 and 99.8 s (the return) at 28.6 Hz, 38.05 and 99.8 s at the
+        full rate; nothing on 01, 03, 05, 07, 10, 15, 30 (measured 2026-12-21).
     body_spread_max : float
         Confirmation: the spread (norm of the per-axis std) of the body-axes residuals must not
         exceed this multiple of the norm of their mean.
@@ -252,7 +260,7 @@ class SwitchingConfig:
     disturbance: bool = True
     disturbance_config: Any = None
     rate_noise_s: float = 0.0
-    confirm_s: float = 0.0
+    confirm_s: float = 1.0  # see the docstring: 0 declared a 3-s misfit on BROAD 36
     body_spread_max: float = math.inf
     body_drift_max: float = math.inf
     body_nav_ratio: float = math.inf

@@ -244,8 +244,10 @@ def run_switching(
         skip = monitor.check(k, ch0.x) if monitor is not None else False
         in_window = ch0.state.in_start_window
         due = cfg.filter.next_window_fit_s(ch0.state.elapsed_s) if in_window else np.inf
-        if rev is not None and pending is None:
-            rev.predict(ch0, inputs, k, skip, xvar[k])  # before ch0 moves on to sample k
+        if rev is not None:
+            # before ch0 moves on to sample k (in a confirmation window ch0 only predicts; the
+            # probe still updates with the kept model)
+            rev.predict(ch0, inputs, k, skip, xvar[k], carry=pending is not None)
         if pending is None:
             nis0, g0, l0 = ch0.step(inputs, k, skip, extra_var=xvar[k])
         else:
@@ -321,11 +323,13 @@ def run_switching(
         elif mu1 > cfg.threshold and armed:
             declare = True
         back = False
-        if rev is not None and pending is None:
+        if rev is not None:
             mu_r = rev.update(ch0, t[k])
             rev.against_new(ch1, mu1 >= 0.5, t[k])
             both = cfg.declare_nis_rule is NisRule.BOTH
-            back = ((mu_r > cfg.threshold and t[k] - last_det >= cfg.rearm_s
+            # a return by the likelihood ratio outside a confirmation window; a confirmed
+            # change that the kept model explains better than the changed channel is a return
+            back = ((pending is None and mu_r > cfg.threshold and t[k] - last_det >= cfg.rearm_s
                      and (ident_now.done or turned[k] < still_rad)
                      and not rev.window.fails(cfg.declare_nis_ratio, both=both))
                     or (declare and rev.explains_change(cfg.declare_nis_ratio, both)))
@@ -335,7 +339,8 @@ def run_switching(
             mu_back = mu1 if declare else mu_r
             declare = False
             detections.append((k, mu_back))
-            onsets.append(k)
+            onsets.append(k if pending is None else pending)
+            pending = None
             buf = []
             last_det = t[k]
             ch0_in_window = ch0.state.in_start_window
@@ -558,12 +563,19 @@ class _Reversion:
             self.recent = _KeptModel.of(ch0, baseline)
 
     def predict(self, ch0: Channel, inputs: FilterInputs, k: int, skip: bool,
-                extra_var: float) -> None:
-        """Step the probe over sample ``k`` (call before the nominal channel's step)."""
+                extra_var: float, carry: bool = False) -> None:
+        """Step the probe over sample ``k`` (call before the nominal channel's step).
+
+        ``carry`` (inside a confirmation window, where the nominal channel only predicts):
+        the probe goes on from its own state after the last sample instead of being built
+        again from the nominal channel, so that it keeps its heading updated like the
+        changed channel it is compared with.
+        """
         if self.kept is None:
             self.probe = None
             return
-        self.probe = _with_model(ch0, self.kept)
+        if not (carry and self.probe is not None):
+            self.probe = _with_model(ch0, self.kept)
         self.probe.step(inputs, k, skip, extra_var=extra_var)
 
     def _loglik(self, ch: Channel) -> tuple[float, float]:
