@@ -140,6 +140,27 @@ def _hard_iron_at(data: pd.DataFrame, healthy: int, start: int,
     return (float(p[0]), float(p[1]), float(p[2])) if np.all(np.isfinite(p)) else None
 
 
+def _propagated_heading_sigma_deg(data: pd.DataFrame, healthy: int, start: int,
+                                  row: pd.Series, config: Any, cap_deg: float) -> float:
+    """σ of the heading carried by the rate input from the last healthy row ``healthy``
+    (estimate ``row``) to ``start``, deg: the row's σ grown by the filter's own heading process
+    noise over the interval (``heading_rw_deg_rts`` per √s, ``heading_turn_rw_deg_rtdeg`` per
+    √deg turned); at most ``cap_deg``.
+
+    This is the σ of the heading from which :func:`_hard_iron_at` solves the new permanent
+    field, so the restart prior says what the restart assumes: the heading was carried over
+    the divergence, the permanent field changed."""
+    step = _heading_steps(data)
+    sig0 = float(row.get("heading_mag_sigma_deg", np.nan))
+    if step is None or not np.isfinite(sig0):
+        return cap_deg
+    dt = float(data["time_s"].to_numpy(float)[start] - data["time_s"].to_numpy(float)[healthy])
+    turned_deg = float(np.degrees(np.sum(np.abs(step[healthy + 1:start + 1]))))
+    var = (sig0**2 + config.heading_rw_deg_rts**2 * max(dt, 0.0)
+           + config.heading_turn_rw_deg_rtdeg**2 * turned_deg)
+    return float(min(np.sqrt(var), cap_deg))
+
+
 def _heading_from_first_measurement(inputs: Any, x: np.ndarray) -> float | None:
     """Heading at the first row of ``inputs`` from its first usable measurement, compensated
     with the coefficients of ``x`` and carried back by the rate input (None without one)."""
@@ -332,6 +353,10 @@ def estimate_robust(
                         cfg = replace(cfg, permanent_prior_nT=p_new,
                                       induced_sigma0=max(hcfg.induced_sigma_floor,
                                                          0.1 * base_cfg.induced_sigma0))
+                        again = k > 0 and queue[k - 1][1] is DataFault.DIVERGENCE
+                        if hcfg.restart_heading_propagated and not again:
+                            cfg = replace(cfg, heading_sigma0_deg=_propagated_heading_sigma_deg(
+                                data, healthy, s, last_row, base_cfg, cfg.heading_sigma0_deg))
             restart_rows.append(s)
             restarts.append(Restart(int(rep.kept_rows[s]), float(t[s]), why,
                                     float(cfg.heading_sigma0_deg)))

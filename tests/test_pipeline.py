@@ -98,14 +98,17 @@ def test_divergence_restart_never_rewrites_rows(flight):
     restarts = [r for r in b_res.report.restarts if r.reason.value == "divergence"]
     assert restarts, b_res.report.lines()
     assert restarts[0].time_s > step_at
-    # the recovered filter is back on the heading within a minute of the restart.  Within 3σ,
-    # not 2σ: its σ there is too small by about 1.5 (measured 2026-12-21 on seeds 21-25 of this
-    # flight: heading RMS 1.8 deg at sigma 1.2 deg from 60 s after the restart, with either lag
-    # regressor; seed 21 alone: 2.6 deg, seed 23: 2.7 deg), an open point of issue 11
+    # the restart carries the heading over the divergence with its σ (HealthConfig.
+    # restart_heading_propagated): the recovered filter keeps the heading in straight flight,
+    # where heading and the new permanent field stay confounded.  Measured 2026-12-21 on seeds
+    # 21-25 of this flight from 60 s after the restart: RMS 0.02-0.11 deg at σ 0.21 deg, all
+    # inside 2σ; with the restart σ of 5 deg the window refits walked 1.8 deg RMS away at a
+    # claimed 1.2 deg (seed 21: 2.6 deg, none inside 2σ)
+    assert restarts[0].heading_sigma0_deg < 1.0
     err, sig = _err_sigma(b, flight.column("true_heading_mag_deg"))
     m = t > restarts[0].time_s + 60.0
-    assert np.mean(np.abs(err[m]) <= 3.0 * sig[m]) >= 0.8
-    assert np.sqrt(np.mean(err[m] ** 2)) < 5.0  # far below the 11.7 deg of the diverged rows
+    assert np.mean(np.abs(err[m]) <= 2.0 * sig[m]) >= 0.8
+    assert np.sqrt(np.mean(err[m] ** 2)) < 0.5  # the diverged rows were 11.7 deg off
 
 
 def test_options_that_do_not_apply_are_errors(flight, tmp_path):

@@ -27,7 +27,21 @@ __all__ = ["HealthConfig", "Divergence", "nis_run_test", "covariance_healthy", "
 
 @dataclass(frozen=True)
 class HealthConfig:
-    """Divergence detection and recovery of :func:`magheading.pipeline.estimate_robust`."""
+    """Divergence detection and recovery of :func:`magheading.pipeline.estimate_robust`.
+
+    ``restart_heading_sigma_deg`` is the heading σ of a restart whose heading is derived from
+    the first measurement (after a gap, a clock reset, a frozen INS, or a divergence whose
+    new permanent field could not be solved).  ``restart_heading_propagated`` (default on):
+    after a divergence whose permanent field is solved from the heading carried by the rate
+    input across it, the restart's heading σ is that carried heading's σ (the last healthy
+    σ grown by the filter's heading process noise, at most ``restart_heading_sigma_deg``);
+    a second divergence straight after a restart falls back to ``restart_heading_sigma_deg``.
+    Measured 2026-12-21 on the textbook flight, seeds 21-25, a 6000/-5000/4000 nT step at
+    240 s, restart at 260 s in straight flight: with 5 deg the window refits walked the
+    heading 1.8 deg RMS away at a claimed 1.2 deg (the flight turns no more, so heading and
+    permanent field stay confounded); with the carried σ (about 0.12 deg) see
+    ``tests/test_pipeline.py``.
+    """
 
     nis_window_s: float = 10.0
     nis_alpha: float = 1e-3
@@ -35,6 +49,7 @@ class HealthConfig:
     consecutive_windows: int = 2
     max_restarts: int = 5
     restart_heading_sigma_deg: float = 5.0
+    restart_heading_propagated: bool = True
     restart_start_window_s: float = 30.0
     coefficient_inflation: float = 3.0
     induced_sigma_floor: float = 0.003
