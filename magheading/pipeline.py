@@ -610,6 +610,7 @@ def _summary(opt: Any, frame: pd.DataFrame, rep: FaultReport, notes: list[str],
     if opt.kind.follows_changes or opt.event_times_s:
         summary["changes"] = len(events)
         summary["change_times_s"] = [e.time_s for e in events]
+        summary["change_kinds"] = [e.kind.value for e in events]
     return summary
 
 

@@ -58,16 +58,23 @@ TOLERANCE_S = 3.0
 NO_OWN_FIELD_CHANGE = ("01", "03", "05", "07", "10", "15", "30")  # 30: magnet in the room
 
 
-@lru_cache(maxsize=4)
 def _declared(data: Path, trial: str, full_rate: bool = False) -> tuple[float, ...]:
+    return tuple(float(e.time_s) for e in _events(data, trial, full_rate))
+
+
+def _kinds(data: Path, trial: str, full_rate: bool = False) -> tuple[str, ...]:
+    return tuple(e.kind.value for e in _events(data, trial, full_rate))
+
+
+@lru_cache(maxsize=4)
+def _events(data: Path, trial: str, full_rate: bool = False) -> tuple:
     hits = sorted(p for p in (data / "broad").glob(f"{trial}_*")
                   if p.suffix in (".mat", ".hdf5"))
     if not hits:
         pytest.skip(f"BROAD trial {trial} not in ../shared/data")
     rec = read_log(hits[0]) if full_rate else read_log(hits[0], downsample_hz=RATE_HZ)
     opts = EstimateOptions(kind=Method.SWITCHING, site=BROAD_SITE, switching=SwitchingConfig())
-    res = estimate_robust(rec, opts)
-    return tuple(float(e.time_s) for e in res.events)
+    return tuple(estimate_robust(rec, opts).events)
 
 
 @pytest.mark.parametrize("trial", NO_OWN_FIELD_CHANGE)
@@ -86,9 +93,13 @@ def test_attached_magnet_declared_within_3_s_and_nothing_else(shared_data):
 
 
 def test_attached_magnet_detach_declared_within_3_s(shared_data):
-    """The detach is a return to the model before the attach (``SwitchingConfig.revert``)."""
+    """The detach is a return to the model before the attach (``SwitchingConfig.revert``),
+    and the event says so."""
     times = np.array(_declared(shared_data, "36"))
     assert np.any(np.abs(times - T_DETACH_S) <= TOLERANCE_S), times
+    kinds = dict(zip(_declared(shared_data, "36"), _kinds(shared_data, "36"), strict=True))
+    assert [kinds[t] for t in times if abs(t - T_ATTACH_S) <= TOLERANCE_S] == ["change"]
+    assert [kinds[t] for t in times if abs(t - T_DETACH_S) <= TOLERANCE_S] == ["return"]
 
 
 def test_full_rate_attach_and_detach_declared_and_nothing_on_a_fast_trial(shared_data):

@@ -46,10 +46,11 @@ def test_change_inside_start_window_declared_within_3_s(in_window_runs):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="issue 11 item 6 open: the early refits (before ~30 s) still give "
-                   "false declarations inside the window on the payload-release flight",
-                   strict=False)
 def test_change_inside_start_window_no_other_declaration(in_window_runs):
+    """Only the change is declared (was an xfail: the early refits gave false declarations).
+    Measured 2026-12-21 on seeds 21-28: one declaration each, 50.5-50.6 s with the declaration
+    at the crossing, 51.5-51.6 s with the 1-s persistence test (the default); nothing on the
+    same flights without the change."""
     for _inp, _frame, events in in_window_runs:
         times = [e.time_s for e in events]
         assert len(times) == 1 and T_CHANGE <= times[0] <= T_CHANGE + 3.0, times

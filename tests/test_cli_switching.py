@@ -48,7 +48,9 @@ def test_estimate_change_filter_writes_events(release_log, tmp_path, method):
     assert doc["method"] == method
     times = [e["time_s"] for e in doc["events"]]
     assert len(times) == 1 and 0.0 <= times[0] - T_CHANGE <= 2.0, times
-    assert json.loads(res.stdout)["changes"] == 1
+    assert doc["events"][0]["kind"] == "change"  # a release, no return to a kept model
+    summary = json.loads(res.stdout)
+    assert summary["changes"] == 1 and summary["change_kinds"] == ["change"]
 
 
 @pytest.mark.parametrize("kind", ["anchored", pytest.param("switching", marks=ISSUE_11)])

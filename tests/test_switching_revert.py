@@ -17,7 +17,7 @@ from importlib import resources
 import numpy as np
 import pytest
 
-from magheading.estimation.changes import SwitchingConfig, white_fit
+from magheading.estimation.changes import ChangeKind, SwitchingConfig, white_fit
 from magheading.estimation.config import FilterConfig, FilterKind
 from magheading.estimation.engine import UpdateInfo
 from magheading.estimation.inputs import prepare_inputs
@@ -86,11 +86,14 @@ def test_attach_and_detach_declared_and_the_old_model_restored(seed):
     assert T_DETACH <= times[1] <= T_DETACH + TOLERANCE_S, times
     # the return restores the model before the attach at once (measured 0.02-0.04)
     assert _restoration(inp, frame, times[1]) < 0.2
+    assert [e.kind for e in events] == [ChangeKind.CHANGE, ChangeKind.RETURN]
+    assert events[1].to_dict()["kind"] == "return"
     # a declaration of a new change instead leaves the coefficients to be identified again
     # (measured 2.9-3.1 without the reversion test): the test above can tell
     inp_off, frame_off, events_off = _run(seed, (T_ATTACH, T_DETACH), revert=False)
     assert len(events_off) == 2, [e.time_s for e in events_off]
     assert _restoration(inp_off, frame_off, events_off[1].time_s) > 1.0
+    assert [e.kind for e in events_off] == [ChangeKind.CHANGE, ChangeKind.CHANGE]
 
 
 @pytest.mark.parametrize("seed", SEEDS)

@@ -390,6 +390,7 @@ def estimate_inputs(record: FlightRecord | None, inputs: FilterInputs,
     if kind.follows_changes or opt.event_times_s:
         summary["changes"] = len(events)
         summary["change_times_s"] = [e.time_s for e in events]
+        summary["change_kinds"] = [e.kind.value for e in events]
     if evidence is not None:
         summary["eddy_evidence"] = evidence
     return EstimateOutput(frame, summary, inputs, result, events)

@@ -45,6 +45,7 @@ __all__ = [
     "motion_noise_var",
     "known_indices",
     "build_events",
+    "ChangeKind",
     "mark_settling",
     "COEFF_LABELS",
 ]
@@ -75,6 +76,13 @@ class NisRule(str, enum.Enum):
 
     EITHER = "either"  # the model fails above the band or above ratio × the usual NIS
     BOTH = "both"  # the model fails only above both
+
+
+class ChangeKind(str, enum.Enum):
+    """What a declared event is."""
+
+    CHANGE = "change"  # a new carrier field (its coefficients identified anew)
+    RETURN = "return"  # back to a model in force before (SwitchingConfig.revert)
 
 
 @dataclass(frozen=True)
@@ -378,6 +386,9 @@ class ChangeEvent:
     jump_sigma : dict
         1σ of each jump.
     method : str
+    kind : ChangeKind
+        ``CHANGE`` (a new carrier field) or ``RETURN`` (back to the model in force before an
+        earlier declaration: a payload attached and removed, equipment switched on and off).
     """
 
     time_s: float
@@ -386,10 +397,11 @@ class ChangeEvent:
     jump: dict[str, float]
     jump_sigma: dict[str, float]
     method: str
+    kind: ChangeKind = ChangeKind.CHANGE
 
     def to_dict(self) -> dict[str, Any]:
         return {"time_s": self.time_s, "index": self.index, "probability": self.probability,
-                "method": self.method,
+                "method": self.method, "kind": ChangeKind(self.kind).value,
                 "jump": self.jump, "jump_sigma": self.jump_sigma}
 
 
@@ -679,10 +691,13 @@ class ChangeOutputs:
 
     def finish(self, inputs: FilterInputs, layout: StateLayout,
                detections: list[tuple[int, float]], settle_s: float, method: ChangeMethod,
-               onsets: list[int] | None = None) -> ChangeRun:
-        """Mark the settling samples after each declared change and package the run."""
+               onsets: list[int] | None = None,
+               returns: frozenset[int] = frozenset()) -> ChangeRun:
+        """Mark the settling samples after each declared change and package the run
+        (``returns``: positions in ``detections`` that are returns to a kept model)."""
         mark_settling(self.structure, inputs.time_s, [d[0] for d in detections], settle_s)
-        events = build_events(inputs, self.x, self.sigma, detections, settle_s, method, onsets)
+        events = build_events(inputs, self.x, self.sigma, detections, settle_s, method, onsets,
+                              returns)
         return ChangeRun(layout, self.x, self.sigma, self.nis, self.gated, self.warmup,
                          self.prob, self.structure, self.disturbed, events, self.nominal_x,
                          self.nominal_sigma)
@@ -740,11 +755,14 @@ def build_events(
     settle_s: float,
     method: ChangeMethod,
     onsets: list[int] | None = None,
+    returns: frozenset[int] = frozenset(),
 ) -> list[ChangeEvent]:
     """Events from detection indices: jump = estimate ``settle_s`` later − estimate before.
 
     ``detections`` holds ``(index, probability)``; the "after" sample is ``settle_s`` after the
-    detection or the sample before the next detection, whichever comes first.
+    detection or the sample before the next detection, whichever comes first.  The
+    detections at the positions in ``returns`` are returns to a kept model
+    (:attr:`ChangeKind.RETURN`).
     """
     t = inputs.time_s
     N = len(t)
@@ -764,7 +782,8 @@ def build_events(
             time_s=float(t[k]), index=int(k), probability=float(prob),
             jump={c: float(v) for c, v in zip(COEFF_LABELS, jump, strict=True)},
             jump_sigma={c: float(v) for c, v in zip(COEFF_LABELS, js, strict=True)},
-            method=method.value))
+            method=method.value,
+            kind=ChangeKind.RETURN if j in returns else ChangeKind.CHANGE))
     return events
 
 

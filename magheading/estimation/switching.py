@@ -167,6 +167,7 @@ def run_switching(
     drop_window(ch1.state)
     log_mu0, log_mu1 = 0.0, -np.inf
     detections: list[tuple[int, float]] = []
+    returns: set[int] = set()  # positions in detections that are returns to the kept model
     monitor = (DisturbanceMonitor(inputs, lay, cfg.disturbance_config) if cfg.disturbance
                else None)
     t = inputs.time_s
@@ -338,6 +339,7 @@ def run_switching(
             assert rev is not None and rev.probe is not None
             mu_back = mu1 if declare else mu_r
             declare = False
+            returns.add(len(detections))
             detections.append((k, mu_back))
             onsets.append(k if pending is None else pending)
             pending = None
@@ -397,7 +399,8 @@ def run_switching(
             progress(k / N)
     if progress is not None:
         progress(1.0)
-    return out.finish(inputs, lay, detections, cfg.settle_s, ChangeMethod.SWITCHING, onsets)
+    return out.finish(inputs, lay, detections, cfg.settle_s, ChangeMethod.SWITCHING, onsets,
+                      frozenset(returns))
 
 
 #: The 12 carrier-field coefficients (induced a…k, then permanent P, Q, R) in the state.
