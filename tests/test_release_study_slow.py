@@ -30,5 +30,9 @@ def test_switching_meets_acceptance(table):
 
 @pytest.mark.slow
 def test_plain_filter_misses_what_the_study_measures(table):
-    # the study can fail: without change handling the error after the change is far larger
-    assert table["none"]["rmse_after_0_60_deg"] > 5 * table["known-time"]["rmse_after_0_60_deg"]
+    # the study can fail: without change handling the error after the change is larger than
+    # the 1.2 x oracle the switching filter must meet, so that acceptance says something
+    # (measured 2026-12-21: 1.81 deg against the oracle's 1.28, 1.41 times; it was above 5
+    # times before the plain filter's adaptive noise and load-step test absorbed part of a
+    # release)
+    assert table["none"]["rmse_after_0_60_deg"] > 1.3 * table["known-time"]["rmse_after_0_60_deg"]

@@ -94,8 +94,10 @@ def test_heading_after_change_close_to_oracle(change_runs):
         for m, (frame, _) in runs.items():
             sse[m] += float(np.sum(_err_deg(frame, rec)[mask] ** 2))
     assert sse[ChangeMethod.SWITCHING] <= 1.2**2 * sse[ChangeMethod.KNOWN_TIME]
-    # the plain filter is far worse: the test can tell a missed change
-    assert sse[ChangeMethod.NONE] > 10 * sse[ChangeMethod.KNOWN_TIME]
+    # the plain filter is worse: the test can tell a missed change (measured 2026-12-21: 3.65
+    # times the oracle's squared error; it was above 10 before the plain filter's adaptive
+    # noise and load-step test, which now absorb part of a release)
+    assert sse[ChangeMethod.NONE] > 2 * sse[ChangeMethod.KNOWN_TIME]
 
 
 def test_estimated_jump_matches_truth(change_runs):
