@@ -304,9 +304,9 @@ def run_switching(
                 if mu1 > cfg.threshold and body_fixed:
                     declare = True
                 else:
-                    # the disagreement did not persist as a body-fixed jump: no own-field change
-                    if not body_fixed:
-                        out.disturbed[pending:k + 1] = True
+                    # the disagreement did not persist as a body-fixed jump: no own-field change;
+                    # the nominal channel did not use the window's samples (flagged)
+                    out.disturbed[pending:k + 1] = True
                     ch1.assign(ch0, window=False)
                     log_mu0, log_mu1 = 0.0, -np.inf
                     pending = None
