@@ -63,45 +63,16 @@ class FilterConfig:
     as after it (``Mode.FIRST_ESTIMATE``): from the first sample at the prior, and in steady
     flight the anchor keeps its own heading between the refits instead of following the
     estimate.  Off: the rows before the first refit are the plain EKF's and the anchor's
-    heading follows the estimate until the window's end.  Measured 2026-12-21 against the
-    halvings without it (seed-paper, 20 runs over the truth, heading after 5 min; BROAD
-    01/03/05/07/10/15 at full rate, share inside 2σ with one offset for the whole trial /
-    with the offset fitted after the window):
-
-    ============================  =================  =====================  =====================
-    schedule, window rows         seed-paper         BROAD, one offset      BROAD, settled offset
-    ============================  =================  =====================  =====================
-    halvings, EKF start           0.210°, NEES 2.34  88/56/78/85/98/68 %    85/71/78/85/68/69 %
-    halvings, first-estimate      0.199°, NEES 2.09  94/66/78/86/90/78 %    88/77/80/85/59/76 %
-    every 5 s + halvings          0.207°, NEES 2.28  51/96/92/64/95/96 %    91/95/92/78/93/96 %
-    every 5 s + h., first-est.    0.200°, NEES 2.12  46/75/85/85/91/97 %    85/96/92/88/90/97 %
-    ratio 1.25, first-estimate    —                  48/67/84/84/78/82 %    89/97/88/86/89/83 %
-    1.25, 5 s, first-estimate     0.200°, NEES 2.10  43/57/84/79/90/98 %    86/96/92/80/91/99 %
-    default (1.25, 10 s, f.-e.)   0.199°, NEES 2.09  48/61/89/78/83/96 %    87/96/97/81/89/97 %
-    ============================  =================  =====================  =====================
-
-    At 28.6 Hz the default gives 93/97/87/81/83/97 % (one offset) and 92/97/97/84/89/97 %
-    (settled), against 97/78/79/89/84/81 % and 91/89/79/85/57/81 % before.  The window's own
-    rows (seed-paper, 0–120 s): NEES 7.3 → 3.0.  The refits cost time (BROAD 01 at full
-    rate: 7 s for 199 s of log).  The one-offset share of BROAD 01 falls
-    because the window's rows and the settled ones disagree by 3–4° on it (30 s at rest, then
-    a fit 13° off at σ 1.3° when the motion starts, measured at 28.6 Hz).
-    Window length, measured 2026-12-21 on 20 runs of ``seed-paper`` over the truth (heading
-    after 5 min, pooled PCRB 0.110°): 120 s 0.224° (NEES 2.6); 240 s, which covers all the
-    manoeuvres, 0.198° (2.05); 300 s 0.198° (2.09); 240 s with the exact lag pair (below)
-    0.172° (1.55).  It stays at 120 s because the BROAD trials last 3 min: with 300 s the
-    window is the whole trial and their share inside 2σ moves from 94/56/78/85/98/69 % to
-    82/48/80/94/52/96 % (full rate).
+    heading follows the estimate until the window's end.  Measurements of the schedule, the
+    mode and the window length: ``docs/tuning.md`` (start window).
 
     Coefficient random walks (``induced_rw_rts`` per √s, ``permanent_rw_nT_rts`` nT per √s):
     what the 12 coefficients look like from the magnetometer drifts during a flight.  A slowly
     varying attitude-reference error (the Gauss–Markov and Schuler errors of an aided INS,
     0.03° over minutes for a tactical unit) is a slowly varying misalignment, i.e. a drifting
     ``A`` (≈ 4·10⁻⁵/√s for 0.03° with a 5-min time constant); temperature moves the scale by
-    10–40 ppm/K and the bias by about 1 nT/K.  With the earlier 10⁻⁶/√s and 0.05 nT/√s the
-    coefficients froze after the manoeuvres and the cruise σ did not grow: on seed-paper the
-    heading was inside its 2σ 28–65 % of the time with an RMSE at the bound; with 10⁻⁵ and
-    0.5 nT/√s 61–98 %, the RMSE unchanged (measured on seeds 0–5).
+    10–40 ppm/K and the bias by about 1 nT/K.  The values chosen: ``docs/tuning.md``
+    (coefficient random walks).
 
     Lag/delay state (``lag``; None: on for the anchored filter, off for the paper's EKF): a
     magnetometer sample that lags the attitude by a delay ``d`` and a sensor with first-order
@@ -119,30 +90,7 @@ class FilterConfig:
     time constant (that share) and a delay, and passes the term's pitch and roll rates through
     the time constant's first-order response, which the first-order expansion lacks at a
     roll-in (:mod:`.rates`; SPEC §2 puts a fluxgate's time constant at 0.1–0.5 s and a bus
-    delay at tens of ms).  Measured 2026-12-21 with the start-window refits of before (8
-    halvings; heading after 5 min; ``seed-paper`` 20 runs over the truth, pooled PCRB 0.110°;
-    BROAD 01/03/05/07/10/15 inside 2σ with one offset over all rows):
-
-    * (1, 0): ``seed-paper`` RMSE / mean NEES 0.224° / 2.62; BROAD at full rate
-      94/56/78/85/98/69 %, at 28.6 Hz 96/78/79/89/84/81 %;
-    * (1, 0.75): 0.210° / 2.35; 88/56/78/85/98/68 %, 97/78/79/89/84/81 %;
-    * (0, 0.75): 0.182° / 1.72; 64/27/77/96/92/68 %, 54/53/72/96/84/82 %;
-    * (0, 0): BROAD 58/47/76/96/92/68 %, 54/53/72/96/84/81 %.
-
-    On ``seed-paper`` run 7 with only the fluxgate's 0.1-s lag left in the simulator the pooled
-    heading RMSE is 0.152° with (1, 0), 0.085° with (1, 0.75), 0.090° with (0, 0) and 0.026°
-    with (0, 0.75), the physically exact pair; ``level-cruise`` (20 runs) 14.0° / NEES 9.0 with
-    (1, 0) and 13.9° / 8.3 with (0, 0.75).  What kept the own interval off then were the BROAD
-    trials' first 15–45 s: on 03 the short refits of the window drove the lag state to +205 ms
-    within the first 15 s and the heading 26° off at σ 11° (holding the lag at its prior in
-    the short fits did not remove it: the short fits, not the lag).  With the dense refits
-    (``window_refit_ratio``, ``window_refit_max_gap_s``) that is gone, and the exact pair wins
-    on both.  Measured 2026-12-21, (1, 0.75) → (0, 0.75): ``seed-paper`` 20 runs 0.199° /
-    NEES 2.09 / 1.81 × PCRB / 82 % inside 2σ → 0.176° / 1.60 / 1.60 × / 87 %; BROAD at full
-    rate heading RMS 4.16/2.50/1.56/6.40/9.24/4.45° → 4.06/2.46/1.44/1.74/9.46/4.74°, inside
-    2σ with one offset 48/61/89/78/83/96 → 48/62/89/90/83/98 %, with the settled offset
-    87/96/97/81/89/97 → 87/97/96/83/89/99 %; at 28.6 Hz RMS 4.54/1.46/1.81/6.24/9.12/3.95° →
-    3.77/1.41/1.51/1.54/9.30/4.23°, settled 92/97/97/84/89/97 → 86/97/95/81/89/100 %.
+    delay at tens of ms).  Measurements of the four (interval, share) pairs: ``docs/tuning.md`` (lag term).
 
     Heading-rate input errors that grow with the angle turned (scale factor, axis misalignment
     of a MEMS gyro) enter as a random walk of ``heading_turn_rw_deg_rtdeg`` degrees per
@@ -154,14 +102,7 @@ class FilterConfig:
     ``yaw_rate_scale_rw_rts`` per √s (the scale of a MEMS gyro drifts slowly with temperature).
     ``s`` is the correction of the input: a gyro whose rate reads ``1 + s_g`` times the true
     one gives ``s = 1/(1 + s_g) − 1 ≈ −s_g``.
-    Measured 2026-12-20, off by default: on the BROAD trials 01/03/05/07/10/15 it moves the
-    share inside 2σ from 88/55/78/85/98/69 % to 93/56/83/85/98/69 % at full rate and from
-    96/78/79/89/85/85 % to 96/75/83/88/86/85 % at 28.6 Hz.  On trial 03 (IMU C) it finds the
-    scale the optical reference shows (+0.43 ± 0.20 % against +0.70 %); on trial 01 it goes
-    to −1.0 ± 0.3 %, where the reference shows no signed scale (−0.04 %) but a gap growing
-    with the absolute angle turned (+0.2 % of it, in both directions), which a signed scale
-    factor cannot represent.  On ``seed-paper`` (6 runs; the simulator has no scale error
-    there) the pooled heading RMSE goes from 0.211° to 0.216°, the NEES from 7.3 to 7.5.
+    Off by default; measurements: ``docs/tuning.md`` (heading-rate scale factor).
     The lag term of the measurement model keeps the input rate without the scale: the
     neglected term ``τ·s·ψ̇`` is 2.5·10⁻⁴ rad of heading at τ = 0.05 s, s = 0.5 %, 1 rad/s.
 
@@ -174,16 +115,7 @@ class FilterConfig:
     their information from the manoeuvres only and where the carrier's eddy field is small
     they add variance for nothing, so they stay off; :func:`~.eddy.eddy_evidence`
     (``estimate --eddy-evidence``) tests on the start window whether the data ask for them.
-    Measured 2026-12-21, heading after 5 min:
-
-    * the textbook flight with a strong eddy matrix (entries 0.005–0.04 s;
-      ``tests/test_eddy.py``, 8 seeds of 12 min): pooled RMSE 0.053° with the states, 0.27°
-      without; mean NEES 0.59 and 13.9.
-    * ``seed-paper`` (eddy entries up to 0.0025 s), 20 runs over the truth: 0.238° / NEES 2.9
-      with them, 0.224° / 2.6 without (evidence 13–18 against the 99 % quantile 21.7).
-    * BROAD 01/03/05/07/10/15 inside 2σ: at 28.6 Hz 98/93/84/90/89/78 % with them against
-      96/78/79/89/84/81 %; at the full rate 49/60/84/90/98/68 % against 94/56/78/85/98/69 %
-      (trial 01's start window again: 90 % with the settled offset).
+    Measurements: ``docs/tuning.md`` (eddy-current states).
 
     Attitude-reference errors (``attitude_errors``; None: on for the anchored filter, off for
     the paper's EKF): the pitch and roll of an aided INS or an AHRS are off by errors that
@@ -197,17 +129,8 @@ class FilterConfig:
     (zero) and its covariance pass carries them (``attitude_errors_in_window=False``); with
     ``True`` the fit lets them wander as random walks over the window, which suits a world
     whose only manoeuvre-correlated error is the attitude's, but elsewhere gives the
-    window's unmodelled terms (lag, eddy and manoeuvre currents) a place to go.  Measured
-    2026-12-21, heading after 5 min:
-
-    * ``seed-paper``, runs 0–11 of the Monte Carlo over the truth: pooled RMSE / mean NEES
-      0.212° / 6.0 without the states, 0.207° / 2.3 with them (0.235° / 3.1 with the walks in
-      the window); with the exact lag pair (``lag_rate_delay_samples=0``,
-      ``lag_response_share=0.75``) 0.170° / 3.9 without, 0.175° / 1.6 with (walks: 0.206° /
-      2.2).
-    * a flight whose only error besides white noise is a 0.08° Gauss–Markov attitude error
-      (``tests/test_attitude_errors.py``, 12 seeds of 12 min): 0.276° / 19.8 without,
-      0.264° / 1.7 with, 0.253° / 1.6 with the walks.
+    window's unmodelled terms (lag, eddy and manoeuvre currents) a place to go.  Measurements: ``docs/tuning.md``
+    (attitude-error states).
 
     Magnetometer delay against the attitude (``mag_delay_s``, s; :mod:`.timing`): a number
     applies it from the first row.  ``None`` with ``estimate_delay=True`` (experimental, off
@@ -235,20 +158,8 @@ class FilterConfig:
     normalized innovation averaged over ``correlation_time_s`` is compared with what white
     innovations give (its mean square over ``correlation_average_s``); the ratio, at most
     ``correlation_max_inflation``, multiplies that axis's noise variance.  ``correlation_time_s``
-    is 5 s since 2026-12-21 (10 s before).  Measured with the other defaults of that day (heading
-    after 5 min; ``seed-paper`` 20 runs over the truth; BROAD 01/03/05/07/10/15, inside 2σ with
-    the offset fitted after the start window / with one offset for all rows), 10 s → 5 s:
-
-    * ``seed-paper``: 0.176° / NEES 1.60 / 1.60 × PCRB → 0.180° / 1.67 / 1.63 ×;
-    * BROAD full rate: heading RMS 4.06/2.46/1.44/1.74/9.46/4.74° → 3.46/2.43/1.40/1.66/9.79/
-      4.56°, settled 87/97/96/83/89/99 → 90/95/97/86/89/100 %, one offset 48/62/89/90/83/98 →
-      65/59/90/90/79/99 %;
-    * BROAD 28.6 Hz: 3.77/1.41/1.51/1.54/9.30/4.23° → 3.59/1.29/1.46/1.39/9.72/4.10°, settled
-      86/97/95/81/89/100 → 89/96/96/85/89/100 %, one offset 90/97/88/86/82/99 →
-      92/90/90/88/76/99 %.
-
-    20 s gave 85/97/92/73/88/99 % settled at 28.6 Hz, and a 20-s ``correlation_average_s`` (60
-    s by default) 88/98/98/66/90/97 %.
+    is 5 s since 2026-12-21 (10 s before).  Measurements of 10 s against 5 s and
+    20 s: ``docs/tuning.md`` (correlation time).
 
     Steps of the permanent field (``load_steps``; ``None``: on for the anchored filter, off
     for the paper's EKF): a switched electrical load is a step of the carrier field, which
