@@ -368,10 +368,12 @@ def test_push_calibration_writes_reads_back_and_keeps_rollback(flight, tmp_path)
     from magheading.live.calibration import PushSettings, read_param_file
 
     rb = tmp_path / "previous.param"
+    # read-back timeout and linger sized for a loaded machine (the default 1-s timeout failed
+    # here once in CI while other jobs ran; the link's timing is not what this test is about)
     push = PushSettings(rb, after_healthy_s=5.0, max_induced_sigma=1.0,
-                        max_permanent_sigma_nT=5000.0)
+                        max_permanent_sigma_nT=5000.0, timeout_s=3.0)
     summary, rr, _, events = _e2e(flight, Autopilot.ARDUPILOT, Route.ARDUPILOT_EXTNAV, tmp_path,
-                                  AP_CAL, push=push, linger=6.0)
+                                  AP_CAL, push=push, linger=12.0)
     assert summary.push is not None and summary.push.ok, events
     prev = read_param_file(rb)
     assert prev["COMPASS_OFS_X"] == pytest.approx(AP_CAL["COMPASS_OFS_X"])

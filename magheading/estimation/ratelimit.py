@@ -25,7 +25,9 @@ the estimate after block ``b``; a row inside block ``b`` gets the estimate after
 and field by their known increments), with each σ grown by its random walk over the time in
 between (and heading's by the turn noise over the angle turned).  Rows before the first block
 is complete get the engine's update of row 0 alone, propagated the same way; that update is
-not part of the state the blocks run on (row 0 enters once, in block 0).  ``nis`` is that of
+not part of the state the blocks run on (row 0 enters once, in block 0).  The state the
+blocks run on takes its prior heading from block 0's mean measurement
+(:func:`heading_from_first_block`), not from row 0 alone.  ``nis`` is that of
 the completing row's block update (NaN on the other rows, so the NIS tests see each update
 once); ``gated``, ``warmup`` and the other per-update columns are those of the source block.
 
@@ -60,6 +62,7 @@ __all__ = [
     "row_deltas",
     "BlockSamples",
     "RowSources",
+    "heading_from_first_block",
     "row_sources",
     "block_inputs",
     "block_samples",
@@ -347,9 +350,13 @@ def run_rate_limited(engine: Engine, state: FilterState, inputs: FilterInputs,
         return st, out, 1
     _, out0 = engine.run(state, inputs, 0, 1)  # row 0 alone: the rows before block 0 ends
     rows = row_sources(inputs, m)
+    bout = None
     st = state.copy()
-    bout = (engine.run_into(st, block_inputs(inputs, rows.blocks, m))
-            if len(rows.blocks.dt_s) else None)
+    if len(rows.blocks.dt_s):
+        bi = block_inputs(inputs, rows.blocks, m)
+        st = heading_from_first_block(state, engine.config, bi.mag_nT[0],
+                                      float(bi.pitch_rad[0]), float(bi.roll_rad[0]))
+        bout = engine.run_into(st, bi)
 
     def blk(name: str) -> np.ndarray | None:
         return None if bout is None else getattr(bout, name)
@@ -362,6 +369,44 @@ def run_rate_limited(engine: Engine, state: FilterState, inputs: FilterInputs,
     for name in ("nis", "loglik"):
         getattr(res, name)[:] = rows.per_update(getattr(out0, name), blk(name))
     return st, res, m
+
+
+def heading_from_first_block(state: FilterState, config: FilterConfig, mag_nT: np.ndarray,
+                             pitch_rad: float, roll_rad: float) -> FilterState:
+    """The state the blocks of a log start from: the prior before row 0 (``state``, not
+    modified) with its heading taken from the first block's mean measurement instead of row
+    0's alone.
+
+    The prior's heading is the first measurement compensated with the prior coefficients
+    (:func:`~.start.initial_state`); at a high rate one raw sample is far noisier than the
+    block means the filter then runs on, and that sample stays the heading prior of every
+    start-window fit.  Causal: the blocks' state is first used at the row that completes block
+    0, which has seen all its samples (the rows before it keep the update of row 0 alone).
+    Measured 2026-12-21 on BROAD 03 at the full 285.7 Hz: with row 0 alone the first 50 s sat
+    +1.5 to +4.4 deg off (up to 38 deg in the first 10 s, against -0.4 to +0.9 deg for the same
+    trial read at 28.6 Hz), which moved the trial's one-offset score.  A finite measurement and
+    attitude are needed; otherwise ``state`` is returned as it is.
+    """
+    from ..frames import tilt_compensated_heading
+
+    st = state.copy()
+    if config.init_samples != 1:
+        return st  # a prior already averaged over samples (non-causal by the user's choice)
+    mag = np.asarray(mag_nT, float)
+    if not (np.all(np.isfinite(mag)) and math.isfinite(pitch_rad) and math.isfinite(roll_rad)):
+        return st
+    A0 = np.asarray(config.induced_prior, float).reshape(3, 3)
+    p0 = np.asarray(config.permanent_prior_nT, float)
+    corrected = np.linalg.solve(np.eye(3) + A0, mag - p0)
+    psi = float(tilt_compensated_heading(corrected[None, :], np.array([pitch_rad]),
+                                         np.array([roll_rad]))[0])
+    if not math.isfinite(psi):
+        return st
+    st.x[HEADING] = psi
+    st.x_lin[HEADING] = psi
+    if st.prior_x is not None:
+        st.prior_x[HEADING] = psi
+    return st
 
 
 @dataclass(frozen=True)
@@ -522,6 +567,11 @@ class BlockStream:
                            self.m, self._tail, self._att,
                            self._blocks == 0 and self.start_of_log)
         self._buf = []
+        if self._blocks == 0 and self.start_of_log:
+            # the prior's heading from the first block's mean (as run_rate_limited)
+            self.state = heading_from_first_block(self.state, self.config, bs.mag_nT[0],
+                                                  float(bs.pitch_rad[0]),
+                                                  float(bs.roll_rad[0]))
         self._blocks += 1
         warm = self.state.in_start_window
         info = self.engine.advance(self.state, Sample(
