@@ -278,3 +278,33 @@ def test_broad_full_rate_acceptance_inside_two_sigma(shared_data):
     """Issue 11 acceptance: ≥ 85 % of the errors inside 2σ on every undisturbed trial."""
     shares = {t: _broad_score(shared_data, t).inside_2sigma for t in _TRIALS}
     assert min(shares.values()) >= 0.85, shares
+
+
+def test_blocks_start_from_the_first_block_mean_like_a_block_averaged_log():
+    """The state the blocks run on is the filter run on the block means from their own first
+    sample (ratelimit.heading_from_first_block): its prior heading is block 0's mean, not row
+    0 alone, so a noisy first raw sample does not stay the heading prior of every start-window
+    fit.  The end state equals the engine run on the block inputs from their own prior; with
+    row 0's heading as that prior (the rule before 2026-12-21) it does not."""
+    from magheading.estimation.engine import Engine
+    from magheading.estimation.inputs import prepare_inputs
+    from magheading.estimation.layout import HEADING
+    from magheading.estimation.ratelimit import block_inputs, row_sources, run_rate_limited
+
+    rec = _high_rate_record()
+    df = rec.data.copy()
+    df.loc[0, "mag_x_nT"] += 3000.0  # one bad first raw sample (a block mean divides it by 4)
+    inputs = prepare_inputs(replace(rec, data=df))
+    cfg = FilterConfig(start_window_s=30.0)
+    engine = Engine(cfg)
+    prior = engine.initial_state(inputs)
+    st, _out, m = run_rate_limited(engine, prior, inputs, cfg.max_update_rate_hz)
+    assert m == 4
+    bi = block_inputs(inputs, row_sources(inputs, m).blocks, m)
+    direct, _ = engine.run(engine.initial_state(bi), bi)
+    np.testing.assert_allclose(st.x, direct.x, rtol=0, atol=1e-9)
+    # the test can tell: the blocks run from row 0's prior end elsewhere
+    from_row0, _ = engine.run(prior, bi)
+    # (measured 2026-12-21: priors 2.1 deg apart, end states 0.0056 deg apart after the
+    # 30-s window of this manoeuvring flight)
+    assert abs(math.degrees(from_row0.x[HEADING] - direct.x[HEADING])) > 1e-3
