@@ -150,15 +150,17 @@ def _propagated_heading_sigma_deg(data: pd.DataFrame, healthy: int, start: int,
     This is the σ of the heading from which :func:`_hard_iron_at` solves the new permanent
     field, so the restart prior says what the restart assumes: the heading was carried over
     the divergence, the permanent field changed."""
+    from .estimation.layout import HEADING
+
     step = _heading_steps(data)
     sig0 = float(row.get("heading_mag_sigma_deg", np.nan))
     if step is None or not np.isfinite(sig0):
         return cap_deg
-    dt = float(data["time_s"].to_numpy(float)[start] - data["time_s"].to_numpy(float)[healthy])
-    turned_deg = float(np.degrees(np.sum(np.abs(step[healthy + 1:start + 1]))))
-    var = (sig0**2 + config.heading_rw_deg_rts**2 * max(dt, 0.0)
-           + config.heading_turn_rw_deg_rtdeg**2 * turned_deg)
-    return float(min(np.sqrt(var), cap_deg))
+    t = data["time_s"].to_numpy(float)
+    turned_rad = float(np.sum(np.abs(step[healthy + 1:start + 1])))
+    var = (np.radians(sig0) ** 2 + config.q_rate[HEADING] * max(float(t[start] - t[healthy]), 0.0)
+           + config.heading_turn_q * turned_rad)
+    return float(min(np.degrees(np.sqrt(var)), cap_deg))
 
 
 def _heading_from_first_measurement(inputs: Any, x: np.ndarray) -> float | None:

@@ -39,8 +39,8 @@ class HealthConfig:
     Measured 2026-12-21 on the textbook flight, seeds 21-25, a 6000/-5000/4000 nT step at
     240 s, restart at 260 s in straight flight: with 5 deg the window refits walked the
     heading 1.8 deg RMS away at a claimed 1.2 deg (the flight turns no more, so heading and
-    permanent field stay confounded); with the carried σ (about 0.12 deg) see
-    ``tests/test_pipeline.py``.
+    permanent field stay confounded); with the carried σ (0.19 deg) 0.02-0.11 deg RMS at σ
+    0.21 deg (``tests/test_pipeline.py``).
     """
 
     nis_window_s: float = 10.0

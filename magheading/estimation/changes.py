@@ -134,8 +134,8 @@ class SwitchingConfig:
         filtering.  At the end the change is declared if the probability is still above the
         threshold and the window's residuals are a body-fixed offset (see ``body_*``);
         otherwise the window's samples (which the nominal channel did not use) are flagged as
-        disturbed and the filter goes on with the nominal channel.  The declaration time is the end of the window (the jump is measured from the
-        onset).  With ``revert``, a confirmed change that the kept model explains better than
+        disturbed and the filter goes on with the nominal channel.  The declaration time is
+        the end of the window (the jump is measured from the onset).  With ``revert``, a confirmed change that the kept model explains better than
         the changed channel over the samples since it was suspected is a return (the probe
         with the kept model keeps updating through the window).  0: declare at the crossing.
         1 s (default since 2026-12-21): a short misfit that does not last is no change.  On

@@ -55,6 +55,7 @@ from .config import FilterConfig
 from .engine import Engine, FilterState, RunOutput, Sample, UpdateInfo
 from .inputs import FieldPrior, FilterInputs
 from .layout import FIELD, HEADING, INCLINATION, StateLayout
+from .start import compensated_heading
 
 __all__ = [
     "block_mean",
@@ -387,19 +388,15 @@ def heading_from_first_block(state: FilterState, config: FilterConfig, mag_nT: n
     trial read at 28.6 Hz), which moved the trial's one-offset score.  A finite measurement and
     attitude are needed; otherwise ``state`` is returned as it is.
     """
-    from ..frames import tilt_compensated_heading
-
     st = state.copy()
     if config.init_samples != 1:
         return st  # a prior already averaged over samples (non-causal by the user's choice)
     mag = np.asarray(mag_nT, float)
     if not (np.all(np.isfinite(mag)) and math.isfinite(pitch_rad) and math.isfinite(roll_rad)):
         return st
-    A0 = np.asarray(config.induced_prior, float).reshape(3, 3)
-    p0 = np.asarray(config.permanent_prior_nT, float)
-    corrected = np.linalg.solve(np.eye(3) + A0, mag - p0)
-    psi = float(tilt_compensated_heading(corrected[None, :], np.array([pitch_rad]),
-                                         np.array([roll_rad]))[0])
+    psi = float(compensated_heading(mag[None, :], np.array([pitch_rad]), np.array([roll_rad]),
+                                    np.asarray(config.induced_prior, float).reshape(3, 3),
+                                    np.asarray(config.permanent_prior_nT, float))[0])
     if not math.isfinite(psi):
         return st
     st.x[HEADING] = psi

@@ -32,6 +32,15 @@ def start_window_end(dt_s: np.ndarray, start_window_s: float) -> int:
     return int(np.searchsorted(elapsed, start_window_s, side="left"))
 
 
+def compensated_heading(mag_nT: np.ndarray, pitch_rad: np.ndarray, roll_rad: np.ndarray,
+                        A: np.ndarray, p_nT: np.ndarray) -> np.ndarray:
+    """Heading of each measurement, rad (K,): ``mag_nT`` (K, 3) compensated with the
+    coefficients ``A`` (3, 3) and ``p_nT`` (3,), tilt-compensated with the attitude reference
+    (K,) each, rad."""
+    corrected = np.linalg.solve(np.eye(3) + A, (np.asarray(mag_nT, float) - p_nT).T).T
+    return tilt_compensated_heading(corrected, pitch_rad, roll_rad)
+
+
 def heading_from_measurements(inputs: FilterInputs, A: np.ndarray, p_nT: np.ndarray,
                               rows: np.ndarray) -> float:
     """Heading at the first row of ``inputs`` from the measurements of ``rows``, rad.
@@ -41,8 +50,8 @@ def heading_from_measurements(inputs: FilterInputs, A: np.ndarray, p_nT: np.ndar
     first row by the known heading increments; the result is their circular mean.
     """
     rows = np.asarray(rows, int)
-    corrected = np.linalg.solve(np.eye(3) + A, (inputs.mag_nT[rows] - p_nT).T).T
-    psi = tilt_compensated_heading(corrected, inputs.pitch_rad[rows], inputs.roll_rad[rows])
+    psi = compensated_heading(inputs.mag_nT[rows], inputs.pitch_rad[rows],
+                              inputs.roll_rad[rows], A, p_nT)
     cum, _ = cumulative_offsets(inputs.rates_rad_s, inputs.dt_s, inputs.increments, 0)
     psi0 = psi - cum[rows, 0]
     return float(np.arctan2(np.mean(np.sin(psi0)), np.mean(np.cos(psi0))))
