@@ -71,7 +71,10 @@ class FilterConfig:
     varying attitude-reference error (the Gauss–Markov and Schuler errors of an aided INS,
     0.03° over minutes for a tactical unit) is a slowly varying misalignment, i.e. a drifting
     ``A`` (≈ 4·10⁻⁵/√s for 0.03° with a 5-min time constant); temperature moves the scale by
-    10–40 ppm/K and the bias by about 1 nT/K.  The values chosen: ``docs/tuning.md``
+    10–40 ppm/K and the bias by about 1 nT/K; switched loads too small for the step test
+    (below, tens of nT every few minutes) move the permanent field in steps the filter can only
+    follow as a walk (1.5 nT/√s since 2026-12-21, 0.5 before: the σ claimed in cruise was too
+    small for the error those steps leave).  The values chosen: ``docs/tuning.md``
     (coefficient random walks).
 
     Lag/delay state (``lag``; None: on for the anchored filter, off for the paper's EKF): a
@@ -193,7 +196,7 @@ class FilterConfig:
     inclination_rw_deg_rts: float = 0.01
     field_rw_nT_rts: float = 5.0
     induced_rw_rts: float = 1e-5
-    permanent_rw_nT_rts: float = 0.5
+    permanent_rw_nT_rts: float = 1.5
     mag_noise_nT: float = 10.0
     attitude_noise_deg: float = 0.05
     gate_probability: float = 0.99999
