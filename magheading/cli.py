@@ -799,6 +799,8 @@ def montecarlo_command(
         say(f"heading after {full['after_s']:.0f} s: pooled RMSE "
             f"{math.degrees(chk['rmse']):.4g}°, pooled PCRB "
             f"{math.degrees(chk['pcrb']):.4g}°, ratio {chk['ratio']:.3g}")
+        for knows in full["bound_knows"]:
+            say(f"note: {knows}")
         if chk["warning"]:
             typer.echo(f"WARNING: {chk['warning']}", err=True)
 

@@ -150,3 +150,24 @@ def test_window_summary_fields_and_errors():
         C.window_summary(ds, after_s=1e6)
     with pytest.raises(ValueError, match="lacks variable"):
         C.nees(ds.drop_vars("sigma"))
+
+
+def test_bound_knowledge_names_switch_times_inside_the_flight():
+    """The bound's known switching times are named (on at 0 s and after the end are not
+    switches the filter has to find); nothing without a scenario or without loads."""
+    import json
+
+    ds = _synthetic(np.random.default_rng(5), runs=2, times=100)  # time 0…99 s
+    assert C.bound_knowledge(ds) == []
+    car = {"interference": [{"on_s": 0.0, "off_s": 42.0}, {"on_s": 60.5, "off_s": 400.0}],
+           "events": [{"time_s": 70.0}]}
+    ds.attrs["scenario_json"] = json.dumps({"carrier": car})
+    notes = C.bound_knowledge(ds)
+    assert len(notes) == 2
+    assert "2 switching times" in notes[0] and "42, 60.5 s" in notes[0]
+    assert "400" not in notes[0]
+    assert "70 s" in notes[1]
+    ds.attrs["scenario_json"] = json.dumps({"carrier": {"interference": [], "events": []}})
+    assert C.bound_knowledge(ds) == []
+    ds["pcrb"] = ds["sigma"]
+    assert C.pcrb_check(ds, after_s=0.0)["bound_knows"] == []

@@ -26,7 +26,10 @@ PCRB check
     :func:`pcrb_check`).  An estimator cannot beat a bound: a pooled ratio below
     :data:`~magheading.analysis.bounds.PCRB_WARNING_RATIO` (0.85) means the simulator and the
     bound disagree, and is reported as a warning.  One flight alone says little (its error can
-    be one slowly varying draw), hence the pooling.
+    be one slowly varying draw), hence the pooling.  The bound is informed of what the
+    scenario fixes in time: the switching times of the carrier's loads and its change events
+    enter it as known (:mod:`~magheading.analysis.bounds`), while the filter has to find them;
+    :func:`bound_knowledge` names them, and a ratio above 1 is to be read with them.
 Whiteness
     The campaign keeps no innovation vectors, so whiteness is tested on the NIS sequence of each
     run after the start window: for independent innovations the NIS values are independent and
@@ -55,6 +58,7 @@ __all__ = [
     "whiteness",
     "window_summary",
     "pcrb_check",
+    "bound_knowledge",
     "pooled_pcrb",
     "convergence_time_s",
     "TWO_SIGMA_SHARE",
@@ -208,14 +212,15 @@ def pcrb_check(ds: xr.Dataset, after_s: float | None = None,
     dict
         Per state: ``rmse``, ``pcrb``, ``ratio`` (pooled RMSE / pooled PCRB) and ``warning``
         (a sentence when the ratio is below ``PCRB_WARNING_RATIO``, else ``""``); plus
-        ``after_s`` and ``threshold``.
+        ``after_s``, ``threshold`` and ``bound_knows`` (:func:`bound_knowledge`).
     """
     from .bounds import PCRB_WARNING_RATIO, pooled_ratio
 
     _check(ds, "pcrb", "error")
     t0 = convergence_time_s(ds) if after_s is None else float(after_s)
     w = ds.sel(time=ds["time"] >= t0)
-    out: dict[str, Any] = {"after_s": t0, "threshold": PCRB_WARNING_RATIO}
+    out: dict[str, Any] = {"after_s": t0, "threshold": PCRB_WARNING_RATIO,
+                           "bound_knows": bound_knowledge(ds)}
     for st in states:
         e = w["error"].sel(state=st).values
         b = w["pcrb"].sel(state=st)
@@ -227,6 +232,40 @@ def pcrb_check(ds: xr.Dataset, after_s: float | None = None,
                     f"{pc:.3g} (< {PCRB_WARNING_RATIO}): an estimator cannot beat its bound, so "
                     "the simulator and the bound disagree")
         out[str(st)] = {"rmse": rmse_v, "pcrb": pc, "ratio": ratio, "warning": warn}
+    return out
+
+
+def bound_knowledge(ds: xr.Dataset) -> list[str]:
+    """What the campaign's PCRB knows that the filter must find by itself, one sentence per
+    kind (empty when nothing, or when the campaign holds no scenario).
+
+    Read from the ``scenario_json`` attribute: the on/off times of the switched loads
+    (``carrier.interference``) inside the flight and the carrier's change events.  The bound
+    takes each as a state switched in at its known time; a filter that must detect the switch
+    (or follow it as a random walk) cannot reach it there.  Measured on ``seed-paper``
+    (2026-12-25, 20 runs over the truth, heading after 5 min): with its three loads the
+    anchored filter is 1.68 × the pooled bound, with the loads removed from the scenario 1.35 ×.
+    """
+    import json
+
+    try:
+        scn = json.loads(str(ds.attrs["scenario_json"]))
+    except (KeyError, ValueError):
+        return []
+    end = float(ds["time"].values[-1]) if "time" in ds.coords and ds.sizes.get("time") else np.inf
+    car = scn.get("carrier") or {}
+    times = sorted({float(t) for src in car.get("interference") or ()
+                    for t in (src.get("on_s"), src.get("off_s"))
+                    if t is not None and 0.0 < float(t) < end})
+    out = []
+    if times:
+        out.append(f"the bound knows the {len(times)} switching times of the carrier's loads "
+                   f"({', '.join(f'{t:g}' for t in times)} s), which the filter has to detect "
+                   "or follow as a walk: an estimator without them is expected above it")
+    ev = [float(e["time_s"]) for e in car.get("events") or () if "time_s" in e]
+    if ev:
+        out.append(f"the bound knows the change times of the carrier field "
+                   f"({', '.join(f'{t:g}' for t in sorted(ev))} s)")
     return out
 
 

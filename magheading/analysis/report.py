@@ -125,6 +125,9 @@ def render_report(ds: xr.Dataset, *, after_s: float | None = None,
         note = ("PCRB pooled over runs (root mean square over runs and time), along each run's "
                 "own truth.")
         parts.append(f"<p>{_esc(note)}</p>")
+        for knows in chk.get("bound_knows", []):
+            parts.append(f"<p class='note' id='pcrb-knows'>{_esc(knows[0].upper() + knows[1:])}."
+                         "</p>")
         for wtxt in warns:
             parts.append(f"<p class='warning' id='pcrb-warning'><b>Warning:</b> {_esc(wtxt)}</p>")
 
