@@ -166,3 +166,23 @@ def test_a_long_window_fits_the_ring(stepped):
     assert st.load_buf is not None and st.load_buf.shape[0] == MAX_CANDIDATES
     t = rec.time_s[out.load_step]
     assert len(t) == 1 and ON_S < t[0] < ON_S + 3.0
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_declaration_in_level_flight_adds_no_heading_information(seed):
+    """Straight and level, the heading is limited by the coefficients' prior (SPEC §3): a
+    declared step adds uncertainty to the state and can take none away.  Resetting the
+    Jacobian's anchor to the estimate at the declaration (as the test first did) turned the
+    geometry of the unobservable heading rotation once, and the heading σ fell from 8.5° to
+    5.2° within 0.2 s on this flight (NEES of the level-cruise campaign 9.9)."""
+    rec = simulate(load_scenario("level-cruise"), seed=seed, minutes=6.0)  # de-icing on at 300 s
+    inp = prepare_inputs(rec)
+    eng = Engine(FilterConfig())
+    st, out = eng.run(eng.initial_state(inp), inp)
+    t = rec.time_s
+    declared = t[out.load_step]
+    assert declared.size >= 1 and np.any(np.abs(declared - 300.0) < 3.0), declared
+    sig = np.degrees(out.sigma[:, HEADING])
+    before = sig[np.searchsorted(t, 299.0)]
+    after = sig[(t > 300.0) & (t < 320.0)]
+    assert np.all(after > 0.97 * before), (before, after.min())

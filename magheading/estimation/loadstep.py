@@ -21,7 +21,11 @@ innovations as they are).  A step is declared when the best candidate's statisti
 exceeds ``load_step_threshold``, that candidate has ``load_step_min_s`` of samples after it, and
 the flight was steady from ``load_step_pre_s`` before it until now.  The state is then
 corrected, ``x += (E − F) ν̂``, which also gives back the heading the filter had turned, and
-``P += (E − F) (C + Q_j⁻¹)⁻¹ (E − F)ᵀ``; the candidates restart.  Nothing is tested during the
+``P += (E − F) (C + Q_j⁻¹)⁻¹ (E − F)ᵀ``; the candidates restart.  The Jacobian's anchor
+(``x_lin``) stays where it is: moved to the corrected estimate, it turned the geometry of the
+unobservable heading rotation once, and in level flight the heading σ fell from 8.5° to 5.2°
+within 0.2 s of a declaration (the level-cruise campaign's heading NEES 9.9 → 4.8 without it;
+``tests/test_load_steps.py``).  Nothing is tested during the
 start window and for ``load_step_arm_s`` after it (the coefficients still settle: measured
 false alarms up to a statistic of 230 in the first 2 minutes after the window).
 
@@ -285,8 +289,6 @@ def load_step_update(x: np.ndarray, P: np.ndarray, x_lin: np.ndarray, ws: np.nda
             P[m, m2] += s
             if m2 != m:
                 P[m2, m] = P[m, m2]
-    for i in range(3):
-        x_lin[i] = x[i]
     meta[LS_COUNT] = 0.0
     meta[LS_HEAD] = 0.0
     meta[LS_STEPS] += 1.0
