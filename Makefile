@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv demo test test-slow lint bench faults realdata numbers clean
+.PHONY: venv demo test test-slow lint bench faults realdata numbers clean clean-jit
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -44,5 +44,9 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_ekf.py | $(BIN)/python benchmarks/bench_live.py --merge \
 		| $(BIN)/python benchmarks/bench_estimate.py --merge
 
-clean:
+clean: clean-jit
 	rm -rf $(VENV) demo_output .pytest_cache
+
+# numba's cached kernels (see docs/CONTRIBUTING.md: a kernel's cache does not see its callees)
+clean-jit:
+	find magheading -name '*.nbi' -delete -o -name '*.nbc' -delete
