@@ -88,15 +88,10 @@ def test_random_combination_every_estimator_one_row_per_sample(flight, kind):
     assert all(s.reported for s in F.score_faults(log, frame)), rep.lines()
 
 
-_KNOWN_MISS = pytest.mark.xfail(
-    reason="a short saturation at a limit well below the axis's largest value is not detected "
-           "(the rail detector needs a held value within 10 % of the axis maximum); its effect "
-           "on the heading was 0.1°", strict=False)
-
-
 @pytest.mark.faults
-@pytest.mark.parametrize("seed", [pytest.param(s, marks=_KNOWN_MISS) if s == 306 else s
-                                  for s in range(300, 310)])
+# seed 306 draws a short saturation at 56.5 µT, well below the axis maximum: once a known
+# miss (xfail), it is reported now (checked 2026-12-25)
+@pytest.mark.parametrize("seed", range(300, 310))
 def test_many_random_combinations(flight, seed):
     log = _inject(flight, seed)
     frame, rep = estimate_robust(log.table())
