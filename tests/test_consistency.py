@@ -159,15 +159,16 @@ def test_bound_knowledge_names_switch_times_inside_the_flight():
 
     ds = _synthetic(np.random.default_rng(5), runs=2, times=100)  # time 0…99 s
     assert C.bound_knowledge(ds) == []
-    car = {"interference": [{"on_s": 0.0, "off_s": 42.0}, {"on_s": 60.5, "off_s": 400.0}],
-           "events": [{"time_s": 70.0}]}
+    car = {"interference": [{"on_s": 0.0, "off_s": 42.0}, {"on_s": 60.5, "off_s": 400.0}]}
     ds.attrs["scenario_json"] = json.dumps({"carrier": car})
+    ds.attrs["change_event_times_s"] = json.dumps([70.0])
     notes = C.bound_knowledge(ds)
     assert len(notes) == 2
     assert "2 switching times" in notes[0] and "42, 60.5 s" in notes[0]
     assert "400" not in notes[0]
     assert "70 s" in notes[1]
-    ds.attrs["scenario_json"] = json.dumps({"carrier": {"interference": [], "events": []}})
+    ds.attrs["scenario_json"] = json.dumps({"carrier": {"interference": []}})
+    ds.attrs["change_event_times_s"] = "[]"
     assert C.bound_knowledge(ds) == []
     ds["pcrb"] = ds["sigma"]
     assert C.pcrb_check(ds, after_s=0.0)["bound_knows"] == []

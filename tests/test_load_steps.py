@@ -173,8 +173,9 @@ def test_a_declaration_in_level_flight_adds_no_heading_information(seed):
     """Straight and level, the heading is limited by the coefficients' prior (SPEC §3): a
     declared step adds uncertainty to the state and can take none away.  Resetting the
     Jacobian's anchor to the estimate at the declaration (as the test first did) turned the
-    geometry of the unobservable heading rotation once, and the heading σ fell from 8.5° to
-    5.2° within 0.2 s on this flight (NEES of the level-cruise campaign 9.9)."""
+    geometry of the unobservable heading rotation once: on run 1 of the level-cruise campaign
+    the heading σ fell from 8.5° to 5.2° within 0.2 s (the campaign's NEES 9.9), and on these
+    two flights it fails this test."""
     rec = simulate(load_scenario("level-cruise"), seed=seed, minutes=6.0)  # de-icing on at 300 s
     inp = prepare_inputs(rec)
     eng = Engine(FilterConfig())

@@ -39,6 +39,7 @@ Whiteness
 
 from __future__ import annotations
 
+import json
 from typing import Any, cast
 
 import numpy as np
@@ -239,15 +240,14 @@ def bound_knowledge(ds: xr.Dataset) -> list[str]:
     """What the campaign's PCRB knows that the filter must find by itself, one sentence per
     kind (empty when nothing, or when the campaign holds no scenario).
 
-    Read from the ``scenario_json`` attribute: the on/off times of the switched loads
-    (``carrier.interference``) inside the flight and the carrier's change events.  The bound
+    Read from the campaign's attributes: the on/off times of the switched loads inside the
+    flight (``carrier.interference`` of ``scenario_json``) and the change event times
+    (``change_event_times_s``, as :mod:`.montecarlo` stores them).  The bound
     takes each as a state switched in at its known time; a filter that must detect the switch
     (or follow it as a random walk) cannot reach it there.  Measured on ``seed-paper``
     (2026-12-25, 20 runs over the truth, heading after 5 min): with its three loads the
     anchored filter is 1.68 × the pooled bound, with the loads removed from the scenario 1.35 ×.
     """
-    import json
-
     try:
         scn = json.loads(str(ds.attrs["scenario_json"]))
     except (KeyError, ValueError):
@@ -262,7 +262,7 @@ def bound_knowledge(ds: xr.Dataset) -> list[str]:
         out.append(f"the bound knows the {len(times)} switching times of the carrier's loads "
                    f"({', '.join(f'{t:g}' for t in times)} s), which the filter has to detect "
                    "or follow as a walk: an estimator without them is expected above it")
-    ev = [float(e["time_s"]) for e in car.get("events") or () if "time_s" in e]
+    ev = [float(t) for t in json.loads(str(ds.attrs.get("change_event_times_s", "[]")))]
     if ev:
         out.append(f"the bound knows the change times of the carrier field "
                    f"({', '.join(f'{t:g}' for t in sorted(ev))} s)")

@@ -130,7 +130,7 @@ def _jump_information(row: np.ndarray, n: int, prior_inv: float, A: np.ndarray,
 
 
 @jit_kernel
-def load_step_update(x: np.ndarray, P: np.ndarray, x_lin: np.ndarray, ws: np.ndarray,
+def load_step_update(x: np.ndarray, P: np.ndarray, ws: np.ndarray,
                      wj: np.ndarray, gated: bool, rates: np.ndarray, dt: float,
                      buf: np.ndarray, meta: np.ndarray, par: np.ndarray,
                      scratch: np.ndarray) -> bool:
@@ -139,8 +139,8 @@ def load_step_update(x: np.ndarray, P: np.ndarray, x_lin: np.ndarray, ws: np.nda
     Call after the update of a usable measurement (``ws``/``wj`` hold its record: ``H`` in
     ``ws[:, :n]``, the innovation in ``ws[:, n + 6]``, the gain in ``wj[:, n:2n]`` and ``S`` in
     ``wj[:, 4n:4n + 3]``).  ``rates`` (3,) are the sample's rate inputs, rad/s.  Returns True
-    when a step was declared (``x``, ``P`` and the anchor of heading, inclination and field are
-    then corrected in place).  ``scratch`` ((20 + 2n), 3): work space
+    when a step was declared (``x`` and ``P`` are then corrected in place; the Jacobian's
+    anchor is left alone, see the module docstring).  ``scratch`` ((20 + 2n), 3): work space
     (:func:`load_step_scratch`).
     """
     if par[0] < 0.5:

@@ -190,7 +190,7 @@ def run_steps(
         out_loglik[k] = ll
         out_step[k] = False
         if np.isfinite(nis):
-            out_step[k] = load_step_update(x, P, x_lin, ws, wj, gated, rk, dt[k], ls_buf,
+            out_step[k] = load_step_update(x, P, ws, wj, gated, rk, dt[k], ls_buf,
                                            ls_meta, ls_par, ls_scratch)
         for i in range(n):
             out_x[k, i] = x[i]
