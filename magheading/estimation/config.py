@@ -161,8 +161,9 @@ class FilterConfig:
     normalized innovation averaged over ``correlation_time_s`` is compared with what white
     innovations give (its mean square over ``correlation_average_s``); the ratio, at most
     ``correlation_max_inflation``, multiplies that axis's noise variance.  ``correlation_time_s``
-    is 5 s since 2026-12-21 (10 s before).  Measurements of 10 s against 5 s and
-    20 s: ``docs/tuning.md`` (correlation time).
+    is 10 s (5 s from 2026-12-21 to 2026-12-25; back to 10 s with the later defaults, which
+    made 10 s the better choice on the simulator and on the worst BROAD trial).  Measurements:
+    ``docs/tuning.md`` (correlation time).
 
     Steps of the permanent field (``load_steps``; ``None``: on for the anchored filter, off
     for the paper's EKF): a switched electrical load is a step of the carrier field, which
@@ -239,7 +240,7 @@ class FilterConfig:
     noise_prior_strength: float = 2.0
     noise_innovation_cap: float = 25.0
     correlated_noise: bool = True
-    correlation_time_s: float = 5.0
+    correlation_time_s: float = 10.0
     correlation_average_s: float = 60.0
     correlation_max_inflation: float = 1000.0
     load_steps: bool | None = None
