@@ -43,6 +43,7 @@ from .analysis.health import (
     row_health,
 )
 from .cleaning import CleanConfig, DataFault, FaultEvent, FaultReport, clean_record, true_runs
+from .estimation.changes import events_summary
 from .record import COEFF_NAMES, FlightRecord, RecordError
 
 __all__ = ["Restart", "PipelineResult", "estimate_robust", "health_verdict"]
@@ -610,9 +611,7 @@ def _summary(opt: Any, frame: pd.DataFrame, rep: FaultReport, notes: list[str],
     summary["health"] = counts
     summary["health_verdict"] = health_verdict(frame)
     if opt.kind.follows_changes or opt.event_times_s:
-        summary["changes"] = len(events)
-        summary["change_times_s"] = [e.time_s for e in events]
-        summary["change_kinds"] = [e.kind.value for e in events]
+        summary.update(events_summary(events))
     return summary
 
 

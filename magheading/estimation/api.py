@@ -26,6 +26,7 @@ import pandas as pd
 
 from ..frames import tilt_compensated_heading, wrap_angle, wrap_deg_360
 from ..record import FlightRecord
+from .changes import events_summary
 from .ekf import FilterConfig, FilterKind, FilterResult
 from .inputs import FilterInputs, SiteOverride, prepare_inputs
 from .layout import FIELD, HEADING, INCLINATION, INDUCED, PERMANENT, StateLayout
@@ -388,9 +389,7 @@ def estimate_inputs(record: FlightRecord | None, inputs: FilterInputs,
         summary["delay_s"] = delay[0]
         summary["delay_source"] = delay[1]
     if kind.follows_changes or opt.event_times_s:
-        summary["changes"] = len(events)
-        summary["change_times_s"] = [e.time_s for e in events]
-        summary["change_kinds"] = [e.kind.value for e in events]
+        summary.update(events_summary(events))
     if evidence is not None:
         summary["eddy_evidence"] = evidence
     return EstimateOutput(frame, summary, inputs, result, events)

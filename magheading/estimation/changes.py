@@ -45,6 +45,7 @@ __all__ = [
     "motion_noise_var",
     "known_indices",
     "build_events",
+    "events_summary",
     "ChangeKind",
     "mark_settling",
     "COEFF_LABELS",
@@ -745,6 +746,13 @@ def known_indices(inputs: FilterInputs, start: int, times: tuple[float, ...]) ->
                              f"{t[start]:.1f} s); events there are not supported")
         out.add(k)
     return out
+
+
+def events_summary(events: list[ChangeEvent]) -> dict[str, Any]:
+    """The change keys of an estimate's summary: ``changes`` (count), ``change_times_s`` and
+    ``change_kinds`` (:class:`ChangeKind` values), in the events' order."""
+    return {"changes": len(events), "change_times_s": [e.time_s for e in events],
+            "change_kinds": [e.kind.value for e in events]}
 
 
 def build_events(
