@@ -70,3 +70,22 @@ def test_default_estimator_on_an_undisturbed_trial(shared_data):
     assert np.isfinite(sc.heading_rms_deg) and sc.health_verdict in ("ok", "degraded", "lost")
     md = suite_markdown({"test": [sc]}, "pytest")
     assert "| 07 |" in md and "inside 2σ" in md
+
+
+def test_rest_minus_motion_is_the_difference_of_the_settled_means():
+    """An estimate 1° high in motion and 1° low at rest (after the start window) gives −2°
+    whatever the offset; the window's rows do not count; no flag, no number."""
+    n = 600
+    ref = np.linspace(-170.0, 170.0, n)
+    moving = (np.arange(n) // 50) % 2 == 1
+    warm = np.arange(n) < 100
+    err = np.where(moving, 1.0, -1.0)
+    err[warm] = 9.0  # the window's rows would move either mean
+    frame = pd.DataFrame({"heading_mag_deg": (ref + 25.0 + err) % 360.0,
+                          "heading_mag_sigma_deg": np.full(n, 1.0), "warmup": warm})
+    sc = score_frame(frame, ref, np.zeros(n), np.zeros(n), moving)
+    assert sc["rest_minus_motion_deg"] == pytest.approx(-2.0, abs=1e-9)
+    assert score_frame(frame, ref, np.zeros(n), np.zeros(n))["rest_minus_motion_deg"] is None
+    # all rows in motion: nothing to compare
+    still = score_frame(frame, ref, np.zeros(n), np.zeros(n), np.ones(n, bool))
+    assert still["rest_minus_motion_deg"] is None

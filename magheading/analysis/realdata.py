@@ -69,6 +69,7 @@ class TrialScore:
     wall_s: float
     update_rate_hz: float | None = None  # measurement updates (FilterConfig.max_update_rate_hz)
     inside_2sigma_settled_offset: float | None = None  # offset fitted after the start window
+    rest_minus_motion_deg: float | None = None  # mean error at rest − in motion, after the window
 
     @property
     def realtime_factor(self) -> float:
@@ -76,13 +77,18 @@ class TrialScore:
 
 
 def score_frame(frame: Any, ref_heading_deg: np.ndarray, pitch_deg: np.ndarray,
-                roll_deg: np.ndarray) -> dict[str, Any]:
+                roll_deg: np.ndarray, moving: np.ndarray | None = None) -> dict[str, Any]:
     """Heading error statistics of an estimate table against a reference with one offset.
 
     Returns ``rms_deg``, ``std_deg``, ``inside_2sigma``, ``median_sigma_deg``, ``offset_deg``
     and ``rows`` over the rows with finite values and ``|pitch|, |roll| < 45°``, and
     ``inside_2sigma_settled_offset``: the same rows with the offset fitted on those of them
     after the start window (the frame's ``warmup`` column; all rows without it).
+
+    With ``moving`` (N,) bool (BROAD's ``movement`` flag), ``rest_minus_motion_deg`` is the
+    mean error of the scored rows after the start window at rest minus that of those in
+    motion (one offset cancels in the difference; None when either set is empty or without
+    ``moving``): a heading that sits elsewhere at rest than in motion shows there.
     """
     h = frame["heading_mag_deg"].to_numpy(float)
     s = frame["heading_mag_sigma_deg"].to_numpy(float)
@@ -100,11 +106,17 @@ def score_frame(frame: Any, ref_heading_deg: np.ndarray, pitch_deg: np.ndarray,
     late = ok & ~warm
     off_late = float(np.angle(np.mean(np.exp(1j * d[late])))) if late.any() else off
     e_late = np.degrees(np.angle(np.exp(1j * (d[ok] - off_late))))
+    rest_minus_motion = None
+    if moving is not None:
+        mv = np.asarray(moving, bool)[ok]
+        after = ~warm[ok]
+        if (after & mv).any() and (after & ~mv).any():
+            rest_minus_motion = float(np.mean(e[after & ~mv]) - np.mean(e[after & mv]))
     return {"rms_deg": float(np.sqrt(np.mean(e**2))), "std_deg": float(np.std(e)),
             "inside_2sigma": float(np.mean(np.abs(e) <= 2.0 * s[ok])),
             "inside_2sigma_settled_offset": float(np.mean(np.abs(e_late) <= 2.0 * s[ok])),
             "median_sigma_deg": float(np.median(s[ok])), "offset_deg": math.degrees(off),
-            "rows": int(ok.sum())}
+            "rows": int(ok.sum()), "rest_minus_motion_deg": rest_minus_motion}
 
 
 def run_trial(path: str | Path, downsample_hz: float | None = None,
@@ -121,8 +133,9 @@ def run_trial(path: str | Path, downsample_hz: float | None = None,
     t0 = time.perf_counter()
     res = estimate_robust(rec, opt)
     wall = time.perf_counter() - t0
+    moving = rec.column("movement") > 0.5 if "movement" in rec.data else None
     sc = score_frame(res.frame, rec.column("ref_heading_deg"), rec.column("pitch_deg"),
-                     rec.column("roll_deg"))
+                     rec.column("roll_deg"), moving)
     t = rec.time_s
     dur = float(t[-1] - t[0])
     return TrialScore(
@@ -134,7 +147,8 @@ def run_trial(path: str | Path, downsample_hz: float | None = None,
         health_verdict=str(res.summary.get("health_verdict")),
         restarts=len(res.report.restarts), wall_s=wall,
         update_rate_hz=res.summary.get("update_rate_hz"),
-        inside_2sigma_settled_offset=sc["inside_2sigma_settled_offset"])
+        inside_2sigma_settled_offset=sc["inside_2sigma_settled_offset"],
+        rest_minus_motion_deg=sc["rest_minus_motion_deg"])
 
 
 def run_suite(data_dir: str | Path, downsample_hz: float | None = None,
@@ -176,6 +190,8 @@ def suite_markdown(runs: dict[str, list[TrialScore]], command: str) -> str:
         "The offset is the circular mean of the error over the scored rows; \"settled offset\"",
         "scores the same rows with the offset fitted on the rows after the start window only",
         "(the converging rows otherwise make up a third of that mean and set it).",
+        "\"rest − motion\": the mean error after the start window at rest minus that in",
+        "motion (BROAD's `movement` flag); the one offset cancels in it.",
     ]
     for title, scores in runs.items():
         lines += _table(title, scores)
@@ -193,8 +209,8 @@ def _table(title: str, scores: list[TrialScore]) -> list[str]:
         "",
         "| trial | rate Hz | updates Hz | duration s | heading RMS ° | error std ° | inside 2σ "
         "| inside 2σ, settled offset | median σ ° | mean NIS | gated | delay ms | health "
-        "| restarts | real-time × |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| restarts | real-time × | rest − motion ° |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in scores:
         lines.append(
@@ -205,7 +221,8 @@ def _table(title: str, scores: list[TrialScore]) -> list[str]:
             f"{s.median_sigma_deg:.2f} | {_fmt(s.mean_nis, '.2f')} | "
             f"{100 * s.gated_share:.0f} % | "
             f"{_fmt(None if s.delay_s is None else 1e3 * s.delay_s, '.1f')} | "
-            f"{s.health_verdict} | {s.restarts} | {s.realtime_factor:.0f} |")
+            f"{s.health_verdict} | {s.restarts} | {s.realtime_factor:.0f} | "
+            f"{_fmt(s.rest_minus_motion_deg, '+.2f')} |")
     if scores:
         inside = np.array([s.inside_2sigma for s in scores])
         lines += ["", f"Share inside 2σ over the trials: {100 * inside.min():.0f}–"
