@@ -89,3 +89,45 @@ def test_rest_minus_motion_is_the_difference_of_the_settled_means():
     # all rows in motion: nothing to compare
     still = score_frame(frame, ref, np.zeros(n), np.zeros(n), np.ones(n, bool))
     assert still["rest_minus_motion_deg"] is None
+
+
+def _still_frame(n: int, t: np.ndarray) -> pd.DataFrame:
+    cols = {c: np.zeros(n) for c in ("a", "b", "c", "d", "e", "f", "g", "h", "k",
+                                      "P_nT", "Q_nT", "R_nT")}
+    return pd.DataFrame({"time_s": t, "field_nT": np.full(n, 50000.0),
+                         "inclination_deg": np.full(n, 68.0), **cols})
+
+
+def test_local_field_sigma_follows_a_modulus_departure_and_stays_zero_in_noise():
+    """A 900-nT stronger field from 120 to 160 s (the sensor set down on a magnetic support)
+    gives about 900 nT / H of σ there, and nothing on the noise before it."""
+    from magheading.analysis.realdata import local_field_sigma_deg
+
+    rng = np.random.default_rng(5)
+    t = np.arange(0.0, 200.0, 0.1)
+    n = t.size
+    u = np.array([0.3, 0.2, 0.93])
+    u /= np.linalg.norm(u)
+    modulus = 50000.0 + 50.0 * rng.standard_normal(n)
+    step = (t >= 120.0) & (t < 160.0)
+    modulus[step] += 900.0
+    mag = modulus[:, None] * u
+    loc = local_field_sigma_deg(_still_frame(n, t), mag)
+    H = 50000.0 * np.cos(np.radians(68.0))
+    assert np.all(loc >= 0.0)
+    quiet = (t > 10.0) & (t < 119.0)
+    assert np.mean(loc[quiet] > 0.0) < 0.05  # a 3-σ band: rare and small in noise
+    assert np.max(loc[quiet]) < 0.1
+    inside = (t > 130.0) & (t < 159.0)
+    expected = np.degrees(900.0 / H)
+    assert 0.6 * expected < np.median(loc[inside]) < 1.05 * expected
+    # a heading error of that turn is outside 2σ with the filter's σ, inside with both (the
+    # one offset takes a fifth of the turn from every row: σ 0.5° covers that elsewhere)
+    ref = np.linspace(-170.0, 170.0, n)
+    err = np.where(step, 0.9 * expected, 0.0) + 0.05 * rng.standard_normal(n)
+    frame = pd.DataFrame({"heading_mag_deg": (ref + err) % 360.0,
+                          "heading_mag_sigma_deg": np.full(n, 0.5)})
+    sc = score_frame(frame, ref, np.zeros(n), np.zeros(n), local_sigma_deg=loc)
+    assert sc["inside_2sigma"] < 0.85
+    assert sc["inside_2sigma_local_field"] > 0.9
+    assert score_frame(frame, ref, np.zeros(n), np.zeros(n))["inside_2sigma_local_field"] is None
