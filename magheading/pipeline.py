@@ -39,6 +39,7 @@ from .analysis.health import (
     HealthConfig,
     RowHealthConfig,
     covariance_healthy,
+    local_field_sigma_deg,
     nis_run_test,
     row_health,
 )
@@ -471,7 +472,7 @@ def estimate_robust(
             progress(e, n)
     rep.restarts.extend(restarts)
     out_frame = _assemble(pieces, n, t, t_in, rep, seg_id, restart_rows, good,
-                          base_cfg.gate if filtered else None)
+                          base_cfg.gate if filtered else None, cleaned.mag_nT)
     summary = _summary(opt, out_frame, rep, notes, events, cleaned, field_model)
     if delay_info is not None:
         summary["delay_s"], summary["delay_source"] = delay_info
@@ -498,9 +499,13 @@ def _true_heading_sigma(full: pd.DataFrame) -> None:
                                              full["declination_sigma_deg"].to_numpy(float))
 
 
-def _add_health(full: pd.DataFrame, gate: float | None) -> None:
+def _add_health(full: pd.DataFrame, gate: float | None, mag_nT: np.ndarray | None = None,
+                config: RowHealthConfig | None = None) -> None:
     """``health`` and ``sigma_inflation`` columns on the cleaned rows (in time order, causal
-    trailing window; :func:`~magheading.analysis.health.row_health`), σ columns inflated."""
+    trailing window; :func:`~magheading.analysis.health.row_health`), σ columns inflated; with
+    the cleaned magnetometer ``mag_nT`` (rows, 3), ``local_field_sigma_deg``
+    (:func:`~magheading.analysis.health.local_field_sigma_deg`) combined into the heading σ."""
+    cfg = config or RowHealthConfig()
     h = full["heading_mag_deg"].to_numpy(float)
     if gate is None or "nis" not in full:  # fixed-coefficient baselines: no innovations
         full["health"] = np.where(np.isfinite(h), Health.OK.value, Health.LOST.value)
@@ -508,20 +513,25 @@ def _add_health(full: pd.DataFrame, gate: float | None) -> None:
         _true_heading_sigma(full)
         return
     rh = row_health(full["time_s"].to_numpy(float), full["nis"].to_numpy(float),
-                    full["gated"].to_numpy(bool), full["warmup"].to_numpy(bool), gate,
-                    RowHealthConfig())
+                    full["gated"].to_numpy(bool), full["warmup"].to_numpy(bool), gate, cfg)
     health = rh.health.copy()
     health[~np.isfinite(h)] = Health.LOST.value
     full["health"] = health
     full["sigma_inflation"] = rh.sigma_inflation
     for c in _sigma_columns(full):
         full[c] = full[c].to_numpy(float) * rh.sigma_inflation
+    if cfg.local_field and mag_nT is not None:
+        loc = local_field_sigma_deg(full, mag_nT, cfg)
+        full["local_field_sigma_deg"] = loc
+        full["heading_mag_sigma_deg"] = np.hypot(full["heading_mag_sigma_deg"].to_numpy(float),
+                                                 loc)
     _true_heading_sigma(full)
 
 
 def _assemble(pieces: list[tuple[int, pd.DataFrame]], n: int, t: np.ndarray, t_in: np.ndarray,
               rep: FaultReport, seg_id: np.ndarray, restart_rows: list[int],
-              good: np.ndarray, gate: float | None) -> pd.DataFrame:
+              good: np.ndarray, gate: float | None,
+              mag_nT: np.ndarray | None = None) -> pd.DataFrame:
     """One output row per input row, in input order, with the bookkeeping columns."""
     parts = [fr.set_axis(np.arange(s, s + len(fr))) for s, fr in pieces]
     full = pd.concat(parts).reindex(np.arange(n))
@@ -529,7 +539,7 @@ def _assemble(pieces: list[tuple[int, pd.DataFrame]], n: int, t: np.ndarray, t_i
     for c in ("gated", "warmup", "disturbed"):
         if c in full:
             full[c] = full[c].astype("boolean").fillna(False).astype(bool)
-    _add_health(full, gate)
+    _add_health(full, gate, mag_nT)
     rmap = rep.row_map
     valid = rmap >= 0
     out_frame = full.iloc[np.where(valid, rmap, 0)].reset_index(drop=True)

@@ -158,11 +158,13 @@ def test_robust_pipeline_without_faults_is_the_plain_filter(flight):
     assert not rep.restarts, rep.lines()
     h = np.radians(fr["heading_mag_deg"].to_numpy())
     assert np.max(np.abs(np.angle(np.exp(1j * (h - ref.x[:, 0]))))) < TOL
-    # the pipeline inflates σ where the innovations say so; the filter's own σ is recoverable
+    # the pipeline inflates σ where the innovations say so and combines the heading σ with the
+    # local field's (health.local_field_sigma_deg); the filter's own σ is recoverable
     inflation = fr["sigma_inflation"].to_numpy()
     assert np.all(inflation >= 1.0)
-    np.testing.assert_allclose(np.radians(fr["heading_mag_sigma_deg"].to_numpy()) / inflation,
-                               ref.sigma[:, 0], rtol=TOL)
+    local = np.radians(fr["local_field_sigma_deg"].to_numpy())
+    own = np.sqrt(np.radians(fr["heading_mag_sigma_deg"].to_numpy()) ** 2 - local**2)
+    np.testing.assert_allclose(own / inflation, ref.sigma[:, 0], rtol=TOL)
 
 
 # ------------------------------------------------------------------ causality

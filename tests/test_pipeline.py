@@ -161,3 +161,40 @@ def test_verdict_starts_after_the_first_start_window_not_at_leading_rows():
     # and a flight that is bad after its window stays degraded
     health_bad = ["lost"] * 20 + ["ok"] * 300 + ["degraded"] * 300
     assert health_verdict(pd.DataFrame({"health": health_bad, "warmup": warm})) == "degraded"
+
+
+
+def test_a_local_field_the_model_lacks_widens_the_heading_sigma():
+    """The pipeline's health step combines ``local_field_sigma_deg`` into the heading σ (and so
+    into the true heading's): a 900-nT stronger field at 120–160 s, which the rows' field
+    state does not follow (a MEMS-like 300-nT noise: no update is gated), gives about
+    900 nT / H there and nothing elsewhere."""
+    from magheading.analysis.health import local_field_sigma_deg
+    from magheading.pipeline import _add_health
+
+    rng = np.random.default_rng(8)
+    t = np.arange(0.0, 200.0, 0.1)
+    n = t.size
+    u = np.array([0.3, 0.2, 0.93]) / np.linalg.norm([0.3, 0.2, 0.93])
+    modulus = 50000.0 + 300.0 * rng.standard_normal(n)
+    spot = (t >= 120.0) & (t < 160.0)
+    modulus[spot] += 900.0
+    mag = modulus[:, None] * u
+    full = pd.DataFrame({
+        "time_s": t, "heading_mag_deg": np.full(n, 10.0), "heading_mag_sigma_deg": 0.3,
+        "declination_deg": 5.0, "declination_sigma_deg": 0.4, "heading_sigma_deg": 0.5,
+        "field_nT": 50000.0, "inclination_deg": 68.0, "nis": 3.0, "gated": False,
+        "warmup": t < 20.0,
+        **{c: 0.0 for c in ("a", "b", "c", "d", "e", "f", "g", "h", "k", "P_nT", "Q_nT",
+                            "R_nT")}})
+    _add_health(full, 25.0, mag)
+    loc = full["local_field_sigma_deg"].to_numpy()
+    np.testing.assert_allclose(loc, local_field_sigma_deg(full, mag), rtol=0, atol=0)
+    s0 = 0.3 * full["sigma_inflation"].to_numpy()
+    np.testing.assert_allclose(full["heading_mag_sigma_deg"], np.hypot(s0, loc), rtol=1e-12)
+    np.testing.assert_allclose(full["heading_sigma_deg"],
+                               np.hypot(np.hypot(s0, loc), 0.4), rtol=1e-12)
+    H = 50000.0 * np.cos(np.radians(68.0))
+    inside = (t > 128.0) & (t < 159.0)
+    assert 0.5 < np.median(loc[inside]) / np.degrees(900.0 / H) < 1.05
+    assert np.mean(loc[(t > 30.0) & (t < 119.0)] > 0.0) < 0.05

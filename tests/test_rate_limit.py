@@ -270,13 +270,12 @@ def test_broad_full_rate_runs_limited_fast_and_mostly_honest(shared_data, trial)
 
 
 @pytest.mark.shared_data
-@pytest.mark.xfail(reason="issue 11 acceptance not met on every trial at defaults (measured "
-                          "2026-12-25 with the 10-s correlation time: 91, 97, 91, 83, 82, 99 % "
-                          "inside 2σ; 92, 95, 92, 84, 76, 100 % with 5 s; 65, 59, 90, 90, 79, "
-                          "99 % before the blocks' prior came from the first block mean)",
-                   strict=False)
 def test_broad_full_rate_acceptance_inside_two_sigma(shared_data):
-    """Issue 11 acceptance: ≥ 85 % of the errors inside 2σ on every undisturbed trial."""
+    """Issue 11 acceptance: ≥ 85 % of the errors inside 2σ on every undisturbed trial, with one
+    offset per trial.  Measured 2026-12-25: 94, 98, 97, 98, 88, 100 % since the heading σ takes
+    the local field's (``health.local_field_sigma_deg``: the rest spots of 01–07 sit in a field
+    250–940 nT weaker than the room's); 91, 97, 91, 83, 82, 99 % without it (an xfail until
+    then)."""
     shares = {t: _broad_score(shared_data, t).inside_2sigma for t in _TRIALS}
     assert min(shares.values()) >= 0.85, shares
 

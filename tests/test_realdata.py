@@ -101,7 +101,7 @@ def _still_frame(n: int, t: np.ndarray) -> pd.DataFrame:
 def test_local_field_sigma_follows_a_modulus_departure_and_stays_zero_in_noise():
     """A 900-nT stronger field from 120 to 160 s (the sensor set down on a magnetic support)
     gives about 900 nT / H of σ there, and nothing on the noise before it."""
-    from magheading.analysis.realdata import local_field_sigma_deg
+    from magheading.analysis.health import local_field_sigma_deg
 
     rng = np.random.default_rng(5)
     t = np.arange(0.0, 200.0, 0.1)
@@ -121,13 +121,3 @@ def test_local_field_sigma_follows_a_modulus_departure_and_stays_zero_in_noise()
     inside = (t > 130.0) & (t < 159.0)
     expected = np.degrees(900.0 / H)
     assert 0.6 * expected < np.median(loc[inside]) < 1.05 * expected
-    # a heading error of that turn is outside 2σ with the filter's σ, inside with both (the
-    # one offset takes a fifth of the turn from every row: σ 0.5° covers that elsewhere)
-    ref = np.linspace(-170.0, 170.0, n)
-    err = np.where(step, 0.9 * expected, 0.0) + 0.05 * rng.standard_normal(n)
-    frame = pd.DataFrame({"heading_mag_deg": (ref + err) % 360.0,
-                          "heading_mag_sigma_deg": np.full(n, 0.5)})
-    sc = score_frame(frame, ref, np.zeros(n), np.zeros(n), local_sigma_deg=loc)
-    assert sc["inside_2sigma"] < 0.85
-    assert sc["inside_2sigma_local_field"] > 0.9
-    assert score_frame(frame, ref, np.zeros(n), np.zeros(n))["inside_2sigma_local_field"] is None

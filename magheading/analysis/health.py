@@ -16,13 +16,15 @@ Per row (:func:`row_health`): a trailing window of the innovations gives the ``h
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.stats import chi2
 
 __all__ = ["HealthConfig", "Divergence", "nis_run_test", "covariance_healthy", "Health",
-           "RowHealthConfig", "RowHealth", "row_health"]
+           "RowHealthConfig", "RowHealth", "row_health", "local_field_sigma_deg"]
 
 
 @dataclass(frozen=True)
@@ -164,6 +166,12 @@ class RowHealthConfig:
     the start window rows are ``degraded`` (plain-EKF outputs, converging), ``lost`` only when
     no measurement arrives.  When the NIS is above
     its bound, σ is inflated by ``sqrt(mean NIS / m)``: what the innovations say.
+
+    A field the model lacks at the place (``local_field``, :func:`local_field_sigma_deg`): the
+    compensated field's modulus, averaged over ``local_field_tau_s``, departing from its mean
+    so far by more than ``local_field_band_sigma`` σ (its running spread over
+    ``local_field_spread_s``); the heading σ is combined in quadrature with ``δ / H``, the turn
+    of the horizontal field a disturbance of that size can make.
     """
 
     window_s: float = 10.0
@@ -171,12 +179,20 @@ class RowHealthConfig:
     degraded_share: float = 0.2
     lost_share: float = 0.5
     min_samples: int = 5
+    local_field: bool = True
+    local_field_tau_s: float = 2.0
+    local_field_spread_s: float = 60.0
+    local_field_band_sigma: float = 3.0
 
     def __post_init__(self) -> None:
         if not (self.window_s > 0 and 0 < self.alpha < 1
-                and 0 < self.degraded_share <= self.lost_share <= 1 and self.min_samples >= 1):
+                and 0 < self.degraded_share <= self.lost_share <= 1 and self.min_samples >= 1
+                and self.local_field_tau_s > 0 and self.local_field_spread_s > 0
+                and self.local_field_band_sigma >= 0):
             raise ValueError("RowHealthConfig: window_s > 0, 0 < alpha < 1, "
-                             "0 < degraded_share <= lost_share <= 1, min_samples >= 1")
+                             "0 < degraded_share <= lost_share <= 1, min_samples >= 1, "
+                             "local_field_tau_s > 0, local_field_spread_s > 0, "
+                             "local_field_band_sigma >= 0")
 
 
 @dataclass(frozen=True)
@@ -246,3 +262,65 @@ def row_health(
     health[degraded] = Health.DEGRADED.value
     health[lost] = Health.LOST.value
     return RowHealth(health, inflation, mean_nis, share)
+
+
+_LOCAL_COEFFS = ("a", "b", "c", "d", "e", "f", "g", "h", "k")
+
+
+def _ema(t: np.ndarray, x: np.ndarray, tau_s: float) -> np.ndarray:
+    """Causal exponential average of ``x`` over time ``t`` (per-sample factor
+    ``1 − exp(−Δt/τ)``; NaN samples hold the last value, NaN before the first finite one)."""
+    out = np.full(x.shape, np.nan)
+    v = math.nan
+    last = 0.0
+    for i in range(x.size):
+        if np.isfinite(x[i]):
+            v = x[i] if not np.isfinite(v) else v + (1.0 - math.exp(-(t[i] - last) / tau_s)) * (
+                x[i] - v)
+            last = t[i]
+        out[i] = v
+    return out
+
+
+def local_field_sigma_deg(frame: Any, mag_nT: np.ndarray,
+                          config: RowHealthConfig | None = None) -> np.ndarray:
+    """σ of a local turn of magnetic north, deg (N,), from the modulus of the compensated field.
+
+    Per row, the measurement ``mag_nT`` (N, 3) is compensated with the row's own coefficients
+    (the frame's ``a … k``, ``P_nT … R_nT``) and its modulus compared with the row's
+    ``field_nT``; that departure, averaged over ``local_field_tau_s``, is compared with its mean
+    over all rows so far (the absolute level is the inseparable common scale of T and the
+    coefficients).  What exceeds ``local_field_band_sigma`` σ of that average (the raw
+    departure's running spread over ``local_field_spread_s``, scaled to the average and to the
+    mean) is a field the model lacks at this place: a disturbance of ``δ`` nT can turn the
+    horizontal field by ``δ / H`` rad, which is returned (deg).  Causal: rows up to each row.
+
+    Why (measured 2026-12-25 on BROAD): where the sensor rests between motions the compensated
+    modulus is 250–940 nT lower than in motion at the same attitude (trials 01, 03, 05, 07),
+    the heading there sits 0.6–1.8° from its value in motion, and the filter, which holds the
+    field modulus on a slow walk, claims 0.5–0.9°.  In simulated flight the field state follows
+    the anomaly and the departure stays inside the band.
+    """
+    cfg = config or RowHealthConfig()
+    tau_s = cfg.local_field_tau_s
+    band_sigma = cfg.local_field_band_sigma
+    t = frame["time_s"].to_numpy(float)
+    A = np.stack([frame[c].to_numpy(float) for c in _LOCAL_COEFFS], axis=1).reshape(-1, 3, 3)
+    p = np.stack([frame[c].to_numpy(float) for c in ("P_nT", "Q_nT", "R_nT")], axis=1)
+    T = frame["field_nT"].to_numpy(float)
+    H = T * np.cos(np.radians(frame["inclination_deg"].to_numpy(float)))
+    m = np.asarray(mag_nT, float)
+    ok = np.all(np.isfinite(m), axis=1) & np.all(np.isfinite(p), axis=1) & np.isfinite(T)
+    dB = np.full(t.size, np.nan)
+    if ok.any():
+        c = np.linalg.solve(np.eye(3)[None] + A[ok], (m[ok] - p[ok])[..., None])[..., 0]
+        dB[ok] = np.linalg.norm(c, axis=1) - T[ok]
+    avg = _ema(t, dB, tau_s)
+    spread2 = _ema(t, (dB - avg) ** 2, cfg.local_field_spread_s)
+    n = np.cumsum(np.isfinite(dB))
+    mean = np.cumsum(np.where(np.isfinite(dB), dB, 0.0)) / np.maximum(n, 1)
+    dt = float(np.median(np.diff(t[np.isfinite(t)]))) if t.size > 1 else 1.0
+    band = band_sigma * np.sqrt(spread2 * (dt / (2.0 * tau_s) + 1.0 / np.maximum(n, 1)))
+    excess = np.maximum(np.abs(avg - mean) - band, 0.0)
+    with np.errstate(invalid="ignore"):
+        return np.nan_to_num(np.degrees(excess / H), nan=0.0)

@@ -39,20 +39,12 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["UNDISTURBED", "TrialScore", "score_frame", "local_field_sigma_deg", "run_trial",
-           "run_suite",
+__all__ = ["UNDISTURBED", "TrialScore", "score_frame", "run_trial", "run_suite",
            "suite_markdown", "main"]
 
 #: The undisturbed BROAD trials of the suite (file name prefixes).
 UNDISTURBED: tuple[str, ...] = ("01", "03", "05", "07", "10", "15")
 MAX_TILT_DEG = 45.0
-#: Time constant of the average of the compensated field's modulus departure, s.
-LOCAL_FIELD_TAU_S = 2.0
-#: Time constant of the running spread of that departure about its average, s.
-LOCAL_FIELD_SPREAD_S = 60.0
-#: Band, in σ of the average, inside which a departure is taken for noise.
-LOCAL_FIELD_BAND_SIGMA = 3.0
-_COEFFS = ("a", "b", "c", "d", "e", "f", "g", "h", "k")
 
 
 @dataclass(frozen=True)
@@ -77,7 +69,6 @@ class TrialScore:
     wall_s: float
     update_rate_hz: float | None = None  # measurement updates (FilterConfig.max_update_rate_hz)
     inside_2sigma_settled_offset: float | None = None  # offset fitted after the start window
-    inside_2sigma_local_field: float | None = None  # σ with the local field's (local_field_sigma_deg)
     rest_minus_motion_deg: float | None = None  # mean error at rest − in motion, after the window
 
     @property
@@ -85,62 +76,8 @@ class TrialScore:
         return self.duration_s / self.wall_s if self.wall_s > 0 else math.inf
 
 
-def _ema(t: np.ndarray, x: np.ndarray, tau_s: float) -> np.ndarray:
-    """Causal exponential average of ``x`` over time ``t`` (per-sample factor
-    ``1 − exp(−Δt/τ)``; NaN samples hold the last value, NaN before the first finite one)."""
-    out = np.full(x.shape, np.nan)
-    v = math.nan
-    last = 0.0
-    for i in range(x.size):
-        if np.isfinite(x[i]):
-            v = x[i] if not np.isfinite(v) else v + (1.0 - math.exp(-(t[i] - last) / tau_s)) * (
-                x[i] - v)
-            last = t[i]
-        out[i] = v
-    return out
-
-
-def local_field_sigma_deg(frame: Any, mag_nT: np.ndarray,
-                          tau_s: float = LOCAL_FIELD_TAU_S,
-                          band_sigma: float = LOCAL_FIELD_BAND_SIGMA) -> np.ndarray:
-    """σ of a local turn of magnetic north, deg (N,), from the modulus of the compensated field.
-
-    Per row, the measurement ``mag_nT`` (N, 3) is compensated with the row's own coefficients
-    (the frame's ``a … k``, ``P_nT … R_nT``) and its modulus compared with the row's ``field_nT``;
-    that departure, averaged over ``tau_s``, is compared with its mean over all rows so far
-    (the absolute level is the inseparable common scale of T and the coefficients).  What
-    exceeds ``band_sigma`` σ of that average (the raw departure's running spread over
-    :data:`LOCAL_FIELD_SPREAD_S`, scaled to the average and to the mean) is a field the
-    model lacks at this place: a disturbance of ``δ`` nT can turn the horizontal field by
-    ``δ / H`` rad, which is returned.  Causal (rows up to each row only).  A diagnostic of the
-    scoring: the filter's σ does not contain it (the magnetic heading it estimates is the
-    local one; a fixed reference frame sees the local turn as an error).
-    """
-    t = frame["time_s"].to_numpy(float)
-    A = np.stack([frame[c].to_numpy(float) for c in _COEFFS], axis=1).reshape(-1, 3, 3)
-    p = np.stack([frame[c].to_numpy(float) for c in ("P_nT", "Q_nT", "R_nT")], axis=1)
-    T = frame["field_nT"].to_numpy(float)
-    H = T * np.cos(np.radians(frame["inclination_deg"].to_numpy(float)))
-    m = np.asarray(mag_nT, float)
-    ok = np.all(np.isfinite(m), axis=1) & np.all(np.isfinite(p), axis=1) & np.isfinite(T)
-    dB = np.full(t.size, np.nan)
-    if ok.any():
-        c = np.linalg.solve(np.eye(3)[None] + A[ok], (m[ok] - p[ok])[..., None])[..., 0]
-        dB[ok] = np.linalg.norm(c, axis=1) - T[ok]
-    avg = _ema(t, dB, tau_s)
-    spread2 = _ema(t, (dB - avg) ** 2, LOCAL_FIELD_SPREAD_S)
-    n = np.cumsum(np.isfinite(dB))
-    mean = np.cumsum(np.where(np.isfinite(dB), dB, 0.0)) / np.maximum(n, 1)
-    dt = float(np.median(np.diff(t[np.isfinite(t)]))) if t.size > 1 else 1.0
-    band = band_sigma * np.sqrt(spread2 * (dt / (2.0 * tau_s) + 1.0 / np.maximum(n, 1)))
-    excess = np.maximum(np.abs(avg - mean) - band, 0.0)
-    with np.errstate(invalid="ignore"):
-        return np.nan_to_num(np.degrees(excess / H), nan=0.0)
-
-
 def score_frame(frame: Any, ref_heading_deg: np.ndarray, pitch_deg: np.ndarray,
-                roll_deg: np.ndarray, moving: np.ndarray | None = None,
-                local_sigma_deg: np.ndarray | None = None) -> dict[str, Any]:
+                roll_deg: np.ndarray, moving: np.ndarray | None = None) -> dict[str, Any]:
     """Heading error statistics of an estimate table against a reference with one offset.
 
     Returns ``rms_deg``, ``std_deg``, ``inside_2sigma``, ``median_sigma_deg``, ``offset_deg``
@@ -151,9 +88,7 @@ def score_frame(frame: Any, ref_heading_deg: np.ndarray, pitch_deg: np.ndarray,
     With ``moving`` (N,) bool (BROAD's ``movement`` flag), ``rest_minus_motion_deg`` is the
     mean error of the scored rows after the start window at rest minus that of those in
     motion (one offset cancels in the difference; None when either set is empty or without
-    ``moving``): a heading that sits elsewhere at rest than in motion shows there.  With
-    ``local_sigma_deg`` (N,) (:func:`local_field_sigma_deg`), ``inside_2sigma_local_field`` is
-    the one-offset share with σ combined with it in quadrature (None without it).
+    ``moving``): a heading that sits elsewhere at rest than in motion shows there.
     """
     h = frame["heading_mag_deg"].to_numpy(float)
     s = frame["heading_mag_sigma_deg"].to_numpy(float)
@@ -177,16 +112,11 @@ def score_frame(frame: Any, ref_heading_deg: np.ndarray, pitch_deg: np.ndarray,
         after = ~warm[ok]
         if (after & mv).any() and (after & ~mv).any():
             rest_minus_motion = float(np.mean(e[after & ~mv]) - np.mean(e[after & mv]))
-    inside_local = None
-    if local_sigma_deg is not None:
-        s_loc = np.hypot(s[ok], np.asarray(local_sigma_deg, float)[ok])
-        inside_local = float(np.mean(np.abs(e) <= 2.0 * s_loc))
     return {"rms_deg": float(np.sqrt(np.mean(e**2))), "std_deg": float(np.std(e)),
             "inside_2sigma": float(np.mean(np.abs(e) <= 2.0 * s[ok])),
             "inside_2sigma_settled_offset": float(np.mean(np.abs(e_late) <= 2.0 * s[ok])),
             "median_sigma_deg": float(np.median(s[ok])), "offset_deg": math.degrees(off),
-            "rows": int(ok.sum()), "rest_minus_motion_deg": rest_minus_motion,
-            "inside_2sigma_local_field": inside_local}
+            "rows": int(ok.sum()), "rest_minus_motion_deg": rest_minus_motion}
 
 
 def run_trial(path: str | Path, downsample_hz: float | None = None,
@@ -204,9 +134,8 @@ def run_trial(path: str | Path, downsample_hz: float | None = None,
     res = estimate_robust(rec, opt)
     wall = time.perf_counter() - t0
     moving = rec.column("movement") > 0.5 if "movement" in rec.data else None
-    local = local_field_sigma_deg(res.frame, rec.mag_nT)
     sc = score_frame(res.frame, rec.column("ref_heading_deg"), rec.column("pitch_deg"),
-                     rec.column("roll_deg"), moving, local)
+                     rec.column("roll_deg"), moving)
     t = rec.time_s
     dur = float(t[-1] - t[0])
     return TrialScore(
@@ -219,8 +148,7 @@ def run_trial(path: str | Path, downsample_hz: float | None = None,
         restarts=len(res.report.restarts), wall_s=wall,
         update_rate_hz=res.summary.get("update_rate_hz"),
         inside_2sigma_settled_offset=sc["inside_2sigma_settled_offset"],
-        rest_minus_motion_deg=sc["rest_minus_motion_deg"],
-        inside_2sigma_local_field=sc["inside_2sigma_local_field"])
+        rest_minus_motion_deg=sc["rest_minus_motion_deg"])
 
 
 def run_suite(data_dir: str | Path, downsample_hz: float | None = None,
@@ -264,9 +192,8 @@ def suite_markdown(runs: dict[str, list[TrialScore]], command: str) -> str:
         "(the converging rows otherwise make up a third of that mean and set it).",
         "\"rest − motion\": the mean error after the start window at rest minus that in",
         "motion (BROAD's `movement` flag); the one offset cancels in it.",
-        "\"local field σ\": σ combined with that of a local turn of magnetic north, from the",
-        "compensated field's modulus departing from its running mean (a field the model lacks",
-        "at that place; `realdata.local_field_sigma_deg`; a diagnostic, not the filter's σ).",
+        "σ includes that of a local turn of magnetic north where the compensated field's",
+        "modulus departs from its running mean (`health.local_field_sigma_deg`).",
     ]
     for title, scores in runs.items():
         lines += _table(title, scores)
@@ -284,8 +211,8 @@ def _table(title: str, scores: list[TrialScore]) -> list[str]:
         "",
         "| trial | rate Hz | updates Hz | duration s | heading RMS ° | error std ° | inside 2σ "
         "| inside 2σ, settled offset | median σ ° | mean NIS | gated | delay ms | health "
-        "| restarts | real-time × | rest − motion ° | inside 2σ, local field σ |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| restarts | real-time × | rest − motion ° |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in scores:
         lines.append(
@@ -297,8 +224,7 @@ def _table(title: str, scores: list[TrialScore]) -> list[str]:
             f"{100 * s.gated_share:.0f} % | "
             f"{_fmt(None if s.delay_s is None else 1e3 * s.delay_s, '.1f')} | "
             f"{s.health_verdict} | {s.restarts} | {s.realtime_factor:.0f} | "
-            f"{_fmt(s.rest_minus_motion_deg, '+.2f')} | "
-            f"{_fmt(_percent(s.inside_2sigma_local_field), '.0f')} % |")
+            f"{_fmt(s.rest_minus_motion_deg, '+.2f')} |")
     if scores:
         inside = np.array([s.inside_2sigma for s in scores])
         lines += ["", f"Share inside 2σ over the trials: {100 * inside.min():.0f}–"
