@@ -310,7 +310,8 @@ def local_field_sigma_deg(frame: Any, mag_nT: np.ndarray,
     T = frame["field_nT"].to_numpy(float)
     H = T * np.cos(np.radians(frame["inclination_deg"].to_numpy(float)))
     m = np.asarray(mag_nT, float)
-    ok = np.all(np.isfinite(m), axis=1) & np.all(np.isfinite(p), axis=1) & np.isfinite(T)
+    ok = (np.all(np.isfinite(m), axis=1) & np.all(np.isfinite(p), axis=1) & np.isfinite(T)
+          & np.all(np.isfinite(A), axis=(1, 2)))
     dB = np.full(t.size, np.nan)
     if ok.any():
         c = np.linalg.solve(np.eye(3)[None] + A[ok], (m[ok] - p[ok])[..., None])[..., 0]
@@ -319,7 +320,10 @@ def local_field_sigma_deg(frame: Any, mag_nT: np.ndarray,
     spread2 = _ema(t, (dB - avg) ** 2, cfg.local_field_spread_s)
     n = np.cumsum(np.isfinite(dB))
     mean = np.cumsum(np.where(np.isfinite(dB), dB, 0.0)) / np.maximum(n, 1)
-    dt = float(np.median(np.diff(t[np.isfinite(t)]))) if t.size > 1 else 1.0
+    # the sampling interval from the first positive one (causal, as the attitude smoother's)
+    steps = np.diff(t)
+    pos = steps[np.isfinite(steps) & (steps > 0)]
+    dt = float(pos[0]) if pos.size else 1.0
     band = band_sigma * np.sqrt(spread2 * (dt / (2.0 * tau_s) + 1.0 / np.maximum(n, 1)))
     excess = np.maximum(np.abs(avg - mean) - band, 0.0)
     with np.errstate(invalid="ignore"):
