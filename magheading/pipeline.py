@@ -499,13 +499,13 @@ def _true_heading_sigma(full: pd.DataFrame) -> None:
                                              full["declination_sigma_deg"].to_numpy(float))
 
 
-def _add_health(full: pd.DataFrame, gate: float | None, mag_nT: np.ndarray | None = None,
-                config: RowHealthConfig | None = None) -> None:
+def _add_health(full: pd.DataFrame, gate: float | None,
+                mag_nT: np.ndarray | None = None) -> None:
     """``health`` and ``sigma_inflation`` columns on the cleaned rows (in time order, causal
     trailing window; :func:`~magheading.analysis.health.row_health`), σ columns inflated; with
     the cleaned magnetometer ``mag_nT`` (rows, 3), ``local_field_sigma_deg``
     (:func:`~magheading.analysis.health.local_field_sigma_deg`) combined into the heading σ."""
-    cfg = config or RowHealthConfig()
+    cfg = RowHealthConfig()
     h = full["heading_mag_deg"].to_numpy(float)
     if gate is None or "nis" not in full:  # fixed-coefficient baselines: no innovations
         full["health"] = np.where(np.isfinite(h), Health.OK.value, Health.LOST.value)

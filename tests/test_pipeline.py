@@ -163,13 +163,13 @@ def test_verdict_starts_after_the_first_start_window_not_at_leading_rows():
     assert health_verdict(pd.DataFrame({"health": health_bad, "warmup": warm})) == "degraded"
 
 
-
 def test_a_local_field_the_model_lacks_widens_the_heading_sigma():
     """The pipeline's health step combines ``local_field_sigma_deg`` into the heading σ (and so
     into the true heading's): a 900-nT stronger field at 120–160 s, which the rows' field
     state does not follow (a MEMS-like 300-nT noise: no update is gated), gives about
     900 nT / H there and nothing elsewhere."""
     from magheading.analysis.health import local_field_sigma_deg
+    from magheading.estimation.output import COEFF_COLUMNS
     from magheading.pipeline import _add_health
 
     rng = np.random.default_rng(8)
@@ -185,8 +185,7 @@ def test_a_local_field_the_model_lacks_widens_the_heading_sigma():
         "declination_deg": 5.0, "declination_sigma_deg": 0.4, "heading_sigma_deg": 0.5,
         "field_nT": 50000.0, "inclination_deg": 68.0, "nis": 3.0, "gated": False,
         "warmup": t < 20.0,
-        **{c: 0.0 for c in ("a", "b", "c", "d", "e", "f", "g", "h", "k", "P_nT", "Q_nT",
-                            "R_nT")}})
+        **{c: 0.0 for c in COEFF_COLUMNS}})
     _add_health(full, 25.0, mag)
     loc = full["local_field_sigma_deg"].to_numpy()
     np.testing.assert_allclose(loc, local_field_sigma_deg(full, mag), rtol=0, atol=0)

@@ -92,8 +92,9 @@ def test_rest_minus_motion_is_the_difference_of_the_settled_means():
 
 
 def _still_frame(n: int, t: np.ndarray) -> pd.DataFrame:
-    cols = {c: np.zeros(n) for c in ("a", "b", "c", "d", "e", "f", "g", "h", "k",
-                                      "P_nT", "Q_nT", "R_nT")}
+    from magheading.estimation.output import COEFF_COLUMNS
+
+    cols = {c: np.zeros(n) for c in COEFF_COLUMNS}
     return pd.DataFrame({"time_s": t, "field_nT": np.full(n, 50000.0),
                          "inclination_deg": np.full(n, 68.0), **cols})
 

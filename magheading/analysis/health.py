@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
+from ..estimation.output import COEFF_COLUMNS
+
 __all__ = ["HealthConfig", "Divergence", "nis_run_test", "covariance_healthy", "Health",
            "RowHealthConfig", "RowHealth", "row_health", "local_field_sigma_deg"]
 
@@ -264,9 +266,6 @@ def row_health(
     return RowHealth(health, inflation, mean_nis, share)
 
 
-_LOCAL_COEFFS = ("a", "b", "c", "d", "e", "f", "g", "h", "k")
-
-
 def _ema(t: np.ndarray, x: np.ndarray, tau_s: float) -> np.ndarray:
     """Causal exponential average of ``x`` over time ``t`` (per-sample factor
     ``1 − exp(−Δt/τ)``; NaN samples hold the last value, NaN before the first finite one)."""
@@ -302,11 +301,10 @@ def local_field_sigma_deg(frame: Any, mag_nT: np.ndarray,
     the anomaly and the departure stays inside the band.
     """
     cfg = config or RowHealthConfig()
-    tau_s = cfg.local_field_tau_s
-    band_sigma = cfg.local_field_band_sigma
     t = frame["time_s"].to_numpy(float)
-    A = np.stack([frame[c].to_numpy(float) for c in _LOCAL_COEFFS], axis=1).reshape(-1, 3, 3)
-    p = np.stack([frame[c].to_numpy(float) for c in ("P_nT", "Q_nT", "R_nT")], axis=1)
+    coef = frame[list(COEFF_COLUMNS)].to_numpy(float)  # a … k, P_nT, Q_nT, R_nT
+    A = coef[:, :9].reshape(-1, 3, 3)
+    p = coef[:, 9:]
     T = frame["field_nT"].to_numpy(float)
     H = T * np.cos(np.radians(frame["inclination_deg"].to_numpy(float)))
     m = np.asarray(mag_nT, float)
@@ -316,7 +314,7 @@ def local_field_sigma_deg(frame: Any, mag_nT: np.ndarray,
     if ok.any():
         c = np.linalg.solve(np.eye(3)[None] + A[ok], (m[ok] - p[ok])[..., None])[..., 0]
         dB[ok] = np.linalg.norm(c, axis=1) - T[ok]
-    avg = _ema(t, dB, tau_s)
+    avg = _ema(t, dB, cfg.local_field_tau_s)
     spread2 = _ema(t, (dB - avg) ** 2, cfg.local_field_spread_s)
     n = np.cumsum(np.isfinite(dB))
     mean = np.cumsum(np.where(np.isfinite(dB), dB, 0.0)) / np.maximum(n, 1)
@@ -324,7 +322,8 @@ def local_field_sigma_deg(frame: Any, mag_nT: np.ndarray,
     steps = np.diff(t)
     pos = steps[np.isfinite(steps) & (steps > 0)]
     dt = float(pos[0]) if pos.size else 1.0
-    band = band_sigma * np.sqrt(spread2 * (dt / (2.0 * tau_s) + 1.0 / np.maximum(n, 1)))
+    band = cfg.local_field_band_sigma * np.sqrt(
+        spread2 * (dt / (2.0 * cfg.local_field_tau_s) + 1.0 / np.maximum(n, 1)))
     excess = np.maximum(np.abs(avg - mean) - band, 0.0)
     with np.errstate(invalid="ignore"):
         return np.nan_to_num(np.degrees(excess / H), nan=0.0)
